@@ -1,0 +1,52 @@
+# shsts-rt daemon configuration (interfaces.md §5). Validate with: shsts-rt check-config config/shsts-rt.yaml
+# Every key is optional; the values below are the defaults, written out so the file documents them.
+plc:
+  host: 127.0.0.1
+  port: 5020
+  timeout_s: 0.15          # bounds every Modbus request and connect attempt (3 x 0.15 s < 0.8 x period)
+  map: ""                  # register map; "" = config/plc.yaml (relative paths: relative to this file)
+  wait_at_start: true      # false: exit 3 if the PLC is unreachable after start_attempts periods
+  start_attempts: 5
+loop:
+  period_s: 1.0            # control period T (also the dt of the algorithms; must equal control.period_s)
+  tick_budget: 0.8         # all PLC I/O of one tick is cut at this x T
+  overrun_fraction: 0.5    # a tick starting later than this x T after its deadline counts as an overrun
+quality:
+  fuel_range_lpm: [-0.5, 25.0]   # flowmeter span with margin; outside: BAD
+  air_range_kg_s: [-0.05, 3.0]
+  fuel_max_rate_lpm_s: 15.0      # faster than the pump can move the flow: a spike, BAD
+  air_max_rate_kg_s_s: 1.5
+  stale_ticks: 2                 # plc_cycle unchanged this many ticks: every input BAD (stale)
+  stuck_ticks: 5                 # bit-identical reading this many ticks while its command moved
+  stuck_min_cmd_change_v: 0.2    #   by at least this much in total: BAD (frozen transmitter)
+  echo_lag_ticks: 2              # heartbeat_echo further behind: alarm (PLC not accepting writes)
+fallback:
+  hold_ticks: 3            # bad input / link loss: hold the outputs this many ticks, then the safe state
+  recover_ticks: 2         # good ticks in a row before resuming (bumpless, controller re-initialised)
+  safe_fuel_cmd_v: 0.0     # = the PLC's own forced fallback (interfaces.md §1)
+  safe_air_cmd_v: 0.0      # 0 V: the air valve holds its position
+  auto_recover: true       # leave the safe state by itself once the inputs are good again
+  auto_reset_plc_watchdog: false   # a PLC watchdog trip is reset only by `shsts-rt set reset plc`
+limits:
+  fuel_slew_v_per_tick: 5.0
+  air_slew_v_per_tick: 10.0
+  afr_guard: 13.5          # measured AFR below this: fuel may not rise, air may not fall
+  guard_min_fuel_kg_s: 0.002
+operator:
+  socket: ""               # "" = $RUNTIME_DIRECTORY/shsts-rt.sock under systemd, else <state dir>/shsts-rt.sock
+  socket_mode: 0660        # octal (YAML 1.1): owner + group (the operators' group); never others
+  fuel_range_lpm: [0.0, 15.0]
+  air_range_kg_s: [0.0, 2.0]
+  afr_max: 80.0            # leanest accepted setpoint pair / AFR target (rich side: control.envelope.afr_min)
+  max_fuel_step_lpm: 2.0   # per change
+  max_air_step_kg_s: 0.5
+  max_manual_step_v: 2.0   # manual voltage against the present command
+historian:
+  enabled: true
+  file: historian.sqlite   # in the state directory
+  synchronous: NORMAL      # NORMAL survives a crash / SIGKILL; FULL also a power cut (fsync per tick)
+log:
+  format: auto             # auto: JSON lines under systemd, readable console otherwise
+  level: info
+state_dir: ""              # "" = $STATE_DIRECTORY (systemd StateDirectory=), else ./state
+control: {}                # the controllers (shsts_rt/control/config.py, docs/control.md); {} = defaults

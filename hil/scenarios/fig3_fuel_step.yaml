@@ -1,0 +1,19 @@
+# Paper Fig. 3: fuel flow step 0 -> 1 L/min, with and without the Levinson predictor (without: overshoot).
+# Single-channel test: the air is held at 1.0 kg/s so the cross-limiting envelope never restricts the
+# fuel (1 L/min with 1 kg/s is AFR 77, lean); acceptance limits from issue 3.
+figure: "Fig. 3"
+title: "fuel flow step 0 -> 1 L/min, with and without predictor"
+duration_s: 100
+seed: 3
+initial: {fuel_lpm: 0.0, air_kg_s: 1.0}
+setpoints:
+  - {t_s: 0, fuel_lpm: 1.0, air_kg_s: 1.0, afr: 14.7}
+runs:
+  - {name: main, label: "with predictor"}
+  - {name: nopred, label: "without predictor", controller: nsmpc_nopred}
+plot: {layout: flows, channels: [fuel]}
+checks:
+  - {metric: fuel.overshoot_pct, max: 1.0}
+  - {metric: fuel.settling_time_s, max: 20.0}
+  - {metric: fuel.steady_state_error, min: -0.01, max: 0.01}
+  - {metric: fuel.iae_over_bound, max: 2.0}

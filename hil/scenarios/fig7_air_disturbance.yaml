@@ -1,0 +1,24 @@
+# Paper Fig. 7: coordinated control at 0.068 kg/s fuel (5.2308 L/min) and 1 kg/s air, +0.1 V on the air
+# servo-amplifier input from t = 50 s; the fuel should follow the air. The same run without the
+# coordinator is the reference. Acceptance (issue 3), ratio from the ACTUAL flows entering the combustor:
+# peak AFR error with the coordinator at most half of that without; the air loop back inside +-2 %
+# within 30 s.
+figure: "Fig. 7"
+title: "coordinated control, +0.1 V disturbance on the air subsystem at 50 s"
+duration_s: 150
+seed: 7
+initial: {fuel_lpm: 5.2308, air_kg_s: 1.0}
+setpoints:
+  - {t_s: 0, fuel_lpm: 5.2308, air_kg_s: 1.0, afr: 14.7}
+disturbances:
+  - {channel: air, t_s: 50, offset_v: 0.1}
+runs:
+  - {name: coordinated, label: "with coordinator"}
+  - {name: uncoordinated, label: "without coordinator", control: {coordinator.enabled: false}}
+metrics: {coordination: true}
+plot: {layout: coordination}
+checks:
+  - {metric: coordination.ratio_error_peak_pct, run: coordinated,
+     max_factor_of: {run: uncoordinated, factor: 0.5}}
+  - {metric: air.disturbance_recovery_s, run: coordinated, max: 30.0}
+  - {metric: coordination.follow_gain_fuel, run: coordinated, min: 0.1}

@@ -1,0 +1,108 @@
+"""Baselines behind the same RigController interface: what a test engineer would otherwise use.
+
+* ``pi``: one PI loop per channel on the measured flow, SIMC-tuned (Skogestad 2003) from the nominal
+  channel model, inside the same cross-limiting envelope. No coordinator.
+* ``smith_pi``: the same PI acting on the model-based prediction (Smith form y + P0(1 - z^-d) u, the
+  predictor NSMPC uses), SIMC-tuned for the delay the predictor leaves (the hold's half sample plus the
+  fast lags).
+* ``ratio``: classic cross-limited ratio control: the operator sets fuel; the ratio station sets the air
+  demand to fuel x AFR; PI loops on the measurements; "air leads on increase, fuel leads on decrease" by
+  the selects.
+* ``nsmpc_nopred``: NSMPC with its predictor removed (the law acts on the delayed measurement; Fig. 3),
+  same parameters otherwise (built in ``shsts_rt.control.build_controller``).
+
+SIMC rules (plant-and-control-notes.md sec. 5), tau_c = tau_c_factor x theta:
+  first order + delay  k e^{-theta s}/(tau1 s + 1): K_c = tau1 / (k (tau_c + theta)),
+                       tau_I = min(tau1, 4 (tau_c + theta))
+  integrating + delay  k' e^{-theta s}/s:           K_c = 1 / (k' (tau_c + theta)), tau_I = 4 (tau_c + theta)
+theta = delay + T/2 (zero-order hold) + the lags that are not the dominant one (lag model: every lag but
+the largest; integrating model: every lag). PI in velocity form: clamping the output is then its own
+anti-windup, and (re)starting from the actuator's value is bumpless.
+"""
+
+from __future__ import annotations
+
+from .config import ChannelConfig, ControlConfig, ModelConfig
+from .nsmpc import ReferenceTrajectory
+from .predictor import make_predictor
+
+
+def simc_pi(model: ModelConfig, dt: float, tau_c_factor: float = 1.0, predicted: bool = False) -> tuple[float, float]:
+    """(K_c, tau_I) by SIMC. ``predicted``: the delay is compensated by a Smith predictor."""
+    lags = sorted((t for t in model.time_constants_s if t > 0), reverse=True)
+    delay = 0.0 if predicted else model.delay_s
+    if model.kind == "integrating":
+        theta = delay + dt / 2 + sum(lags)
+        tau_c = tau_c_factor * theta
+        return 1.0 / (model.gain * (tau_c + theta)), 4.0 * (tau_c + theta)
+    tau1 = lags[0] if lags else 0.0
+    theta = delay + dt / 2 + sum(lags[1:])
+    tau_c = tau_c_factor * theta
+    kc = tau1 / (model.gain * (tau_c + theta)) if tau1 > 0 else 0.0
+    tau_i = min(tau1, 4.0 * (tau_c + theta)) if tau1 > 0 else 0.0
+    if kc == 0.0:  # a pure gain: integral-only control, K_I = 1 / (k (tau_c + theta))
+        return 0.0, -1.0 / (model.gain * (tau_c + theta))
+    return kc, tau_i
+
+
+class PiChannel:
+    """Velocity-form PI on the measurement or on the model prediction."""
+
+    def __init__(self, name: str, cfg: ChannelConfig, dt: float, smith: bool, tau_c_factor: float,
+                 ref_tau_s: float = 0.0) -> None:
+        self.name = name
+        self.cfg = cfg
+        p = cfg.predictor
+        self.predictor = make_predictor("model" if smith else "none", cfg.model, dt, p.ar_coeffs,
+                                        p.ar_horizon, p.trend_gain, p.trend_filter)
+        kc, tau_i = simc_pi(cfg.model, dt, tau_c_factor, predicted=smith)
+        self.kc = kc
+        self.ki = -tau_i if tau_i < 0 else (kc / tau_i if tau_i > 0 else 0.0)  # integral gain, V/(unit s)
+        self.traj = ReferenceTrajectory(ref_tau_s)
+        self.y_hat = 0.0
+        self.e_prev: float | None = None
+        self.u = 0.0
+        self.e = 0.0
+
+    def reset(self, y: float, u: float, sp: float) -> None:
+        if hasattr(self.predictor, "steady_state"):
+            self.predictor.reset(y, u)  # type: ignore[call-arg]
+        else:
+            self.predictor.reset(y)
+        self.traj.reset(y if self.traj.tau_s > 0 else sp)
+        self.y_hat = y
+        self.e_prev = None
+        self.u = u
+
+    def predict(self, y: float, u_prev: float) -> float:
+        self.y_hat = self.predictor.update(y, u_prev)
+        return self.y_hat
+
+    def reference(self, sp: float, dt: float) -> float:
+        return self.traj.step(sp, dt)
+
+    def control(self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True,
+                ref_rate: float = 0.0) -> float:
+        e = ref - self.y_hat
+        self.e = e
+        de = 0.0 if self.e_prev is None else e - self.e_prev
+        self.e_prev = e
+        if not adapt:
+            return self.u
+        self.u = self.u + self.kc * de + self.ki * dt * e
+        return self.u
+
+    def track(self, u: float) -> None:
+        self.u = u  # velocity form: the next increment starts from what was applied
+
+    def components(self) -> dict[str, float]:
+        c = {"pred": self.y_hat, "ref": self.traj.r if self.traj.r is not None else 0.0, "e": self.e,
+             "kc": self.kc, "ki": self.ki}
+        c.update(self.predictor.components())
+        return c
+
+
+def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
+    b = cfg.baselines
+    return (PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor),
+            PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, b.air_ref_tau_s))

@@ -1,0 +1,285 @@
+"""Controller configuration: every parameter of the control stack as a frozen, self-validating dataclass.
+
+The daemon embeds :class:`ControlConfig` as the ``control:`` section of ``config/shsts-rt.yaml``; build it
+with :func:`load_control_config` / :func:`shsts_rt.configutil.build` so every problem carries its key path.
+
+Defaults: the paper's values where it gives them (RBF m = 5, centres [-3, -1.5, 0, 1.5, 3], b = 2;
+Levinson order 6, 5 steps ahead, the fuel AR coefficients; fuzzy Delta-K domains), and measured choices
+where it does not (eta, alpha, c, error scales, reference trajectory, base PI gains of the coordinator,
+limits). The reason for each choice is in ``docs/control.md``; the numbers come from
+``python -m shsts_rt.control.report``.
+
+Fuel and air need different defaults for the same kind of block, so each block has a fuel and an air
+subclass that only overrides defaults: a partial YAML section (``fuel: {rbf: {eta: 0.1}}``) keeps the
+channel's other defaults.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .. import configutil
+from ..configutil import rng
+
+PAPER_FUEL_AR = (-1.1159, 0.0826, 0.0237, 0.0068, 0.0019, 0.00086)  # Sec. 4.2, eq 27 sign convention
+PAPER_CENTRES = (-3.0, -1.5, 0.0, 1.5, 3.0)  # printed "[-3, -1.5, 0, 1.53]": a typo for 1.5, 3
+CONTROLLER_NAMES = ("nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio")
+ControllerName = Literal["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio"]
+
+
+# --------------------------------------------------------------------------------------------- models
+@dataclass(frozen=True)
+class ModelConfig:
+    """Nominal delay-free plant model a channel's predictor, feed-forward and SIMC tuning use.
+
+    ``kind = "lag"``: y/u = gain / prod(tau_i s + 1) (fuel: eq 1 factored, gain in L/min per V).
+    ``kind = "integrating"``: y/u = gain / (s prod(tau_i s + 1)) (air: eq 11 with the 812 rad/s
+    hydraulic mode dropped, gain k' in kg/s per s per V).
+    ``delay_s`` is the measurement dead time (eq 2 tau, eq 12 tau_1).
+    """
+
+    kind: Literal["lag", "integrating"] = "lag"
+    gain: float = field(default=1.553, metadata=rng(gt=0))
+    time_constants_s: tuple[float, ...] = (0.3628, 0.00940)
+    delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
+
+    def check(self) -> list[tuple[str, str]]:
+        if any(not t >= 0 for t in self.time_constants_s):
+            return [("time_constants_s", "every time constant must be >= 0")]
+        if len(self.time_constants_s) > 4:
+            return [("time_constants_s", "at most 4 time constants")]
+        return []
+
+
+@dataclass(frozen=True)
+class FuelModelConfig(ModelConfig):
+    # eq 1 with Table 2, p2* = 1.34 MPa, K_f = 5 Hz/V, K_int = 0.2995 (the plant's defaults):
+    # static gain b0/a0 = 1.553 L/min per V, poles -2.756 and -106.3 rad/s
+    kind: Literal["lag", "integrating"] = "lag"
+    gain: float = field(default=1.553, metadata=rng(gt=0))
+    time_constants_s: tuple[float, ...] = (0.3628, 0.00940)
+    delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
+
+
+@dataclass(frozen=True)
+class AirModelConfig(ModelConfig):
+    # eq 11 with Table 3 and the choked-flow K_s3 (109.9): k' = 0.261 kg/s^2 per V, servo lag 0.5 s
+    kind: Literal["lag", "integrating"] = "integrating"
+    gain: float = field(default=0.2611, metadata=rng(gt=0))
+    time_constants_s: tuple[float, ...] = (0.5,)
+    delay_s: float = field(default=1.0, metadata=rng(ge=0, le=60))
+
+
+# ----------------------------------------------------------------------------------------- predictor
+@dataclass(frozen=True)
+class PredictorConfig:
+    """Dead-time predictor (eqs 27-28 and the model-based alternative).
+
+    ``kind``: ``model`` (Smith/ARX form: y + P0(1 - z^-d) u plus the residual's trend, see
+    predictor.ModelPredictor), ``levinson`` (the paper's AR extrapolation of y alone, eq 28), or ``none``.
+    ``ar_coeffs`` / ``ar_horizon`` are the Levinson predictor's {a_i} and d; ``trend_gain`` scales the
+    residual-trend extrapolation of the model predictor (1: a constant input disturbance on an
+    integrating channel is predicted exactly; 0: plain Smith predictor) and ``trend_filter`` is the
+    EWMA factor of that trend (0..1, larger is smoother).
+    """
+
+    kind: Literal["model", "levinson", "none"] = "model"
+    ar_coeffs: tuple[float, ...] = PAPER_FUEL_AR
+    ar_horizon: int = field(default=5, metadata=rng(ge=1, le=50))
+    trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
+    trend_filter: float = field(default=0.5, metadata=rng(ge=0, lt=1))
+
+    def check(self) -> list[tuple[str, str]]:
+        if not 1 <= len(self.ar_coeffs) <= 32:
+            return [("ar_coeffs", f"must have 1..32 coefficients, got {len(self.ar_coeffs)}")]
+        return []
+
+
+@dataclass(frozen=True)
+class FuelPredictorConfig(PredictorConfig):
+    trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
+
+
+@dataclass(frozen=True)
+class AirPredictorConfig(PredictorConfig):
+    trend_gain: float = field(default=1.0, metadata=rng(ge=0, le=2))
+    trend_filter: float = field(default=0.6, metadata=rng(ge=0, lt=1))
+
+
+# ------------------------------------------------------------------------------------------- RBF-SMC
+@dataclass(frozen=True)
+class RbfConfig:
+    """RBF neural sliding-mode law, eqs 14-26.
+
+    s = c e + de/dt (eq 14, n = 2) on the normalised error e = (r - y_hat) / e_scale; h_j Gaussian
+    (eq 18) with ``centres`` and width ``b``; u = u_bias + sum w_j h_j (eq 20 plus the bumpless bias);
+    w(t) = w(t-1) + eta s h + alpha (w(t-1) - w(t-2)) (eqs 25-26). ``s_clip`` keeps s inside the
+    support of the centres, ``w_max`` bounds every weight, ``sign`` = -1 for a reverse-acting actuator.
+    """
+
+    centres: tuple[float, ...] = PAPER_CENTRES
+    b: float = field(default=2.0, metadata=rng(gt=0))
+    eta: float = field(default=0.1, metadata=rng(gt=0, le=10))
+    alpha: float = field(default=0.0, metadata=rng(ge=0, lt=1))
+    c: float = field(default=1.0, metadata=rng(gt=0, le=100))
+    e_scale: float = field(default=1.0, metadata=rng(gt=0))
+    s_clip: float = field(default=3.0, metadata=rng(gt=0))
+    w_max: float = field(default=20.0, metadata=rng(gt=0))
+    leak: float = field(default=0.5, metadata=rng(ge=0, le=1))  # share of the weights moved into u_bias per tick
+    sign: Literal[1, -1] = 1
+
+    def check(self) -> list[tuple[str, str]]:
+        if len(self.centres) < 1:
+            return [("centres", "needs at least one centre")]
+        if list(self.centres) != sorted(self.centres):
+            return [("centres", "must be in increasing order")]
+        return []
+
+
+@dataclass(frozen=True)
+class FuelRbfConfig(RbfConfig):
+    eta: float = field(default=0.055, metadata=rng(gt=0, le=10))
+    c: float = field(default=6.0, metadata=rng(gt=0, le=100))
+    e_scale: float = field(default=2.0, metadata=rng(gt=0))
+
+
+@dataclass(frozen=True)
+class AirRbfConfig(RbfConfig):
+    eta: float = field(default=0.08, metadata=rng(gt=0, le=10))
+    c: float = field(default=0.1, metadata=rng(gt=0, le=100))
+    e_scale: float = field(default=0.1, metadata=rng(gt=0))
+
+
+# ------------------------------------------------------------------------------------------- channel
+@dataclass(frozen=True)
+class ChannelConfig:
+    """One channel: model, predictor, RBF law, reference trajectory, command limits."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    rbf: RbfConfig = field(default_factory=RbfConfig)
+    ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: no reference trajectory
+    u_min_v: float = 0.0
+    u_max_v: float = 10.0
+    rate_v_per_s: float = field(default=5.0, metadata=rng(gt=0))  # command slew limit
+
+    def check(self) -> list[tuple[str, str]]:
+        if not self.u_min_v < self.u_max_v:
+            return [("u_max_v", f"must be above u_min_v ({self.u_max_v} <= {self.u_min_v})")]
+        return []
+
+
+@dataclass(frozen=True)
+class FuelChannelConfig(ChannelConfig):
+    model: FuelModelConfig = field(default_factory=FuelModelConfig)
+    predictor: FuelPredictorConfig = field(default_factory=FuelPredictorConfig)
+    rbf: FuelRbfConfig = field(default_factory=FuelRbfConfig)
+    ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))
+    u_min_v: float = 0.0
+    u_max_v: float = 10.0
+    rate_v_per_s: float = field(default=5.0, metadata=rng(gt=0))
+
+
+@dataclass(frozen=True)
+class AirChannelConfig(ChannelConfig):
+    model: AirModelConfig = field(default_factory=AirModelConfig)
+    predictor: AirPredictorConfig = field(default_factory=AirPredictorConfig)
+    rbf: AirRbfConfig = field(default_factory=AirRbfConfig)
+    ref_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
+    u_min_v: float = -10.0
+    u_max_v: float = 10.0
+    rate_v_per_s: float = field(default=20.0, metadata=rng(gt=0))
+
+
+# --------------------------------------------------------------------------------------- coordinator
+@dataclass(frozen=True)
+class CoordinatorConfig:
+    """Fuzzy-PI cross-coupling coordinator (Sec. 3.2, Fig. 2, Table 1).
+
+    Synchronisation error e_sync = delta_air - delta_fuel, the deviations of the estimated actual flows
+    from their setpoints, each normalised by its setpoint. Fuzzy inputs E = e_sync / e_range and
+    EC = (de_sync/dt) / ec_range, both clipped to (-1, 1). Outputs Delta-K_p, Delta-K_I (domains from
+    the paper) are added to the base gains kp0/ki0 (ours). The fuel setpoint is corrected by
+    +(K_p e + K_I int e) (fuel follows air), the air setpoint by -(...) (air follows fuel).
+    """
+
+    enabled: bool = True
+    fuzzy: bool = True  # False: fixed gains kp0/ki0 (the ablation)
+    kp0_fuel: float = field(default=4.0, metadata=rng(ge=0, le=100))
+    ki0_fuel: float = field(default=0.2, metadata=rng(ge=0, le=100))
+    kp0_air: float = field(default=0.5, metadata=rng(ge=0, le=100))
+    ki0_air: float = field(default=0.05, metadata=rng(ge=0, le=100))
+    dkp_fuel: float = field(default=0.02, metadata=rng(ge=0))  # paper: fuel Delta-K_p on (-0.02, 0.02)
+    dki_fuel: float = field(default=0.05, metadata=rng(ge=0))  # paper: fuel Delta-K_I on (-0.05, 0.05)
+    dkp_air: float = field(default=0.05, metadata=rng(ge=0))  # paper: air Delta-K_p on (-0.05, 0.05)
+    dki_air: float = field(default=0.01, metadata=rng(ge=0))  # paper: air Delta-K_I on (-0.01, 0.01)
+    e_range: float = field(default=0.1, metadata=rng(gt=0))  # e_sync that maps to E = 1
+    ec_range: float = field(default=0.05, metadata=rng(gt=0))  # per second, maps to EC = 1
+    max_corr: float = field(default=0.15, metadata=rng(ge=0, le=1))  # |correction| / setpoint bound
+    grid_points: int = field(default=201, metadata=rng(ge=21, le=5001))  # defuzzification grid
+
+
+# ------------------------------------------------------------------------------------------ envelope
+@dataclass(frozen=True)
+class EnvelopeConfig:
+    """Combustion cross-limiting (reliability-and-safety.md sec. 4).
+
+    afr_min default 14.0 = 14.7 / 1.05 (excess-air factor lambda_min = 1.05, the common boiler figure):
+    5 % head-room for the coordinator and for setpoint changes, and still never richer than lambda 1.05.
+    ``afr_max`` (optional) adds the lean limits of double cross-limiting; the rich limit wins.
+    ``rich_cmd_guard`` also caps the fuel *command* so that the model-predicted fuel flow one tick ahead
+    cannot exceed measured air / afr_min (the selects alone bound only setpoints).
+    """
+
+    afr_min: float = field(default=14.0, metadata=rng(gt=0))
+    afr_max: float | None = None
+    fuel_density_kg_per_l: float = field(default=0.78, metadata=rng(gt=0, le=2))
+    rich_cmd_guard: bool = True
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.afr_max is not None and not self.afr_max > self.afr_min:
+            return [("afr_max", f"must be above afr_min ({self.afr_max} <= {self.afr_min})")]
+        return []
+
+
+# ------------------------------------------------------------------------------------------ baselines
+@dataclass(frozen=True)
+class BaselineConfig:
+    """SIMC tuning (Skogestad 2003) of the PI baselines: tau_c = tau_c_factor * theta_eff.
+
+    theta_eff = measurement delay + half a sample (zero-order hold) + the fast time constants (half rule
+    simplified: every time constant but the largest). For the Smith-predictor PI the remaining delay is
+    half a sample plus one (the hold and the computation).
+    """
+
+    tau_c_factor: float = field(default=1.0, metadata=rng(gt=0, le=10))
+    air_ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: plain PI (step setpoint)
+
+
+# ------------------------------------------------------------------------------------------- control
+@dataclass(frozen=True)
+class ControlConfig:
+    """The ``control:`` section of config/shsts-rt.yaml."""
+
+    default: ControllerName = "nsmpc"
+    period_s: float = field(default=1.0, metadata=rng(gt=0, le=60))  # nominal control period
+    fuel: FuelChannelConfig = field(default_factory=FuelChannelConfig)
+    air: AirChannelConfig = field(default_factory=AirChannelConfig)
+    coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
+    envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)
+
+
+def build_control_config(data: dict[str, Any] | None = None, source: str | None = None) -> ControlConfig:
+    """``control:`` mapping -> ControlConfig (ConfigError with key paths on any problem)."""
+    return configutil.build(ControlConfig, {} if data is None else data, source=source, path="control")
+
+
+def load_control_config(path: str | Path) -> ControlConfig:
+    """A YAML file holding a ``control:`` section (or only the section's contents)."""
+    data = configutil.load_yaml(path) or {}
+    if isinstance(data, dict) and "control" in data:
+        data = data["control"] or {}
+    return build_control_config(data, source=str(path))

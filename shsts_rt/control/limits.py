@@ -1,0 +1,75 @@
+"""Limits as a separate stage: clamp, slew, and the combustion cross-limiting safety envelope.
+
+Cross-limiting (reliability-and-safety.md sec. 4; "air leads on increase, fuel leads on decrease"):
+
+    fuel_ref = min(D_fuel, A / R_min)          low select: fuel never above what the measured air burns
+    air_ref  = max(D_air,  F * R_min)          high select: air never below what the measured fuel needs
+    optional lean limits (double cross-limiting): fuel_ref >= A / R_max, air_ref <= F * R_max; the rich
+    limit wins when the two conflict (it is applied last)
+
+with F, A the *measured* fuel (converted to kg/s with the density) and air mass flows and R_min the
+minimum allowed AFR. On a load increase the air demand rises at once while the fuel reference waits for
+the measured air; on a decrease the fuel follows at once and the air waits for the measured fuel.
+
+The fuel *command* guard (``rich_cmd_guard``): the selects bound references, not the loop's own
+transients, so the fuel command is also capped where the model says the fuel flow one period ahead would
+exceed A / R_min: u_max = u_prev + (A/R_min - y_hat_fuel) / gain_fuel, with y_hat_fuel the channel's best
+estimate of the actual fuel flow now. Every select that acts is reported by name in ``limited``.
+"""
+
+from __future__ import annotations
+
+from .config import EnvelopeConfig
+
+
+def lpm_to_kg_s(lpm: float, density_kg_per_l: float) -> float:
+    return lpm * density_kg_per_l / 60.0
+
+
+def kg_s_to_lpm(kg_s: float, density_kg_per_l: float) -> float:
+    return kg_s * 60.0 / density_kg_per_l
+
+
+def clamp(u: float, lo: float, hi: float) -> float:
+    return lo if u < lo else hi if u > hi else u
+
+
+def slew(u: float, u_prev: float, rate: float, dt: float) -> float:
+    """Limit |u - u_prev| to rate * dt."""
+    return clamp(u, u_prev - rate * dt, u_prev + rate * dt)
+
+
+def cross_limit(cfg: EnvelopeConfig, fuel_demand_lpm: float, air_demand_kg_s: float,
+                fuel_meas_lpm: float, air_meas_kg_s: float) -> tuple[float, float, list[str]]:
+    """(fuel_ref L/min, air_ref kg/s, names of the selects that acted)."""
+    rho = cfg.fuel_density_kg_per_l
+    acted: list[str] = []
+    fuel = fuel_demand_lpm
+    air = air_demand_kg_s
+    f_kg = lpm_to_kg_s(max(fuel_meas_lpm, 0.0), rho)
+    a = max(air_meas_kg_s, 0.0)
+    if cfg.afr_max is not None:  # lean limits first; the rich limits below win a conflict
+        fuel_lo = kg_s_to_lpm(a / cfg.afr_max, rho)
+        if fuel < fuel_lo:
+            fuel = fuel_lo
+            acted.append("env.fuel_lean")
+        air_hi = f_kg * cfg.afr_max
+        if air > air_hi:
+            air = air_hi
+            acted.append("env.air_lean")
+    fuel_hi = kg_s_to_lpm(a / cfg.afr_min, rho)
+    if fuel > fuel_hi:
+        fuel = fuel_hi
+        acted.append("env.fuel_rich")
+    air_lo = f_kg * cfg.afr_min
+    if air < air_lo:
+        air = air_lo
+        acted.append("env.air_rich")
+    return fuel, air, acted
+
+
+def fuel_cmd_cap(cfg: EnvelopeConfig, u_prev: float, fuel_hat_lpm: float, air_meas_kg_s: float,
+                 gain_lpm_per_v: float) -> float:
+    """Highest fuel command (V) whose predicted flow stays within measured air / afr_min."""
+    fuel_hi = kg_s_to_lpm(max(air_meas_kg_s, 0.0) / cfg.afr_min, cfg.fuel_density_kg_per_l)
+    return u_prev + (fuel_hi - fuel_hat_lpm) / gain_lpm_per_v

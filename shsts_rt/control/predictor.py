@@ -1,0 +1,241 @@
+"""Dead-time predictors: the paper's Levinson AR predictor (eqs 27-28) and a model-based alternative.
+
+Symbols
+-------
+y(k)        measured output at tick k (flowmeter reading; carries the dead time)
+a_i         AR coefficients, paper sign convention: y_m(k) = -sum_{i=1..n} a_i y(k-i)     (eq 27)
+d           prediction horizon in samples                                                  (eq 28)
+P0(z)       delay-free nominal model of the channel (ZOH-discretised ModelConfig)
+y_hat(k)    predicted (undelayed) output: the estimate of the flow entering the combustor now
+
+Levinson-Durbin fit
+-------------------
+The Yule-Walker equations R phi = r with R_ij = r(|i-j|) are solved by ``scipy.linalg.solve_toeplitz``
+(Levinson-Durbin recursion); a_i = -phi_i. *De-meaning decision*: the default is NOT to remove the mean.
+The paper's coefficients sum to -1.00004 (unit DC gain), which is exactly what a Yule-Walker fit on a
+non-de-meaned step response gives, and only then does the predictor reproduce a constant level (a
+flow setpoint) without an offset. ``demean=True`` fits the fluctuation around the mean (the textbook
+estimator, and statsmodels' default); :class:`ArPredictor` then predicts around the fitted mean.
+
+Model-based predictor
+---------------------
+The AR predictor sees y only, so it can extrapolate but cannot know the input moves already on their way
+through the dead time. :class:`ModelPredictor` is the Smith form y_hat(k) = y(k) + P0 (1 - z^-d) u(k),
+computed as y_m(k) + [y(k) - y_m(k-d)] with the model output y_m, plus (optional, for integrating
+channels) the residual's trend times the horizon: on an integrator a constant input disturbance makes
+the residual y - y_m(k-d) a ramp, and a plain Smith predictor then has a steady offset (the known
+Smith-on-integrator problem, Matausek & Micic 1996, paper ref 4); extrapolating the ramp over d samples
+removes it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+from scipy.linalg import expm, solve_toeplitz
+
+from .config import ModelConfig
+
+
+# ------------------------------------------------------------------------------------ Levinson-Durbin
+def autocorrelation(y: np.ndarray, maxlag: int, demean: bool = False) -> np.ndarray:
+    """Biased autocorrelation r(0..maxlag) = (1/N) sum y(t) y(t+lag) (the Yule-Walker estimator)."""
+    y = np.asarray(y, dtype=float)
+    if demean:
+        y = y - y.mean()
+    n = len(y)
+    return np.array([np.dot(y[: n - lag], y[lag:]) / n for lag in range(maxlag + 1)])
+
+
+def levinson_fit(y: np.ndarray, order: int, demean: bool = False) -> np.ndarray:
+    """AR coefficients {a_i} (eq 27 sign) of order ``order`` from a record ``y`` by Levinson-Durbin.
+
+    Raises ValueError for a record too short or without energy (r(0) = 0).
+    """
+    y = np.asarray(y, dtype=float)
+    if order < 1:
+        raise ValueError(f"AR order must be >= 1, got {order}")
+    if len(y) <= order:
+        raise ValueError(f"need more than {order} samples to fit an AR({order}) model, got {len(y)}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("the record for the Levinson-Durbin fit contains non-finite samples")
+    r = autocorrelation(y, order, demean)
+    if r[0] <= 0:
+        raise ValueError("the record has no energy (all samples zero after de-meaning)")
+    phi = solve_toeplitz(r[:order], r[1 : order + 1])  # Yule-Walker by Levinson-Durbin recursion
+    return -np.asarray(phi)
+
+
+def ar_predict(a: np.ndarray | tuple[float, ...], history: np.ndarray, d: int) -> float:
+    """Eq 28: y_m(k+d|k), the AR model iterated d steps with predictions replacing future samples.
+
+    ``history[0]`` is y(k), ``history[1]`` is y(k-1), ... (at least len(a) samples).
+    """
+    a = np.asarray(a, dtype=float)
+    n = len(a)
+    buf = list(np.asarray(history, dtype=float)[:n])  # newest first
+    if len(buf) < n:
+        raise ValueError(f"the AR({n}) predictor needs {n} past samples, got {len(buf)}")
+    for _ in range(d):
+        nxt = -float(np.dot(a, buf[:n]))  # eq 27 with y(k+j-i) or its prediction
+        buf.insert(0, nxt)
+    return buf[0]
+
+
+class ArPredictor:
+    """The paper's Levinson predictor: y_hat = y_m(k+d|k) (eq 28) from the measured history only."""
+
+    def __init__(self, a: tuple[float, ...] | np.ndarray, d: int, mean: float = 0.0) -> None:
+        self.a = np.asarray(a, dtype=float)
+        self.d = int(d)
+        self.mean = float(mean)  # the fitted mean when the coefficients came from a de-meaned record
+        self._hist: deque[float] = deque(maxlen=len(self.a))
+
+    def reset(self, y: float) -> None:
+        """Steady history y(k-i) = y for all i (bumpless: the first prediction is y itself, up to the
+        AR model's DC gain)."""
+        self._hist.clear()
+        self._hist.extend([y - self.mean] * len(self.a))
+
+    def update(self, y: float, u_prev: float = 0.0) -> float:  # u unused: the AR predictor sees y only
+        if not self._hist:
+            self.reset(y)
+        self._hist.appendleft(y - self.mean)
+        return ar_predict(self.a, np.array(self._hist), self.d) + self.mean
+
+    def components(self) -> dict[str, float]:
+        return {"resid": 0.0, "trend": 0.0}
+
+
+class NoPredictor:
+    """y_hat = y: the control law acts on the delayed measurement ("without predictor", Fig. 3)."""
+
+    d = 0
+
+    def reset(self, y: float) -> None:
+        pass
+
+    def update(self, y: float, u_prev: float = 0.0) -> float:
+        return y
+
+    def components(self) -> dict[str, float]:
+        return {"resid": 0.0, "trend": 0.0}
+
+
+# ------------------------------------------------------------------------------------ model predictor
+def discrete_model(model: ModelConfig, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact ZOH discretisation (matrix exponential) of the delay-free ModelConfig.
+
+    State: a chain of first-order lags x_1 .. x_m (x_1 driven by u), then the output: for ``lag`` the
+    last lag is the output times the gain; for ``integrating`` an integrator y' = gain * x_m follows.
+    Returns (Ad, Bd, C) with x(k+1) = Ad x(k) + Bd u(k), y(k) = C x(k).
+    """
+    taus = [t for t in model.time_constants_s if t > 0]
+    m = len(taus)
+    n = m + (1 if model.kind == "integrating" else 0)
+    if n == 0:  # a pure gain with no dynamics: one fast state so the structure stays uniform
+        taus, m, n = [1e-6], 1, 1
+    A = np.zeros((n, n))
+    B = np.zeros(n)
+    for i, tau in enumerate(taus):
+        A[i, i] = -1.0 / tau
+        if i == 0:
+            B[0] = 1.0 / tau
+        else:
+            A[i, i - 1] = 1.0 / tau
+    C = np.zeros(n)
+    if model.kind == "integrating":
+        A[m, m - 1] = model.gain
+        C[m] = 1.0
+    else:
+        C[m - 1] = model.gain
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A * dt
+    M[:n, n] = B * dt
+    E = expm(M)
+    return E[:n, :n], E[:n, n], C
+
+
+class ModelPredictor:
+    """Smith/ARX-style predictor: y_hat(k) = y(k) + y_m(k) - y_m(k-d) + g * trend * d.
+
+    ``update(y, u_prev)`` takes the measurement at tick k and the command that was applied over the last
+    period (k-1 .. k), advances the model one step and returns the estimate of the undelayed output now.
+    d = round(delay_s / dt) samples. For a ``lag`` model the model state is bounded; for an
+    ``integrating`` one it grows with the integral of the (disturbance-compensating) command, which in
+    float64 costs nothing measurable for years of operation at these magnitudes.
+    """
+
+    def __init__(self, model: ModelConfig, dt: float, trend_gain: float = 0.0, trend_filter: float = 0.5):
+        self.model = model
+        self.dt = dt
+        self.d = int(round(model.delay_s / dt))
+        self.Ad, self.Bd, self.C = discrete_model(model, dt)
+        self.trend_gain = trend_gain
+        self.trend_filter = trend_filter
+        self.x = np.zeros(len(self.Bd))
+        self._ym: deque[float] = deque(maxlen=self.d + 1)
+        self._resid = 0.0
+        self._trend = 0.0
+        self._started = False
+
+    def steady_state(self, y: float, u: float) -> None:
+        """Model at rest with output y under constant input u. Lag: the states settle at u and the
+        residual y - gain*u absorbs any gain error or offset. Integrating: the flow is assumed still, so u
+        is the input that balances whatever disturbance there is (u_ss); the model then sees u - u_ss."""
+        n = len(self.x)
+        if self.model.kind == "integrating":
+            self.x = np.zeros(n)  # lags at rest: the model is driven by u - u_ss (see update)
+            self.x[n - 1] = y
+            self._trend = 0.0  # the measured flow is flat: u is balancing an unknown disturbance
+        else:
+            self.x = np.full(n, u)
+        ym = float(self.C @ self.x)
+        self._ym.clear()
+        self._ym.extend([ym] * (self.d + 1))
+        self._resid = y - ym
+        self._started = True
+        self._u_ss = u
+
+    def reset(self, y: float, u: float = 0.0) -> None:
+        self.steady_state(y, u)
+
+    def update(self, y: float, u_prev: float) -> float:
+        if not self._started:
+            self.steady_state(y, u_prev)
+        u_in = u_prev
+        if self.model.kind == "integrating":
+            # The integrating model is driven by the command *minus* the one that held the flow still at
+            # the last (re)start: at rest the model output stays flat, and a steady disturbance shows up
+            # as a residual ramp that the trend term extrapolates.
+            u_in = u_prev - self._u_ss
+        self.x = self.Ad @ self.x + self.Bd * u_in
+        ym_now = float(self.C @ self.x)
+        self._ym.append(ym_now)
+        resid = y - self._ym[0]  # y(k) - y_m(k-d)
+        diff = resid - self._resid
+        self._resid = resid
+        self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
+        return ym_now + resid + self.trend_gain * self._trend * self.d
+
+    def components(self) -> dict[str, float]:
+        return {"resid": self._resid, "trend": self._trend}
+
+
+def make_predictor(kind: str, model: ModelConfig, dt: float, ar_coeffs: tuple[float, ...], horizon: int,
+                   trend_gain: float, trend_filter: float) -> ArPredictor | ModelPredictor | NoPredictor:
+    if kind == "model":
+        return ModelPredictor(model, dt, trend_gain, trend_filter)
+    if kind == "levinson":
+        return ArPredictor(ar_coeffs, horizon)
+    if kind == "none":
+        return NoPredictor()
+    raise ValueError(f"unknown predictor kind {kind!r} (choices: model, levinson, none)")
+
+
+def dc_gain(a: tuple[float, ...] | np.ndarray) -> float:
+    """Steady-state gain of the AR recursion: 1 / (1 + sum a_i); infinite at sum a_i = -1."""
+    s = 1.0 + float(np.sum(a))
+    return math.inf if s == 0 else 1.0 / s

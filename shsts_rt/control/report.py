@@ -1,0 +1,228 @@
+"""The issue-3 acceptance cases, closed loop in-process, and the measured table for docs/control.md.
+
+    .venv/bin/python -m shsts_rt.control.report     # markdown table, every case x controller
+
+(control/ is pure: no argparse/json/sys here; the HIL bench has the JSON output.)
+
+Each case starts the plant settled at its operating point (``Plant.settle``), initialises the controller
+bumplessly from the settle commands, and runs in 1 s ticks (``sim.simulate``). Metric conventions
+(decisions): single-channel step and disturbance metrics are computed on the flowmeter reading with
+sensor noise off (deterministic; the reading is the delayed actual flow, so overshoot and settling are
+the actual flow's, shifted by the dead time); the air "inside +-2.5 g/s" check runs with the plant's
+default sensor noise on and is evaluated on the actual air flow (what the combustor sees) and, for
+information, on the noisy reading; coordination metrics use the actual flows entering the combustor.
+The fuel-step runs keep the air at 1 kg/s (the envelope allows no fuel without air).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .. import configutil
+from . import metrics as M
+from .api import Setpoints
+from .config import CONTROLLER_NAMES, ControlConfig
+from .sim import simulate
+
+PAPER_FUEL_LPM = 0.068 / 0.78 * 60.0  # 0.068 kg/s of kerosene at 780 kg/m^3 = 5.2308 L/min
+PAPER_AIR_KG_S = 1.0
+
+
+def _plant(noise: bool = False, **replace: Any) -> Any:
+    from ..plant import Plant, load_plant_config  # plant/ is pure too; imported lazily to keep control light
+
+    cfg = load_plant_config()
+    if not noise:
+        cfg = cfg.without_noise()
+    for key, value in replace.items():
+        cfg = configutil.replace_path(cfg, key.replace("__", "."), value)
+    return Plant(cfg, seed=0)
+
+
+def _dist(channel: str, offset_v: float, t_s: float = 50.0) -> list[dict[str, Any]]:
+    return [{"channel": channel, "t_s": t_s, "offset_v": offset_v}]
+
+
+def _controller(cfg: ControlConfig, name: str, coordinated: bool = True) -> Any:
+    from . import build_controller
+
+    if not coordinated:
+        cfg = dataclasses.replace(cfg, coordinator=dataclasses.replace(cfg.coordinator, enabled=False))
+    return build_controller(cfg, name)
+
+
+def _run(cfg: ControlConfig, name: str, plant: Any, start: tuple[float, float], sched: Any, duration: float,
+         coordinated: bool = True) -> dict[str, Any]:
+    u0 = plant.settle(*start)
+    ctl = _controller(cfg, name, coordinated)
+    return simulate(plant, ctl, sched, duration, cfg.period_s, init_cmds=u0)
+
+
+# ------------------------------------------------------------------------------------------------ cases
+def fuel_step(cfg: ControlConfig, name: str, a1_scale: float = 1.0) -> dict[str, float]:
+    """Fig. 3/4: fuel 0 -> 1 L/min at t = 5 s (air held at 1 kg/s); 80 s."""
+    plant = _plant(fuel__a1_scale=a1_scale)
+    t0 = 5.0
+    sched = [(0.0, Setpoints(0.0, 1.0)), (t0, Setpoints(1.0, 1.0))]
+    r = _run(cfg, name, plant, (0.0, 1.0), sched, 80.0)
+    t, y, sp = r["t"], r["fuel_meas"], r["fuel_sp"]
+    yf = M.final_value(t, y)
+    theta = plant.cfg.fuel.delay_s
+    out = {
+        "overshoot_pct": M.overshoot_pct(t, y, 0.0, 1.0, t0),
+        "settling_s": M.settling_time(t, y, 1.0, 0.02, t0),
+        "sse": M.steady_state_error(t, sp, y),
+        "iae": M.iae(t, sp, y, t0),
+        "iae_bound": M.dead_time_iae_bound(1.0, theta, cfg.period_s),
+        "tv": M.total_variation(r["fuel_cmd"]),
+        "final": yf,
+    }
+    out["iae_ratio"] = out["iae"] / out["iae_bound"]
+    return out
+
+
+def fuel_disturbance(cfg: ControlConfig, name: str, offset_v: float) -> dict[str, float]:
+    """Fig. 5: at 1 L/min, offset_v on the inverter input at t = 50 s; recovery into +-2 % (0.02 L/min)."""
+    plant = _plant(disturbances=_dist("fuel", offset_v))
+    r = _run(cfg, name, plant, (1.0, 1.0), Setpoints(1.0, 1.0), 120.0)
+    t, y = r["t"], r["fuel_meas"]
+    return {"recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
+            "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
+            "iae": M.iae(t, r["fuel_sp"], y, 50.0), "sse": M.steady_state_error(t, r["fuel_sp"], y)}
+
+
+def air_step(cfg: ControlConfig, name: str, noise: bool = False) -> dict[str, float]:
+    """Fig. 11: air 0.8 -> 1.0 kg/s at t = 5 s (no fuel); 100 s. With noise: the +-2.5 g/s band after 40 s."""
+    plant = _plant(noise=noise)
+    t0 = 5.0
+    sched = [(0.0, Setpoints(0.0, 0.8)), (t0, Setpoints(0.0, 1.0))]
+    r = _run(cfg, name, plant, (0.0, 0.8), sched, 100.0)
+    t, y, sp = r["t"], r["air_meas"], r["air_sp"]
+    late = t >= 40.0
+    out = {
+        "overshoot_pct": M.overshoot_pct(t, y, 0.8, 1.0, t0),
+        "settling_s": M.settling_time(t, y, 1.0, 0.02 * 0.2, t0),
+        "sse": M.steady_state_error(t, sp, y),
+        "iae": M.iae(t, sp, y, t0),
+        "iae_bound": M.dead_time_iae_bound(0.2, plant.cfg.air.delay_s, cfg.period_s),
+        "band_act_g_s": float(np.max(np.abs(r["air_act"][late] - 1.0)) * 1000.0),
+        "band_meas_g_s": float(np.max(np.abs(y[late] - 1.0)) * 1000.0),
+        "tv": M.total_variation(r["air_cmd"]),
+    }
+    out["iae_ratio"] = out["iae"] / out["iae_bound"]
+    return out
+
+
+def air_disturbance(cfg: ControlConfig, name: str, offset_v: float = 0.1) -> dict[str, float]:
+    """+0.1 V on the servo-amplifier input at t = 50 s at 1 kg/s; recovery into +-2 % (0.02 kg/s)."""
+    plant = _plant(disturbances=_dist("air", offset_v))
+    r = _run(cfg, name, plant, (0.0, 1.0), Setpoints(0.0, 1.0), 150.0)
+    t, y = r["t"], r["air_meas"]
+    return {"recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
+            "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
+            "iae": M.iae(t, r["air_sp"], y, 50.0), "sse": M.steady_state_error(t, r["air_sp"], y)}
+
+
+def coordinated(cfg: ControlConfig, name: str, channel: str, offset_v: float = 0.1,
+                coordinated: bool = True) -> dict[str, Any]:
+    """Figs. 7/8: 0.068 kg/s fuel, 1 kg/s air, AFR 14.7; offset_v on ``channel`` at t = 50 s; 150 s.
+    Ratio error from the actual flows entering the combustor."""
+    plant = _plant(disturbances=_dist(channel, offset_v))
+    sp = Setpoints(PAPER_FUEL_LPM, PAPER_AIR_KG_S, 14.7)
+    r = _run(cfg, name, plant, (PAPER_FUEL_LPM, PAPER_AIR_KG_S), sp, 150.0, coordinated)
+    t = r["t"]
+    rho = plant.fuel_density_kg_per_l
+    err = M.ratio_error(r["fuel_act"], r["air_act"], 14.7, rho)
+    err_m = M.ratio_error(r["fuel_meas"], r["air_meas"], 14.7, rho)
+    w = t >= 50.0
+    dev_f = r["fuel_act"][w] / PAPER_FUEL_LPM - 1.0
+    dev_a = r["air_act"][w] / PAPER_AIR_KG_S - 1.0
+    return {
+        "ratio_peak_pct": M.ratio_error_peak_pct(t, err, 50.0),
+        "ratio_iae": M.ratio_error_iae(t, err, 50.0),
+        "ratio_meas_peak_pct": M.ratio_error_peak_pct(t, err_m, 50.0),
+        "rich_time_s": M.rich_time_s(r["fuel_act"], r["air_act"], cfg.envelope.afr_min, rho),
+        "fuel_peak_dev_pct": float(dev_f[np.argmax(np.abs(dev_f))] * 100.0),
+        "air_peak_dev_pct": float(dev_a[np.argmax(np.abs(dev_a))] * 100.0),
+        "record": r,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ table
+CASES: dict[str, Callable[[ControlConfig, str], dict[str, Any]]] = {
+    "fuel_step": lambda c, n: fuel_step(c, n),
+    "fuel_step_a1+20%": lambda c, n: fuel_step(c, n, 1.2),
+    "fuel_step_a1-20%": lambda c, n: fuel_step(c, n, 0.8),
+    "fuel_dist+0.1V": lambda c, n: fuel_disturbance(c, n, 0.1),
+    "fuel_dist-0.1V": lambda c, n: fuel_disturbance(c, n, -0.1),
+    "air_step": lambda c, n: air_step(c, n),
+    "air_step_noise": lambda c, n: air_step(c, n, noise=True),
+    "air_dist+0.1V": lambda c, n: air_disturbance(c, n),
+    "coord_air_dist": lambda c, n: coordinated(c, n, "air"),
+    "coord_air_dist_uncoord": lambda c, n: coordinated(c, n, "air", coordinated=False),
+    "coord_fuel_dist": lambda c, n: coordinated(c, n, "fuel"),
+    "coord_fuel_dist_uncoord": lambda c, n: coordinated(c, n, "fuel", coordinated=False),
+}
+
+
+def measure(cfg: ControlConfig | None = None, names: tuple[str, ...] = CONTROLLER_NAMES) -> dict[str, dict[str, Any]]:
+    cfg = cfg or ControlConfig()
+    table: dict[str, dict[str, Any]] = {}
+    for n in names:
+        table[n] = {}
+        for case, fn in CASES.items():
+            res = fn(cfg, n)
+            res.pop("record", None)
+            table[n][case] = res
+    return table
+
+
+def _fmt(v: float) -> str:
+    if isinstance(v, float) and math.isinf(v):
+        return "never"
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def markdown(table: dict[str, dict[str, Any]]) -> str:
+    rows = [
+        ("fuel step: overshoot %", "fuel_step", "overshoot_pct", "<= 1"),
+        ("fuel step: 2 % settling s", "fuel_step", "settling_s", "<= 20"),
+        ("fuel step: sse L/min", "fuel_step", "sse", "<= 0.01"),
+        ("fuel step: IAE / bound (4 L/min s)", "fuel_step", "iae_ratio", "<= 2 (aim 1.5)"),
+        ("a1 +20 %: overshoot %", "fuel_step_a1+20%", "overshoot_pct", "<= 2"),
+        ("a1 +20 %: settling s", "fuel_step_a1+20%", "settling_s", "<= 30"),
+        ("a1 -20 %: overshoot %", "fuel_step_a1-20%", "overshoot_pct", "<= 2"),
+        ("a1 -20 %: settling s", "fuel_step_a1-20%", "settling_s", "<= 30"),
+        ("fuel +0.1 V: back in +-2 % after s", "fuel_dist+0.1V", "recovery_s", "<= 20"),
+        ("fuel -0.1 V: back in +-2 % after s", "fuel_dist-0.1V", "recovery_s", "<= 20"),
+        ("air step: overshoot %", "air_step", "overshoot_pct", "<= 1"),
+        ("air step: 2 % settling s", "air_step", "settling_s", "<= 30"),
+        ("air step, noise: max |actual - sp| g/s", "air_step_noise", "band_act_g_s", "<= 2.5"),
+        ("air step, noise: max |reading - sp| g/s", "air_step_noise", "band_meas_g_s", "(info)"),
+        ("air +0.1 V: back in +-2 % after s", "air_dist+0.1V", "recovery_s", "<= 30"),
+        ("Fig 7 air upset: peak ratio error %", "coord_air_dist", "ratio_peak_pct", "<= 1/2 uncoord."),
+        ("Fig 7 uncoordinated: peak %", "coord_air_dist_uncoord", "ratio_peak_pct", ""),
+        ("Fig 8 fuel upset: ratio IAE % s", "coord_fuel_dist", "ratio_iae", "< uncoord."),
+        ("Fig 8 uncoordinated: ratio IAE % s", "coord_fuel_dist_uncoord", "ratio_iae", ""),
+        ("Fig 8: air peak deviation %", "coord_fuel_dist", "air_peak_dev_pct", "same sign as fuel"),
+        ("Fig 8: fuel peak deviation %", "coord_fuel_dist", "fuel_peak_dev_pct", ""),
+    ]
+    names = list(table)
+    out = ["| case | limit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for label, case, key, lim in rows:
+        out.append(f"| {label} | {lim} | " + " | ".join(_fmt(table[n][case][key]) for n in names) + " |")
+    return "\n".join(out)
+
+
+def main() -> int:
+    print(markdown(measure()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,260 @@
+"""``shsts-rt run``: assemble the daemon (config -> port -> controller -> loop -> operator socket ->
+historian -> signals -> sd_notify) and run it; tear down in reverse order (AsyncExitStack).
+
+Signals: SIGTERM / SIGINT stop the loop after the current tick, write the safe commands once, send
+``STOPPING=1`` and exit 0 (bounded: well inside 2 s). SIGHUP re-reads ``setpoints.yaml``: a valid edit is
+applied like an operator ``set`` (same bounds, AFR and step limits); a bad one is refused, logged, kept
+as ``setpoints.yaml.rejected`` and the file is rewritten with the setpoints still in force.
+
+Exit codes (interfaces.md §3): 0 clean stop; 2 bad configuration or setpoints; 3 PLC unreachable at start
+when ``plc.wait_at_start`` is false; 1 anything else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..clock import Clock, MonotonicClock
+from ..configutil import ConfigError
+from ..io.modbus import ModbusPort
+from ..io.port import PlcPort
+from ..registers import RegisterMap
+from . import logsetup
+from .config import (
+    DEFAULT_SETPOINTS,
+    SETPOINTS_NAME,
+    SOCKET_NAME,
+    DaemonConfig,
+    SetpointsFile,
+    load_daemon_config,
+    validate_setpoints,
+)
+from .historian import Historian
+from .loop import ControlLoop
+from .notify import Notifier
+from .operator import OperatorServer, SetpointStore
+
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_UNREACHABLE = 0, 1, 2, 3
+
+
+def tick_line(rec: dict[str, Any]) -> str:
+    """The readable per-tick console line of ``run`` (stdout)."""
+
+    def f(v: Any, fmt: str) -> str:
+        try:
+            return format(float(v), fmt)
+        except (TypeError, ValueError):
+            return "-"
+
+    afr = "-"
+    try:
+        fuel_kg_s = float(rec["fuel_lpm"]) * 0.78 / 60.0
+        if fuel_kg_s > 1e-4:
+            afr = f"{float(rec['air_kg_s']) / fuel_kg_s:.1f}"
+    except (TypeError, ValueError, KeyError):
+        pass
+    return (
+        f"k={rec['k']:<5d} {rec['state']:<6s} "
+        f"fuel {f(rec['fuel_lpm'], '7.4f')}/{f(rec['sp_fuel_lpm'], '.4f')} L/min cmd {f(rec['fuel_cmd_v'], '6.3f')} V"
+        f"{'(M)' if rec['mode_fuel'] == 'manual' else '   '} | "
+        f"air {f(rec['air_kg_s'], '6.4f')}/{f(rec['sp_air_kg_s'], '.4f')} kg/s cmd {f(rec['air_cmd_v'], '6.3f')} V"
+        f"{'(M)' if rec['mode_air'] == 'manual' else '   '} | AFR {afr:>5s} | "
+        f"late {1e3 * float(rec['lateness_s']):5.1f} ms | {rec['alarms'] or 'ok'}"
+    )
+
+
+async def run_daemon(
+    cfg: DaemonConfig,
+    *,
+    state_dir: Path,
+    plc: tuple[str, int] | None = None,
+    emulator: bool = False,
+    ticks: int | None = None,
+    wall_period_s: float | None = None,
+    quiet: bool = False,
+    clock: Clock | None = None,
+    port: PlcPort | None = None,
+    controller: Any = None,
+    ready: asyncio.Event | None = None,
+    loop_out: list[ControlLoop] | None = None,
+) -> int:
+    """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port)."""
+    log = logsetup.get_logger()
+    regmap = RegisterMap.from_file(cfg.plc_map_path())
+    store = SetpointStore(state_dir / SETPOINTS_NAME, seed=DEFAULT_SETPOINTS)
+    try:
+        sp = store.load()
+    except ConfigError as exc:
+        for line in exc.lines():
+            print(line, file=sys.stderr)
+        return EXIT_CONFIG
+    problems = validate_setpoints(cfg, sp.fuel_lpm, sp.air_kg_s, sp.afr)
+    if problems:
+        print(f"{store.path}: " + "; ".join(problems), file=sys.stderr)
+        return EXIT_CONFIG
+    if controller is None:
+        from ..control import build_controller
+
+        controller = build_controller(cfg.control, name=None)
+    clock = clock or MonotonicClock()
+    notifier = Notifier()
+    aloop = asyncio.get_running_loop()
+    async with contextlib.AsyncExitStack() as stack:
+        host, tcp_port = plc or (cfg.plc.host, cfg.plc.port)
+        if emulator and port is None:
+            from ..emulator.plc import PlcCore
+            from ..emulator.server import Emulator
+            from ..plant import Plant, load_plant_config
+
+            mode = "lockstep" if wall_period_s is not None else "realtime"
+            core = PlcCore(Plant(load_plant_config(), seed=0), regmap, mode=mode, period_s=cfg.loop.period_s)
+            emu = await stack.enter_async_context(Emulator(core, host="127.0.0.1", port=0))
+            host, tcp_port = "127.0.0.1", emu.port
+            log.info("emulator started", mode=mode, host=host, port=tcp_port)
+        if port is None:
+            port = ModbusPort(regmap, host, tcp_port, timeout_s=cfg.plc.timeout_s)
+        stack.callback(port.close)
+        if not cfg.plc.wait_at_start:
+            for attempt in range(cfg.plc.start_attempts):
+                if await port.connect():
+                    break
+                if attempt + 1 < cfg.plc.start_attempts:
+                    await clock.sleep_until(clock.now() + (wall_period_s or cfg.loop.period_s))
+            else:
+                print(
+                    f"shsts-rt run: PLC at {host}:{tcp_port} unreachable after {cfg.plc.start_attempts} attempts",
+                    file=sys.stderr,
+                )
+                return EXIT_UNREACHABLE
+        historian = None
+        if cfg.historian.enabled:
+            historian = Historian(state_dir / cfg.historian.file, cfg.historian.synchronous)
+            stack.callback(historian.close)
+        on_tick = None if quiet else (lambda rec: print(tick_line(rec), flush=True))
+        loop = ControlLoop(
+            cfg,
+            port,
+            controller,
+            clock,
+            historian,
+            on_tick,
+            setpoints=sp,
+            persist=store.save,
+            notifier=notifier,
+            regmap=regmap,
+            wall_period_s=wall_period_s,
+            log=log,
+        )
+        if loop_out is not None:
+            loop_out.append(loop)
+        sock_path = socket_path(cfg, state_dir)
+        server = OperatorServer(loop, sock_path, cfg.operator.socket_mode)
+        try:
+            await server.start()
+        except (RuntimeError, OSError) as exc:
+            print(f"shsts-rt run: operator socket {sock_path}: {exc}", file=sys.stderr)
+            return EXIT_ERROR
+        stack.push_async_callback(server.close)
+
+        def on_hup() -> None:
+            reload_setpoints(loop, store)
+
+        for sig, handler in (
+            (signal.SIGTERM, loop.stop),
+            (signal.SIGINT, loop.stop),
+            (signal.SIGHUP, on_hup),
+        ):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                aloop.add_signal_handler(sig, handler)
+                stack.callback(aloop.remove_signal_handler, sig)
+        log.info(
+            "daemon started",
+            plc=f"{host}:{tcp_port}",
+            state_dir=str(state_dir),
+            socket=str(sock_path),
+            controller=getattr(controller, "name", "?"),
+            setpoints={"fuel_lpm": sp.fuel_lpm, "air_kg_s": sp.air_kg_s, "afr": sp.afr},
+        )
+        notifier.ready("running" if port.connected else "waiting for PLC")
+        if ready is not None:
+            ready.set()
+        try:
+            await loop.run(ticks)
+        finally:
+            await loop.shutdown()
+            notifier.close()
+    return EXIT_OK
+
+
+def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
+    """operator.socket if set, else $RUNTIME_DIRECTORY/shsts-rt.sock (systemd), else <state_dir>/shsts-rt.sock."""
+    if cfg.operator.socket:
+        return Path(cfg.operator.socket)
+    runtime = os.environ.get("RUNTIME_DIRECTORY")
+    if runtime:
+        return Path(runtime.split(":")[0]) / SOCKET_NAME
+    return state_dir / SOCKET_NAME
+
+
+def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
+    """SIGHUP: apply an edited setpoints.yaml, or refuse it and keep (and rewrite) the old setpoints."""
+    try:
+        text = store.path.read_text(encoding="utf-8")
+    except OSError as exc:
+        loop.log.error("setpoints reload failed", file=str(store.path), error=str(exc))
+        return False
+    try:
+        new: SetpointsFile = store.load()
+        reply = loop.set_setpoints(new.fuel_lpm, new.air_kg_s, new.afr, source="SIGHUP")
+        ok, msg = reply.ok, reply.message
+        if ok:
+            for ch, mode in (("fuel", new.fuel_mode), ("air", new.air_mode)):
+                if loop.modes[ch] != mode:
+                    r = loop.set_mode(ch, mode)
+                    ok, msg = ok and r.ok, r.message if not r.ok else msg
+    except ConfigError as exc:
+        ok, msg = False, "refused: " + "; ".join(exc.lines())
+    if not ok:
+        kept = store.save_rejected(text)
+        store.save(loop.setpoints_file())
+        loop.log.error("setpoints reload refused", reason=msg, rejected_copy=str(kept))
+        return False
+    loop.log.info("setpoints reloaded", file=str(store.path))
+    return True
+
+
+def run_cli(ns: argparse.Namespace) -> int:
+    try:
+        cfg = load_daemon_config(ns.config)
+    except ConfigError as exc:
+        for line in exc.lines():
+            print(line, file=sys.stderr)
+        return EXIT_CONFIG
+    logsetup.configure(cfg.log.format, cfg.log.level)
+    state_dir = Path(ns.state_dir) if ns.state_dir else cfg.state_path()
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"shsts-rt run: cannot create state directory {state_dir}: {exc.strerror}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        return asyncio.run(
+            run_daemon(
+                cfg,
+                state_dir=state_dir,
+                plc=ns.plc,
+                emulator=ns.emulator,
+                ticks=ns.ticks,
+                wall_period_s=ns.wall_period,
+                quiet=ns.quiet,
+            )
+        )
+    except KeyboardInterrupt:
+        return EXIT_OK

@@ -1,0 +1,306 @@
+"""The daemon's configuration (``config/shsts-rt.yaml``) and the operator setpoints file
+(``setpoints.yaml``), as frozen dataclasses built by :mod:`shsts_rt.configutil`.
+
+``shsts-rt check-config FILE`` recognises the kind of file from its top-level keys (daemon configuration,
+setpoints, register map, plant) and lists every problem with its key path.
+
+State directory (setpoints, historian, operator socket): ``state_dir`` in the file if given, else
+``$STATE_DIRECTORY`` (set by systemd's ``StateDirectory=``), else ``./state``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .. import configutil
+from ..configutil import ConfigError, Problem, rng
+
+try:  # the controllers' own configuration section (issue: controllers)
+    from ..control.config import ControlConfig
+except ImportError:  # pragma: no cover - only while shsts_rt.control.config has not landed
+    ControlConfig = dict  # type: ignore[misc,assignment]
+
+REPO = Path(__file__).resolve().parent.parent.parent
+DEFAULT_CONFIG = REPO / "config" / "shsts-rt.yaml"
+DEFAULT_SETPOINTS = REPO / "config" / "setpoints.yaml"
+SOCKET_NAME = "shsts-rt.sock"
+SETPOINTS_NAME = "setpoints.yaml"
+HISTORIAN_NAME = "historian.sqlite"
+
+
+def _range_problems(key: str, r: tuple[float, float]) -> list[tuple[str, str]]:
+    return [] if r[0] < r[1] else [(key, f"must be [low, high] with low < high, got {list(r)}")]
+
+
+@dataclass(frozen=True)
+class PlcSection:
+    host: str = "127.0.0.1"
+    port: int = field(default=5020, metadata=rng(gt=0, lt=65536))
+    timeout_s: float = field(default=0.15, metadata=rng(gt=0, le=5))  # bounds every request and connect
+    map: str = ""  # register map file; "" = config/plc.yaml; relative paths are relative to this file
+    wait_at_start: bool = True  # False: exit 3 if the PLC is unreachable at start
+    start_attempts: int = field(default=5, metadata=rng(ge=1))  # attempts (one per period) when not waiting
+
+
+@dataclass(frozen=True)
+class LoopSection:
+    period_s: float = field(default=1.0, metadata=rng(gt=0, le=60))  # control period T (also the dt)
+    tick_budget: float = field(default=0.8, metadata=rng(gt=0, lt=1))  # the I/O of a tick is cut at this x T
+    overrun_fraction: float = field(default=0.5, metadata=rng(gt=0, le=1))  # lateness > this x T: overrun
+
+
+@dataclass(frozen=True)
+class QualitySection:
+    """Per-input checks (reliability-and-safety.md §5.4): finite, in range, fresh, plausible rate, stuck."""
+
+    fuel_range_lpm: tuple[float, float] = (-0.5, 25.0)  # flowmeter span with margin
+    air_range_kg_s: tuple[float, float] = (-0.05, 3.0)
+    fuel_max_rate_lpm_s: float = field(default=15.0, metadata=rng(gt=0))  # |dy/dt| above this: spike
+    air_max_rate_kg_s_s: float = field(default=1.5, metadata=rng(gt=0))
+    stale_ticks: int = field(default=2, metadata=rng(ge=1))  # plc_cycle unchanged this many ticks: stale
+    stuck_ticks: int = field(default=5, metadata=rng(ge=2))  # bit-identical value this many ticks ...
+    stuck_min_cmd_change_v: float = field(default=0.2, metadata=rng(gt=0))  # ... while the command moved this
+    echo_lag_ticks: int = field(default=2, metadata=rng(ge=1))  # heartbeat_echo behind by more: alarm
+
+    def check(self) -> list[tuple[str, str]]:
+        return _range_problems("fuel_range_lpm", self.fuel_range_lpm) + _range_problems(
+            "air_range_kg_s", self.air_range_kg_s
+        )
+
+
+@dataclass(frozen=True)
+class FallbackSection:
+    hold_ticks: int = field(default=3, metadata=rng(ge=0))  # hold the last outputs this many bad ticks
+    recover_ticks: int = field(default=2, metadata=rng(ge=1))  # good ticks in a row before resuming
+    safe_fuel_cmd_v: float = field(default=0.0, metadata=rng(ge=0, le=10))  # = the PLC's forced fallback
+    safe_air_cmd_v: float = field(default=0.0, metadata=rng(ge=-10, le=10))  # 0 V: air valve holds
+    auto_recover: bool = True  # leave the safe state by itself once inputs are good again
+    auto_reset_plc_watchdog: bool = False  # reset a PLC watchdog trip without an operator request
+
+
+@dataclass(frozen=True)
+class LimitsSection:
+    """The daemon's own last-line limits, after the controller (which owns the cross-limiting envelope)."""
+
+    fuel_slew_v_per_tick: float = field(default=5.0, metadata=rng(gt=0))
+    air_slew_v_per_tick: float = field(default=10.0, metadata=rng(gt=0))
+    # measured AFR below this: fuel may not rise, air may not fall (an independent backstop behind the
+    # controller's cross-limiting envelope, whose afr_min / density in control.envelope are used here too)
+    afr_guard: float = field(default=13.5, metadata=rng(gt=0))
+    guard_min_fuel_kg_s: float = field(default=0.002, metadata=rng(ge=0))  # below: no ratio to speak of
+
+
+@dataclass(frozen=True)
+class OperatorSection:
+    socket: str = ""  # "" = $RUNTIME_DIRECTORY/shsts-rt.sock under systemd, else <state_dir>/shsts-rt.sock
+    socket_mode: int = field(default=0o660, metadata=rng(ge=0, le=0o777))
+    fuel_range_lpm: tuple[float, float] = (0.0, 15.0)
+    air_range_kg_s: tuple[float, float] = (0.0, 2.0)
+    afr_max: float = field(default=80.0, metadata=rng(gt=0))  # leanest accepted setpoint pair / target
+    max_fuel_step_lpm: float = field(default=2.0, metadata=rng(gt=0))  # per change
+    max_air_step_kg_s: float = field(default=0.5, metadata=rng(gt=0))
+    max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
+
+    def check(self) -> list[tuple[str, str]]:
+        out = _range_problems("fuel_range_lpm", self.fuel_range_lpm)
+        out += _range_problems("air_range_kg_s", self.air_range_kg_s)
+        if self.socket_mode & 0o007:
+            out.append(("socket_mode", f"must give no access to others (got {oct(self.socket_mode)})"))
+        return out
+
+
+@dataclass(frozen=True)
+class HistorianSection:
+    enabled: bool = True
+    file: str = HISTORIAN_NAME  # relative to the state directory
+    synchronous: Literal["NORMAL", "FULL"] = "NORMAL"  # NORMAL: survives SIGKILL; FULL: also power loss
+
+
+@dataclass(frozen=True)
+class LogSection:
+    format: Literal["auto", "json", "console"] = "auto"  # auto: json under systemd, console otherwise
+    level: Literal["debug", "info", "warning", "error"] = "info"
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    plc: PlcSection = field(default_factory=PlcSection)
+    loop: LoopSection = field(default_factory=LoopSection)
+    quality: QualitySection = field(default_factory=QualitySection)
+    fallback: FallbackSection = field(default_factory=FallbackSection)
+    limits: LimitsSection = field(default_factory=LimitsSection)
+    operator: OperatorSection = field(default_factory=OperatorSection)
+    historian: HistorianSection = field(default_factory=HistorianSection)
+    log: LogSection = field(default_factory=LogSection)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    state_dir: str = ""  # "" = $STATE_DIRECTORY, else ./state
+    source: str = field(default="", compare=False)  # the file this came from (set by the loader)
+
+    def state_path(self) -> Path:
+        return resolve_state_dir(self.state_dir or None)
+
+    def plc_map_path(self) -> Path:
+        if not self.plc.map:
+            return REPO / "config" / "plc.yaml"
+        p = Path(self.plc.map)
+        if not p.is_absolute() and self.source:
+            p = Path(self.source).resolve().parent / p
+        return p
+
+
+def resolve_state_dir(explicit: str | None = None) -> Path:
+    """``explicit`` (--state-dir / config), else $STATE_DIRECTORY (systemd), else ./state."""
+    if explicit:
+        return Path(explicit)
+    env = os.environ.get("STATE_DIRECTORY")
+    if env:
+        return Path(env.split(":")[0])
+    return Path.cwd() / "state"
+
+
+@dataclass(frozen=True)
+class SetpointsFile:
+    """``setpoints.yaml``: what the operator last set; read at start, rewritten atomically on each change."""
+
+    fuel_lpm: float = field(metadata=rng(ge=0))
+    air_kg_s: float = field(metadata=rng(ge=0))
+    afr: float = field(default=14.7, metadata=rng(gt=0))
+    fuel_mode: Literal["auto", "manual"] = "auto"
+    air_mode: Literal["auto", "manual"] = "auto"
+
+
+def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
+    """Load and validate the daemon configuration (default ``config/shsts-rt.yaml``)."""
+    p = Path(path) if path is not None else DEFAULT_CONFIG
+    data = configutil.load_yaml(p)
+    data = {} if data is None else data
+    if isinstance(data, dict) and "source" in data:
+        raise ConfigError([Problem("source", "unknown key (set by the loader)")], str(p))
+    cfg = configutil.build(DaemonConfig, data, source=str(p))
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, source=str(p))
+    problems = [Problem(k, m) for k, m in cross_check(cfg)]
+    if problems:
+        raise ConfigError(problems, str(p))
+    return cfg
+
+
+def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
+    """Rules across sections (their fields are already valid)."""
+    out: list[tuple[str, str]] = []
+    if cfg.plc.timeout_s * 3 >= cfg.loop.period_s * cfg.loop.tick_budget:
+        out.append(
+            (
+                "plc.timeout_s",
+                f"connect + read + write (3 x {cfg.plc.timeout_s:g} s) must fit in the tick budget "
+                f"({cfg.loop.tick_budget:g} x {cfg.loop.period_s:g} s)",
+            )
+        )
+    afr_min, _ = envelope(cfg)
+    if cfg.operator.afr_max <= afr_min:
+        out.append(("operator.afr_max", f"must exceed control.envelope.afr_min ({afr_min:g})"))
+    if cfg.limits.afr_guard > afr_min:
+        out.append(("limits.afr_guard", f"must not exceed control.envelope.afr_min ({afr_min:g})"))
+    period = getattr(cfg.control, "period_s", cfg.loop.period_s)
+    if abs(period - cfg.loop.period_s) > 1e-9:
+        out.append(("control.period_s", f"must equal loop.period_s ({cfg.loop.period_s:g})"))
+    if not cfg.plc_map_path().exists():
+        out.append(("plc.map", f"file not found: {cfg.plc_map_path()}"))
+    return out
+
+
+def envelope(cfg: DaemonConfig) -> tuple[float, float]:
+    """(afr_min, fuel density kg/L) from the controllers' envelope section."""
+    env = getattr(cfg.control, "envelope", None)
+    return (float(getattr(env, "afr_min", 14.0)), float(getattr(env, "fuel_density_kg_per_l", 0.78)))
+
+
+def afr_of(fuel_lpm: float, air_kg_s: float, density_kg_l: float) -> float:
+    """Air/fuel mass ratio of a (fuel L/min, air kg/s) pair; inf when there is no fuel."""
+    fuel_kg_s = fuel_lpm * density_kg_l / 60.0
+    return math.inf if fuel_kg_s <= 0 else air_kg_s / fuel_kg_s
+
+
+def validate_setpoints(cfg: DaemonConfig, fuel_lpm: float, air_kg_s: float, afr: float) -> list[str]:
+    """Bounds and AFR limits of a setpoint triple; one sentence per problem (empty: acceptable)."""
+    op = cfg.operator
+    afr_min, density = envelope(cfg)
+    out = []
+    for name, v, (lo, hi), unit in (
+        ("fuel", fuel_lpm, op.fuel_range_lpm, "L/min"),
+        ("air", air_kg_s, op.air_range_kg_s, "kg/s"),
+    ):
+        if not math.isfinite(v):
+            out.append(f"{name} setpoint {v!r} is not a finite number")
+        elif not lo <= v <= hi:
+            out.append(f"{name} setpoint {v:g} {unit} is outside the allowed {lo:g} .. {hi:g} {unit}")
+    if not math.isfinite(afr) or not afr_min <= afr <= op.afr_max:
+        out.append(f"AFR target {afr!r} is outside the allowed {afr_min:g} .. {op.afr_max:g}")
+    if not out:
+        ratio = afr_of(fuel_lpm, air_kg_s, density)
+        if ratio < afr_min:
+            out.append(
+                f"fuel {fuel_lpm:g} L/min with air {air_kg_s:g} kg/s is a rich mixture "
+                f"(AFR {ratio:.2f} < minimum {afr_min:g})"
+            )
+    return out
+
+
+# -- check-config ------------------------------------------------------------------------------------------
+def _kind(data: Any) -> str:
+    if isinstance(data, dict):
+        if "input_registers" in data or "holding_registers" in data:
+            return "plc"
+        if "fuel_lpm" in data or "air_kg_s" in data:
+            return "setpoints"
+        if "fuel" in data and "air" in data and "plc" not in data and "loop" not in data:
+            return "plant"
+    return "daemon"
+
+
+def check_file(path: str | Path) -> tuple[str, list[str]]:
+    """Validate one configuration file of any kind; (kind, problem lines). Empty lines: valid."""
+    p = Path(path)
+    try:
+        data = configutil.load_yaml(p)
+    except ConfigError as exc:
+        return "unknown", exc.lines()
+    kind = _kind(data)
+    try:
+        if kind == "plc":
+            from ..registers import PlcMapConfig
+
+            configutil.build(PlcMapConfig, data, source=str(p))
+        elif kind == "setpoints":
+            sp = configutil.build(SetpointsFile, data, source=str(p))
+            problems = validate_setpoints(DaemonConfig(), sp.fuel_lpm, sp.air_kg_s, sp.afr)
+            if problems:
+                return kind, [f"{p}: {m}" for m in problems]
+        elif kind == "plant":
+            from ..plant.config import PlantConfig
+
+            configutil.build(PlantConfig, data, source=str(p))
+        else:
+            load_daemon_config(p)
+    except ConfigError as exc:
+        return kind, exc.lines()
+    return kind, []
+
+
+def check_config_cli(ns: argparse.Namespace) -> int:
+    """``shsts-rt check-config FILE``: 0 valid, 2 with every problem listed on stderr."""
+    kind, lines = check_file(ns.file)
+    if lines:
+        for line in lines:
+            print(line, file=sys.stderr)
+        print(f"{ns.file}: {len(lines)} problem(s) in this {kind} file", file=sys.stderr)
+        return 2
+    print(f"{ns.file}: valid {kind} configuration")
+    return 0

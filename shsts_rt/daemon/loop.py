@@ -1,0 +1,695 @@
+"""The fixed-period control loop: one tick = read -> quality -> (fallback) -> controller.step -> limits ->
+write -> historian -> sd_notify WATCHDOG. The same tick code runs in production and in HIL; only the
+clock (:class:`~shsts_rt.clock.MonotonicClock` / :class:`~shsts_rt.clock.FakeClock`) and the port differ.
+
+Timing: slot k starts at the absolute deadline ``t0 + k * T_wall`` on the injected clock (never an
+accumulated sleep). A tick that ends after the next deadline skips the missed slots (no burst catch-up),
+counts them in ``skipped`` and the event in ``overruns``. All PLC I/O of one tick is cut at
+``loop.tick_budget * T_wall``; each request is bounded by ``plc.timeout_s`` in the port as well.
+``dt`` passed to the controller is always the configured ``loop.period_s`` (``--wall-period`` changes only
+the wall-clock pacing of lockstep runs).
+
+Fallback state machine (``state``):
+
+* ``start``: no link yet, or the holding registers (what the actuators have) not read yet. Nothing is
+  written, because nothing is known about the actuators.
+* ``normal``: the controller steps every tick.
+* ``hold``: an input is BAD, the link is down, the PLC reports local mode, or the controller failed. The
+  controller is not called (adaptation and predictor history frozen, api.py), the last written commands
+  are held (the heartbeat still moves: the daemon is alive and commanding) for ``fallback.hold_ticks``.
+* ``safe``: then the configured safe commands are written (default fuel 0 V, air 0 V, the same as the
+  PLC's own forced fallback, so the two never disagree). A PLC watchdog trip goes here at once.
+* recovery: after ``fallback.recover_ticks`` GOOD ticks in a row (and, from ``safe``, only if
+  ``fallback.auto_recover``), ``controller.initialise(sp, meas, *commands_now)`` makes the next output equal
+  what the actuators have: bumpless.
+
+After every (re)connect the holding registers are read back and adopted as "what the actuators have"
+(a rebooted PLC may hold other values than the daemon last wrote), and the heartbeat continues from the
+larger of the PLC's and the daemon's value, so it always moves.
+
+The daemon's own last-line limits after the controller: register range clamp, a per-tick slew limit,
+and the measured-AFR guard (measured AFR below ``limits.afr_guard``: fuel may not rise, air may not fall).
+What was actually written is reported back with ``controller.track`` (anti-windup).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from ..clock import Clock
+from ..control.api import ControlOutput, Measurements, RigController, Setpoints
+from ..io.port import PlcPort, PlcRefused, PortError
+from ..registers import (
+    CMD_REMOTE_ENABLE,
+    CMD_WATCHDOG_RESET,
+    STATUS_AIR_SERVO_FAULT,
+    STATUS_FUEL_DRIVE_FAULT,
+    STATUS_LOCAL_MANUAL,
+    STATUS_WATCHDOG_TRIPPED,
+    RegisterMap,
+)
+from .config import DaemonConfig, SetpointsFile, afr_of, envelope, validate_setpoints
+from .historian import Historian
+from .logsetup import get_logger
+from .notify import Notifier
+from .quality import InputQuality
+
+CHANNELS = ("fuel", "air")
+
+
+@dataclass
+class Reply:
+    """Answer to an operator request: accepted or refused, with one sentence."""
+
+    ok: bool
+    message: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, "message": self.message}
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        cfg: DaemonConfig,
+        port: PlcPort,
+        controller: RigController,
+        clock: Clock,
+        historian: Historian | None = None,
+        on_tick: Callable[[dict[str, Any]], None] | None = None,
+        *,
+        setpoints: SetpointsFile | None = None,
+        persist: Callable[[SetpointsFile], None] | None = None,
+        notifier: Notifier | None = None,
+        regmap: RegisterMap | None = None,
+        wall_period_s: float | None = None,
+        log: Any = None,
+    ) -> None:
+        self.cfg = cfg
+        self.port = port
+        self.controller = controller
+        self.clock = clock
+        self.historian = historian
+        self.on_tick = on_tick
+        self.persist = persist
+        self.notifier = notifier or Notifier("")
+        self.log = log or get_logger()
+        self.regmap = regmap or RegisterMap.from_file(cfg.plc_map_path())
+        self.period_s = cfg.loop.period_s
+        self.wall_period_s = wall_period_s or cfg.loop.period_s
+        sp = setpoints or SetpointsFile(fuel_lpm=0.0, air_kg_s=0.0)
+        self.sp = Setpoints(fuel_lpm=sp.fuel_lpm, air_kg_s=sp.air_kg_s, afr=sp.afr)
+        self.modes = {"fuel": sp.fuel_mode, "air": sp.air_mode}
+        self.manual_v: dict[str, float] = {}
+        self.quality = InputQuality(cfg.quality)
+        self._afr_min, self._density = envelope(cfg)
+        # state
+        self.state = "start"
+        self.k = 0  # completed ticks
+        self.cmd: tuple[float, float] | None = None  # last written (or adopted) commands, V
+        self.heartbeat = 0
+        self._need_resync = True
+        self._bad_ticks = 0
+        self._good_ticks = 0
+        self._reset_pending = False
+        self._alarms: dict[str, str] = {}
+        self._stop = asyncio.Event()
+        self._deadline: float | None = None
+        self._link_was_up = False
+        self.last_record: dict[str, Any] = {}
+        self.last_inputs: dict[str, float] = {}
+        # counters
+        self.overruns = 0
+        self.skipped = 0
+        self.reconnects = 0
+        self.link_losses = 0
+        self.write_failures = 0
+
+    # ================================================================ operator interface (same loop)
+    @property
+    def setpoints(self) -> Setpoints:
+        return self.sp
+
+    def setpoints_file(self) -> SetpointsFile:
+        return SetpointsFile(
+            fuel_lpm=self.sp.fuel_lpm,
+            air_kg_s=self.sp.air_kg_s,
+            afr=self.sp.afr,
+            fuel_mode=self.modes["fuel"],  # type: ignore[arg-type]
+            air_mode=self.modes["air"],  # type: ignore[arg-type]
+        )
+
+    def set_setpoints(
+        self,
+        fuel_lpm: float | None = None,
+        air_kg_s: float | None = None,
+        afr: float | None = None,
+        *,
+        check_steps: bool = True,
+        source: str = "operator",
+    ) -> Reply:
+        """Validate (bounds, AFR limits, step limits) and apply at the next tick; persist if accepted.
+
+        Refused changes leave setpoints, modes and the file untouched."""
+        new = Setpoints(
+            fuel_lpm=self.sp.fuel_lpm if fuel_lpm is None else float(fuel_lpm),
+            air_kg_s=self.sp.air_kg_s if air_kg_s is None else float(air_kg_s),
+            afr=self.sp.afr if afr is None else float(afr),
+        )
+        problems = validate_setpoints(self.cfg, new.fuel_lpm, new.air_kg_s, new.afr)
+        op = self.cfg.operator
+        if check_steps and not problems:
+            if abs(new.fuel_lpm - self.sp.fuel_lpm) > op.max_fuel_step_lpm:
+                problems.append(
+                    f"fuel step {new.fuel_lpm - self.sp.fuel_lpm:+g} L/min exceeds the allowed "
+                    f"{op.max_fuel_step_lpm:g} L/min per change"
+                )
+            if abs(new.air_kg_s - self.sp.air_kg_s) > op.max_air_step_kg_s:
+                problems.append(
+                    f"air step {new.air_kg_s - self.sp.air_kg_s:+g} kg/s exceeds the allowed "
+                    f"{op.max_air_step_kg_s:g} kg/s per change"
+                )
+        if problems:
+            msg = "refused: " + "; ".join(problems)
+            self.log.warning("setpoint refused", source=source, reason=msg, requested=_sp_dict(new))
+            return Reply(False, msg)
+        old = self.sp
+        self.sp = new
+        if not self._persist(old_sp=old):
+            return Reply(False, "refused: the setpoints could not be saved, nothing changed")
+        msg = f"accepted: fuel {new.fuel_lpm:g} L/min, air {new.air_kg_s:g} kg/s, AFR target {new.afr:g}"
+        self.log.info("setpoint accepted", source=source, old=_sp_dict(old), new=_sp_dict(new))
+        return Reply(True, msg)
+
+    def set_mode(self, channel: str, mode: str, voltage: float | None = None) -> Reply:
+        """Manual mode per channel (operator sets the voltage) or back to auto (bumpless both ways)."""
+        if channel not in CHANNELS:
+            return Reply(False, f"refused: unknown channel {channel!r} (fuel or air)")
+        if mode not in ("auto", "manual"):
+            return Reply(False, f"refused: unknown mode {mode!r} (auto or manual)")
+        name = f"{channel}_cmd"
+        lo, hi = self.regmap.limits(name)
+        current = None if self.cmd is None else self.cmd[CHANNELS.index(channel)]
+        if mode == "manual":
+            v = current if voltage is None else float(voltage)
+            if v is None:
+                return Reply(False, "refused: the actuator voltage is not known yet (no PLC link)")
+            if not math.isfinite(v) or not lo <= v <= hi:
+                return Reply(False, f"refused: {channel} voltage {v!r} outside {lo:g} .. {hi:g} V")
+            step = self.cfg.operator.max_manual_step_v
+            if current is not None and abs(v - current) > step:
+                return Reply(
+                    False,
+                    f"refused: {channel} voltage step {v - current:+.3g} V from the present {current:.3g} V "
+                    f"exceeds the allowed {step:g} V per change",
+                )
+            old_mode, old_v = self.modes[channel], self.manual_v.get(channel)
+            self.modes[channel] = "manual"
+            self.manual_v[channel] = v
+            if not self._persist():
+                self.modes[channel] = old_mode
+                if old_v is None:
+                    self.manual_v.pop(channel, None)
+                else:
+                    self.manual_v[channel] = old_v
+                return Reply(False, "refused: the mode could not be saved, nothing changed")
+            self.log.info("mode changed", channel=channel, mode="manual", voltage=v)
+            return Reply(True, f"accepted: {channel} in manual at {v:.3g} V")
+        if voltage is not None:
+            return Reply(False, "refused: --voltage applies to manual mode only")
+        old_mode = self.modes[channel]
+        self.modes[channel] = "auto"
+        if not self._persist():
+            self.modes[channel] = old_mode
+            return Reply(False, "refused: the mode could not be saved, nothing changed")
+        self.manual_v.pop(channel, None)
+        self.log.info("mode changed", channel=channel, mode="auto")
+        return Reply(True, f"accepted: {channel} back in auto (bumpless)")
+
+    def request_reset(self) -> Reply:
+        """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1."""
+        self._reset_pending = True
+        self._resume_requested = True  # also lets the loop leave its own safe state (auto_recover off)
+        self.log.info("plc watchdog reset requested")
+        return Reply(True, "accepted: PLC watchdog reset sent with the next tick")
+
+    def _persist(self, old_sp: Setpoints | None = None) -> bool:
+        if self.persist is None:
+            return True
+        try:
+            self.persist(self.setpoints_file())
+        except OSError as exc:
+            self.log.error("setpoints not saved", error=str(exc))
+            if old_sp is not None:
+                self.sp = old_sp
+            return False
+        return True
+
+    def status(self) -> dict[str, Any]:
+        r = self.last_record
+        return {
+            "state": self.state,
+            "k": self.k,
+            "setpoints": _sp_dict(self.sp),
+            "modes": dict(self.modes),
+            "manual_v": dict(self.manual_v),
+            "measurements": {"fuel_lpm": r.get("fuel_lpm"), "air_kg_s": r.get("air_kg_s")},
+            "quality": {"fuel": r.get("q_fuel"), "air": r.get("q_air")},
+            "commands": {"fuel_cmd_v": r.get("fuel_cmd_v"), "air_cmd_v": r.get("air_cmd_v")},
+            "alarms": dict(self._alarms),
+            "link": r.get("link"),
+            "timing": {
+                "period_s": self.period_s,
+                "wall_period_s": self.wall_period_s,
+                "lateness_s": r.get("lateness_s"),
+                "duration_s": r.get("duration_s"),
+                "overruns": self.overruns,
+                "skipped": self.skipped,
+                "reconnects": self.reconnects,
+            },
+            "controller": getattr(self.controller, "name", type(self.controller).__name__),
+        }
+
+    # ================================================================ running
+    def stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    async def _sleep_until(self, deadline: float) -> None:
+        if self._stop.is_set():
+            return
+        sleeper = asyncio.ensure_future(self.clock.sleep_until(deadline))
+        stopper = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({sleeper, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for t in (sleeper, stopper):
+                if not t.done():
+                    t.cancel()
+
+    async def run(self, ticks: int | None = None) -> None:
+        """Tick on absolute deadlines t0 + k*T_wall until ``stop()`` or ``ticks`` completed ticks."""
+        T = self.wall_period_s
+        t0 = self.clock.now()
+        slot = 0
+        done = 0
+        while not self._stop.is_set() and (ticks is None or done < ticks):
+            deadline = t0 + slot * T
+            await self._sleep_until(deadline)
+            if self._stop.is_set():
+                break
+            self._deadline = deadline
+            await self.tick()
+            done += 1
+            slot += 1
+            now = self.clock.now()
+            next_deadline = t0 + slot * T
+            if now > next_deadline:
+                missed = int(math.floor((now - next_deadline) / T)) + 1
+                slot += missed
+                self.skipped += missed
+                self.overruns += 1
+                self.log.warning("overrun", tick=self.k, late_s=round(now - next_deadline, 6), skipped=missed)
+
+    async def shutdown(self) -> bool:
+        """Clean stop: write the safe commands once (bounded), send STOPPING. True if the PLC took them."""
+        self.notifier.stopping("stopping: writing safe state")
+        ok = False
+        if self.port.connected or await self._try_connect():
+            fb = self.cfg.fallback
+            try:
+                async with asyncio.timeout(self.cfg.loop.tick_budget * max(self.wall_period_s, 0.5)):
+                    self.heartbeat = (self.heartbeat + 1) & 0xFFFF
+                    await self.port.write_holding(self._image(fb.safe_fuel_cmd_v, fb.safe_air_cmd_v, False))
+                ok = True
+                self.cmd = (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
+            except (PortError, TimeoutError) as exc:
+                self.log.error("safe state not written at stop", error=str(exc))
+        self.log.info("stopped", ticks=self.k, safe_state_written=ok)
+        self.port.close()
+        return ok
+
+    async def _try_connect(self) -> bool:
+        try:
+            async with asyncio.timeout(self.cfg.plc.timeout_s + 0.1):
+                return await self.port.connect()
+        except TimeoutError:
+            return False
+
+    # ================================================================ one tick
+    def _image(self, fuel_v: float, air_v: float, reset: bool) -> dict[str, float]:
+        word = CMD_REMOTE_ENABLE | (CMD_WATCHDOG_RESET if reset else 0)
+        return {"fuel_cmd": fuel_v, "air_cmd": air_v, "heartbeat": self.heartbeat, "command_word": word}
+
+    async def tick(self) -> dict[str, Any]:
+        """One control period; returns the record written to the historian (flat dict)."""
+        t_start = self.clock.now()
+        wall_start = time.time()
+        deadline = self._deadline if self._deadline is not None else t_start
+        budget = self.cfg.loop.tick_budget * self.wall_period_s
+        alarms: dict[str, str] = {}
+        inputs: dict[str, float] | None = None
+        link_reason: str | None = None
+        resynced = False
+
+        # -- 1 read (with at most one bounded connect attempt: strategy A) --------------------------------
+        try:
+            async with asyncio.timeout(budget):
+                if not self.port.connected:
+                    if not await self.port.connect():
+                        raise PortError(f"PLC at {self._plc_name()} unreachable")
+                    self._need_resync = True
+                    if self._link_was_up:
+                        self.reconnects += 1
+                        self.log.info("link restored", tick=self.k, reconnects=self.reconnects)
+                inputs = await self.port.read_inputs()
+                if self._need_resync:
+                    hr = await self.port.read_holding()
+                    self._adopt_holding(hr)
+                    resynced = True
+        except PortError as exc:
+            link_reason = exc.reason
+        except TimeoutError:
+            link_reason = f"PLC I/O exceeded the tick budget of {budget:g} s"
+            self.port.close()
+        if link_reason is not None:
+            if self._link_was_up:
+                self.link_losses += 1
+                self.log.warning("link lost", tick=self.k, reason=link_reason)
+            self._link_was_up = False
+            self._need_resync = True
+            alarms["link_down"] = link_reason
+            inputs = None
+        else:
+            self._link_was_up = True
+
+        # -- 2 quality -----------------------------------------------------------------------------------
+        reasons: dict[str, str | None] = {"fuel": "no data (link down)", "air": "no data (link down)"}
+        status = 0
+        meas: Measurements | None = None
+        if inputs is not None:
+            self.last_inputs = inputs
+            reasons = self.quality.assess(inputs, self.cmd, self.period_s)
+            status = int(inputs.get("plc_status", 0))
+            for ch in CHANNELS:
+                if reasons[ch]:
+                    alarms[f"{ch}_bad"] = str(reasons[ch])
+            if status & STATUS_WATCHDOG_TRIPPED:
+                alarms["plc_watchdog_tripped"] = "PLC watchdog tripped: outputs forced safe by the PLC"
+            if status & STATUS_LOCAL_MANUAL:
+                alarms["plc_local"] = "PLC in local/manual: remote writes ignored"
+            if status & STATUS_FUEL_DRIVE_FAULT:
+                alarms["fuel_drive_fault"] = "PLC reports a fuel drive fault"
+            if status & STATUS_AIR_SERVO_FAULT:
+                alarms["air_servo_fault"] = "PLC reports an air servo fault"
+            lag = (self.heartbeat - int(inputs.get("heartbeat_echo", 0))) & 0xFFFF
+            if (
+                self.k > 0
+                and not resynced
+                and self.state != "start"
+                and lag > self.cfg.quality.echo_lag_ticks
+            ):
+                alarms["heartbeat_lag"] = f"PLC echoes heartbeat {lag} behind: it is not accepting writes"
+            if not reasons["fuel"] and not reasons["air"]:
+                meas = Measurements(fuel_lpm=inputs["fuel_flow"], air_kg_s=inputs["air_flow"])
+            if status & STATUS_LOCAL_MANUAL:
+                self._need_resync = True  # re-read what the PLC has when it hands back control
+
+        # -- 3 fallback / 5 control ------------------------------------------------------------------------
+        out: ControlOutput | None = None
+        limited: list[str] = []
+        tripped = bool(status & STATUS_WATCHDOG_TRIPPED)
+        local = bool(status & STATUS_LOCAL_MANUAL)
+        fb = self.cfg.fallback
+        cmd: tuple[float, float] | None = None
+        if self.cmd is not None:  # the actuators are known: we may write
+            good = meas is not None and not tripped and not local
+            if self.state == "start":
+                if good:
+                    self._enter_normal(meas, "start")  # type: ignore[arg-type]
+                else:
+                    self._set_state("hold", "bad inputs at start")
+                    self._bad_ticks = 1
+            elif good:
+                self._good_ticks += 1
+                self._bad_ticks = 0
+                if self.state in ("hold", "safe"):
+                    may = self.state == "hold" or fb.auto_recover or self._resume_requested
+                    if may and self._good_ticks >= fb.recover_ticks:
+                        self._enter_normal(meas, "inputs good again")  # type: ignore[arg-type]
+            else:
+                self._good_ticks = 0
+                self._bad_ticks += 1
+                if tripped and self.state != "safe":
+                    self._set_state("safe", "PLC watchdog tripped")
+                elif self.state == "normal":
+                    self._set_state("hold", self._first_reason(alarms))
+                elif self.state == "hold" and self._bad_ticks > fb.hold_ticks and not local:
+                    self._set_state(
+                        "safe", f"still bad after {fb.hold_ticks} held ticks: {self._first_reason(alarms)}"
+                    )
+            if self.state == "normal" and meas is not None:
+                try:
+                    out = self._step(meas)
+                    cmd, limited = self._limit(out, meas)
+                    self.controller.track(*cmd)
+                except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
+                    alarms["controller_error"] = f"controller failed: {exc}"
+                    self.log.error("controller error", tick=self.k, error=repr(exc))
+                    self._set_state("hold", "controller error")
+                    self._bad_ticks = 1
+                    self._good_ticks = 0
+                    cmd = None
+            if cmd is None:
+                cmd = self.cmd if self.state != "safe" else (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
+        if self.state == "hold":
+            alarms.setdefault("fallback_hold", "outputs held: " + self._first_reason(alarms))
+        elif self.state == "safe":
+            alarms.setdefault("fallback_safe", "safe state commanded: " + self._first_reason(alarms))
+        if self.cmd is None and link_reason is None:
+            alarms.setdefault("waiting", "waiting for the PLC's holding registers")
+
+        # PLC watchdog reset: one rising edge, only on request (or automatically if configured)
+        reset = False
+        if tripped and (self._reset_pending or (fb.auto_reset_plc_watchdog and inputs is not None)):
+            reset = True
+            self._reset_pending = False
+        elif not tripped:
+            self._reset_pending = False
+
+        # -- 7 write ----------------------------------------------------------------------------------------
+        written = False
+        if cmd is not None and link_reason is None:
+            prev_hb = self.heartbeat
+            self.heartbeat = (self.heartbeat + 1) & 0xFFFF  # only once a valid command is computed
+            try:
+                remaining = max(budget - (self.clock.now() - t_start), self.cfg.plc.timeout_s)
+                async with asyncio.timeout(remaining + 0.05):
+                    await self.port.write_holding(self._image(cmd[0], cmd[1], reset))
+                written = True
+                self.cmd = cmd
+            except PlcRefused as exc:
+                self.write_failures += 1
+                alarms["write_refused"] = exc.reason
+                self.heartbeat = prev_hb
+            except (PortError, TimeoutError) as exc:
+                self.write_failures += 1
+                reason = getattr(exc, "reason", None) or f"write exceeded the tick budget of {budget:g} s"
+                alarms["link_down"] = reason
+                self.heartbeat = prev_hb
+                self._need_resync = True
+                if self._link_was_up:
+                    self.link_losses += 1
+                    self.log.warning("link lost", tick=self.k, reason=reason)
+                self._link_was_up = False
+                self.port.close()
+
+        # -- 8 record ------------------------------------------------------------------------------------
+        self._update_alarms(alarms)
+        t_end = self.clock.now()
+        rec: dict[str, Any] = {
+            "time": wall_start,
+            "t": t_start,
+            "k": self.k,
+            "state": self.state,
+            "mode_fuel": self.modes["fuel"],
+            "mode_air": self.modes["air"],
+            "sp_fuel_lpm": self.sp.fuel_lpm,
+            "sp_air_kg_s": self.sp.air_kg_s,
+            "sp_afr": self.sp.afr,
+            "fuel_lpm": math.nan if inputs is None else inputs["fuel_flow"],
+            "air_kg_s": math.nan if inputs is None else inputs["air_flow"],
+            "q_fuel": "BAD" if reasons["fuel"] else "GOOD",
+            "q_air": "BAD" if reasons["air"] else "GOOD",
+            "plc_status": status,
+            "plc_cycle": math.nan if inputs is None else inputs.get("plc_cycle", math.nan),
+            "heartbeat_echo": math.nan if inputs is None else inputs.get("heartbeat_echo", math.nan),
+            "heartbeat": self.heartbeat,
+            "link": link_reason is None,
+            "written": written,
+            "fuel_cmd_v": math.nan if cmd is None else cmd[0],
+            "air_cmd_v": math.nan if cmd is None else cmd[1],
+            "ctrl_fuel_cmd_v": math.nan if out is None else out.fuel_cmd_v,
+            "ctrl_air_cmd_v": math.nan if out is None else out.air_cmd_v,
+            "limited": ",".join(limited + list(out.limited if out else ())),
+            "alarms": ",".join(sorted(self._alarms)),
+            "lateness_s": t_start - deadline,
+            "duration_s": t_end - t_start,
+            "overruns": self.overruns,
+            "skipped": self.skipped,
+            "reconnects": self.reconnects,
+        }
+        if out is not None:
+            for key, v in out.components.items():
+                rec[f"c_{key}"] = v
+        if rec["lateness_s"] > self.cfg.loop.overrun_fraction * self.wall_period_s:
+            self.overruns += 1
+            rec["overruns"] = self.overruns
+        self.k += 1
+        self.last_record = rec
+        if self.historian is not None:
+            try:
+                self.historian.record(rec)
+            except Exception as exc:  # a full disk must not stop the control loop
+                self._update_alarms({**self._alarms, "historian": f"historian write failed: {exc}"})
+        if self.on_tick is not None:
+            self.on_tick(rec)
+        self.notifier.watchdog()  # the tick completed its whole sequence: the loop is alive
+        return rec
+
+    # ---------------------------------------------------------------------------------------------------
+    def _plc_name(self) -> str:
+        return f"{getattr(self.port, 'host', 'in-process')}:{getattr(self.port, 'port', '')}".rstrip(":")
+
+    def _adopt_holding(self, hr: dict[str, float]) -> None:
+        """After a (re)connect: what the actuators have now is what the PLC holds (clamped to range)."""
+        f_lo, f_hi = self.regmap.limits("fuel_cmd")
+        a_lo, a_hi = self.regmap.limits("air_cmd")
+        fuel = hr.get("fuel_cmd", 0.0)
+        air = hr.get("air_cmd", 0.0)
+        fuel = min(max(fuel if math.isfinite(fuel) else 0.0, f_lo), f_hi)
+        air = min(max(air if math.isfinite(air) else 0.0, a_lo), a_hi)
+        if self.cmd is not None and (abs(self.cmd[0] - fuel) > 1e-6 or abs(self.cmd[1] - air) > 1e-6):
+            self.log.warning(
+                "PLC holds other commands than last written",
+                written=[round(v, 6) for v in self.cmd],
+                plc=[round(fuel, 6), round(air, 6)],
+            )
+            if self.state == "normal":  # re-initialise from what the actuators really have
+                self._reinit_pending = True
+        self.cmd = (fuel, air)
+        hb = int(hr.get("heartbeat", 0))
+        if self.k == 0 or ((hb - self.heartbeat) & 0xFFFF) < 0x8000:
+            self.heartbeat = hb  # continue after the larger one so the next write always moves it
+        for ch in CHANNELS:
+            if self.modes[ch] == "manual" and ch not in self.manual_v:
+                self.manual_v[ch] = self.cmd[CHANNELS.index(ch)]
+        self._need_resync = False
+        self.quality.reset_reference()
+
+    _reinit_pending = False
+    _resume_requested = False
+
+    def _enter_normal(self, meas: Measurements, why: str) -> None:
+        assert self.cmd is not None
+        self.controller.initialise(self.sp, meas, self.cmd[0], self.cmd[1])
+        self._reinit_pending = False
+        self._resume_requested = False
+        self._good_ticks = 0
+        self._bad_ticks = 0
+        self._set_state("normal", why)
+
+    def _step(self, meas: Measurements) -> ControlOutput:
+        if self._reinit_pending:
+            assert self.cmd is not None
+            self.controller.initialise(self.sp, meas, self.cmd[0], self.cmd[1])
+            self._reinit_pending = False
+        manual = {
+            ch: self.manual_v[ch] for ch in CHANNELS if self.modes[ch] == "manual" and ch in self.manual_v
+        }
+        out = self.controller.step(self.sp, meas, self.period_s, manual=manual or None)
+        if not (math.isfinite(out.fuel_cmd_v) and math.isfinite(out.air_cmd_v)):
+            raise ValueError(f"non-finite command ({out.fuel_cmd_v!r}, {out.air_cmd_v!r})")
+        return out
+
+    def _limit(self, out: ControlOutput, meas: Measurements) -> tuple[tuple[float, float], list[str]]:
+        """Register clamp, per-tick slew limit and the measured-AFR guard; returns (commands, what acted)."""
+        assert self.cmd is not None
+        lim = self.cfg.limits
+        limited: list[str] = []
+        prev_f, prev_a = self.cmd
+        fuel, air = out.fuel_cmd_v, out.air_cmd_v
+        f_lo, f_hi = self.regmap.limits("fuel_cmd")
+        a_lo, a_hi = self.regmap.limits("air_cmd")
+        # slew (manual channels too: an operator typo cannot jump an actuator)
+        if abs(fuel - prev_f) > lim.fuel_slew_v_per_tick:
+            fuel = prev_f + math.copysign(lim.fuel_slew_v_per_tick, fuel - prev_f)
+            limited.append("fuel_slew")
+        if abs(air - prev_a) > lim.air_slew_v_per_tick:
+            air = prev_a + math.copysign(lim.air_slew_v_per_tick, air - prev_a)
+            limited.append("air_slew")
+        # measured-AFR guard: while the measured mixture is rich, fuel may not rise and air may not fall
+        fuel_kg_s = meas.fuel_lpm * self._density / 60.0
+        if (
+            fuel_kg_s > lim.guard_min_fuel_kg_s
+            and afr_of(meas.fuel_lpm, meas.air_kg_s, self._density) < lim.afr_guard
+        ):
+            if fuel > prev_f:
+                fuel = prev_f
+                limited.append("rich_guard_fuel")
+            if air < prev_a:
+                air = prev_a
+                limited.append("rich_guard_air")
+        # register range (the PLC would reject the whole FC16, heartbeat included)
+        if not f_lo <= fuel <= f_hi:
+            fuel = min(max(fuel, f_lo), f_hi)
+            limited.append("fuel_range")
+        if not a_lo <= air <= a_hi:
+            air = min(max(air, a_lo), a_hi)
+            limited.append("air_range")
+        return (fuel, air), limited
+
+    def _set_state(self, state: str, why: str) -> None:
+        if state != self.state:
+            self.log.warning("state change", tick=self.k, old=self.state, new=state, reason=why) if state in (
+                "hold",
+                "safe",
+            ) else self.log.info("state change", tick=self.k, old=self.state, new=state, reason=why)
+            self.notifier.status(f"{state}: {why}")
+            self.state = state
+        if state in ("hold", "safe"):
+            self._good_ticks = 0
+
+    @staticmethod
+    def _first_reason(alarms: dict[str, str]) -> str:
+        for key in (
+            "link_down",
+            "plc_watchdog_tripped",
+            "plc_local",
+            "fuel_bad",
+            "air_bad",
+            "controller_error",
+        ):
+            if key in alarms:
+                return alarms[key]
+        return next(iter(alarms.values()), "unknown")
+
+    def _update_alarms(self, alarms: dict[str, str]) -> None:
+        """Alarms as state transitions: log raised / cleared once, with the reason."""
+        for key in alarms.keys() - self._alarms.keys():
+            self.log.warning("alarm raised", alarm=key, reason=alarms[key], tick=self.k)
+        for key in self._alarms.keys() - alarms.keys():
+            self.log.info("alarm cleared", alarm=key, tick=self.k)
+        self._alarms = dict(alarms)
+
+
+def _sp_dict(sp: Setpoints) -> dict[str, float]:
+    return {"fuel_lpm": sp.fuel_lpm, "air_kg_s": sp.air_kg_s, "afr": sp.afr}

@@ -1,0 +1,273 @@
+"""``shsts-rt hil bench --out DIR``: every scenario with every controller, over loopback Modbus.
+
+Writes ``DIR/bench.json`` (a list of the ``metrics.json`` objects, one per scenario × controller),
+``DIR/bench_meta.json`` (machine, total wall time, the speed measurement), ``DIR/bench.md`` (the same as tables, generated: no figure is typed by hand) and, per
+scenario × controller, ``DIR/<scenario>/<controller>/`` with that run's metrics.json, trend.csv and
+plot, and ``DIR/<scenario>/compare.png`` overlaying the controllers (the first run of each).
+
+The tables say where a baseline beats NSMPC: for each scenario the key figures of every controller are
+listed beside NSMPC's, and a final section lists every (scenario, figure) where a baseline is better.
+
+Speed: every run's wall time and ticks per second are in bench.json; a dedicated 300 s run of the Fig. 3
+scenario over loopback Modbus (and the same in-process) measures the issue's "300 s in under 2 s"
+target on this machine. Wall-clock figures are measurements, never asserted by a test.
+
+Exit code: 0 when the bench completed and NSMPC passed every scenario, 1 otherwise (baselines failing
+checks is information, not an error), 2 on a bad scenario folder or file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ..configutil import ConfigError
+from . import outputs, plots, runner
+from .scenario import Scenario, load_scenario, scenario_paths
+
+#: Figures shown per scenario in bench.md: (section, key, label, better) with better "low" | "high".
+CHANNEL_FIGURES = (
+    ("iae", "IAE", "low"),
+    ("iae_over_bound", "IAE/bound", "low"),
+    ("overshoot_pct", "overshoot %", "low"),
+    ("settling_time_s", "settle s", "low"),
+    ("steady_state_error", "sse", "abs"),
+    ("steady_state_band", "band", "low"),
+    ("disturbance_peak_dev", "dist. peak", "low"),
+    ("disturbance_recovery_s", "recover s", "low"),
+    ("tv_input", "TV V", "low"),
+)
+COORD_FIGURES = (
+    ("ratio_error_peak_pct", "AFR err peak %", "low"),
+    ("ratio_error_iae", "AFR err IAE s", "low"),
+    ("rich_time_s", "rich s", "low"),
+    ("follow_gain_fuel", "fuel follows", "high"),
+    ("follow_gain_air", "air follows", "high"),
+)
+SPEED_SCENARIO = "fig3_fuel_step"
+SPEED_DURATION_S = 300.0
+
+
+def controller_names() -> tuple[str, ...]:
+    from ..control.config import CONTROLLER_NAMES
+
+    return tuple(CONTROLLER_NAMES)
+
+
+def channels_of(sc: Scenario) -> tuple[str, ...]:
+    return tuple(sc.plot.channels) if sc.plot.layout == "flows" else ("fuel", "air")
+
+
+def run_bench(
+    scenarios: Sequence[Scenario],
+    controllers: Sequence[str],
+    out_dir: str | Path,
+    *,
+    plots_on: bool = True,
+    speed: bool = True,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Run everything, write every file; returns ``{"results": [...metrics...], "speed": {...}}``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    draw = plots_on and plots.available()
+    if plots_on and not draw:
+        say(plots.notice())
+    results: list[dict[str, Any]] = []
+    t_all = time.perf_counter()
+    for sc in scenarios:
+        per_controller: dict[str, runner.ScenarioResult] = {}
+        for name in controllers:
+            res = runner.run_scenario(sc, name)
+            per_controller[name] = res
+            runner.write_outputs(res, out / sc.name / name, plots_on=draw)
+            m = res.metrics()
+            results.append(m)
+            failed = [c["name"] for c in res.checks if not c["passed"]]
+            say(
+                f"{sc.name:<32} {name:<13} {'passed' if res.passed else 'FAILED'}"
+                f"{'' if not failed else ' (' + '; '.join(failed) + ')'}  {res.ticks} ticks {res.wall_s:.2f} s"
+            )
+        if draw:
+            traces = {n: r.runs[0].rows for n, r in per_controller.items()}
+            first = sc.runs[0]
+            plots.plot_scenario(
+                sc, traces, out / sc.name / "compare.png", runs=[first],
+                labels={n: n for n in traces}, title_suffix=f" ({first.legend}: all controllers)",
+            )
+    speed_info = measure_speed(scenarios) if speed else None
+    doc = {
+        "generated_by": "shsts-rt hil bench",
+        "python": platform.python_version(),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "total_wall_s": time.perf_counter() - t_all,
+        "results": results,
+        "speed": speed_info,
+    }
+    outputs.write_json(out / "bench.json", results)  # interfaces.md §4: a list of metrics objects
+    outputs.write_json(out / "bench_meta.json", {k: v for k, v in doc.items() if k != "results"})
+    (out / "bench.md").write_text(bench_markdown(doc, scenarios, controllers), encoding="utf-8")
+    return doc
+
+
+def measure_speed(scenarios: Sequence[Scenario]) -> dict[str, Any] | None:
+    """A 300 s run of the Fig. 3 scenario (first run only), over loopback Modbus and in-process."""
+    base = next((s for s in scenarios if s.name == SPEED_SCENARIO), scenarios[0] if scenarios else None)
+    if base is None:
+        return None
+    sc = dataclasses.replace(base, duration_s=SPEED_DURATION_S, runs=(base.runs[0],), checks=())
+    out: dict[str, Any] = {"scenario": base.name, "duration_s": SPEED_DURATION_S, "controller": sc.controller}
+    for transport, inproc in (("modbus", False), ("inprocess", True)):
+        res = runner.run_scenario(sc, inprocess=inproc)
+        r = res.runs[0]
+        out[transport] = {"ticks": r.ticks, "wall_s": r.wall_s, "ticks_per_s": r.ticks / r.wall_s}
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    v = float(v)
+    if v == 0:
+        return "0"
+    if abs(v) >= 100:
+        return f"{v:.0f}"
+    if abs(v) >= 1:
+        return f"{v:.2f}"
+    return f"{v:.3g}"
+
+
+def _better(a: float | None, b: float | None, kind: str) -> bool:
+    """Is a strictly better than b (by more than a rounding hair)?"""
+    if a is None or b is None:
+        return False
+    if kind == "abs":
+        a, b = abs(a), abs(b)
+        kind = "low"
+    tol = 1e-9 + 1e-3 * max(abs(a), abs(b))
+    return a < b - tol if kind == "low" else a > b + tol
+
+
+def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controllers: Sequence[str]) -> str:
+    results = doc["results"]
+    by = {(m["scenario"], m["controller"]): m for m in results}
+    lines = [
+        "# HIL benchmark: every paper scenario with every controller",
+        "",
+        f"Generated by `shsts-rt hil bench` (Python {doc['python']}, {doc['machine']}); every figure below "
+        "is computed by the benchmark itself, over loopback Modbus/TCP against the lockstep emulator. "
+        "Errors use the flowmeter readings; AFR figures use the actual flows entering the combustor. "
+        "A check names its run when the scenario has several (with/without predictor, a1 ±20 %, ±0.1 V, "
+        "with/without coordinator); the figures in the tables are those of each scenario's first run.",
+        "",
+        "## Pass/fail (checks passed / checks)",
+        "",
+        "| scenario | " + " | ".join(controllers) + " |",
+        "|---|" + "---|" * len(controllers),
+    ]
+    for sc in scenarios:
+        cells = []
+        for c in controllers:
+            m = by.get((sc.name, c))
+            if m is None:
+                cells.append("–")
+                continue
+            n_ok = sum(1 for ch in m["checks"] if ch["passed"])
+            cells.append(f"{'**pass**' if m['passed'] else 'fail'} {n_ok}/{len(m['checks'])}")
+        lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(cells) + " |")
+    wins: list[str] = []
+    for sc in scenarios:
+        lines += ["", f"## {sc.figure}: {sc.title}", "", f"`hil/scenarios/{sc.name}.yaml`, first run: "
+                  f"{sc.runs[0].legend}.", ""]
+        cols: list[tuple[str, str, str, str]] = []
+        for ch in channels_of(sc):
+            for key, label, kind in CHANNEL_FIGURES:
+                if any(_get(by.get((sc.name, c)), ch, key) is not None for c in controllers):
+                    cols.append((ch, key, f"{ch} {label}", kind))
+        if sc.metrics.coordination:
+            for key, label, kind in COORD_FIGURES:
+                if any(_get(by.get((sc.name, c)), "coordination", key) is not None for c in controllers):
+                    cols.append(("coordination", key, label, kind))
+        lines.append("| controller | checks | " + " | ".join(c[2] for c in cols) + " |")
+        lines.append("|---|---|" + "---|" * len(cols))
+        ref = by.get((sc.name, "nsmpc"))
+        for c in controllers:
+            m = by.get((sc.name, c))
+            if m is None:
+                continue
+            n_ok = sum(1 for x in m["checks"] if x["passed"])
+            cells = []
+            for sec, key, label, kind in cols:
+                v = _get(m, sec, key)
+                cell = _fmt(v)
+                if c != "nsmpc" and ref is not None and _better(v, _get(ref, sec, key), kind):
+                    cell = f"**{cell}**"
+                    wins.append(f"{sc.name}: {label} — {c} {_fmt(v)} vs nsmpc {_fmt(_get(ref, sec, key))}")
+                cells.append(cell)
+            lines.append(f"| {c} | {n_ok}/{len(m['checks'])} | " + " | ".join(cells) + " |")
+        failed = [(c, x) for c in controllers for x in (by.get((sc.name, c)) or {"checks": []})["checks"]
+                  if not x["passed"]]
+        if failed:
+            lines += ["", "Failed checks: " + "; ".join(
+                f"{c} {x['name']} = {_fmt(x['value'])} (limit "
+                f"{_fmt(x.get('limit')) if x.get('limit') is not None else '>= ' + _fmt(x.get('min_limit'))})"
+                for c, x in failed)]
+    lines += ["", "## Where a baseline beats NSMPC (bold above)", ""]
+    lines += [f"- {w}" for w in wins] if wins else ["- nowhere in these figures"]
+    sp = doc.get("speed")
+    lines += ["", "## Speed (lockstep; wall time on this machine, measured by the bench)", ""]
+    if sp:
+        lines.append(
+            f"A {sp['duration_s']:.0f} s run of `{sp['scenario']}` with {sp['controller']}: "
+            f"over loopback Modbus/TCP {sp['modbus']['wall_s']:.2f} s ({sp['modbus']['ticks_per_s']:.0f} ticks/s), "
+            f"in-process {sp['inprocess']['wall_s']:.2f} s ({sp['inprocess']['ticks_per_s']:.0f} ticks/s)."
+        )
+    lines += ["", "| scenario | controller | runs | ticks | wall s | ticks/s |", "|---|---|---|---|---|---|"]
+    for m in results:
+        lines.append(
+            f"| {m['scenario']} | {m['controller']} | {len(m['runs'])} | {m['total_ticks']} | "
+            f"{m['total_wall_s']:.2f} | {_fmt(m['ticks_per_s'])} |"
+        )
+    lines.append(f"\nWhole bench: {doc['total_wall_s']:.1f} s wall.")
+    return "\n".join(lines) + "\n"
+
+
+def _get(m: dict[str, Any] | None, section: str, key: str) -> float | None:
+    if m is None:
+        return None
+    sec = m["coordination"] if section == "coordination" else m["channels"].get(section)
+    if not sec:
+        return None
+    v = sec.get(key)
+    return None if v is None else float(v)
+
+
+def bench_cli(ns: argparse.Namespace) -> int:
+    """``shsts-rt hil bench --out DIR [--scenarios DIR] [--no-plots]``."""
+    try:
+        scenarios = [load_scenario(p) for p in scenario_paths(ns.scenarios)]
+    except ConfigError as exc:
+        for line in exc.lines():
+            print(line, file=sys.stderr)
+        return 2
+    if not scenarios:
+        print(f"{ns.scenarios}: no *.yaml scenario files in this folder", file=sys.stderr)
+        return 2
+    try:
+        doc = run_bench(scenarios, controller_names(), ns.out, plots_on=not ns.no_plots)
+    except (runner.ScenarioRunError, ConfigError) as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    print(f"bench written to {Path(ns.out) / 'bench.md'} and bench.json ({doc['total_wall_s']:.1f} s)")
+    nsmpc_ok = all(m["passed"] for m in doc["results"] if m["controller"] == "nsmpc")
+    return 0 if nsmpc_ok else 1

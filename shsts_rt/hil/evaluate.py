@@ -1,0 +1,234 @@
+"""The HIL figures of one run: which part of the trajectory each metric is measured on.
+
+The metric *formulas* (IAE, ISE, ITAE, overshoot, 2 % settling, steady-state error, input total
+variation, ratio error, rich time) live in :mod:`shsts_rt.control.metrics` and are reused here; this
+module only decides the windows and signals (plant-and-control-notes.md §6):
+
+* **Errors** ``e = r − y`` use the *flowmeter readings* the controller sees (fuel L/min with its 3 s
+  dead time, air kg/s with its 1 s dead time): that is what the paper plots and what its accuracy
+  figures (±0.01 L/min, ±2.5 g/s) mean. IAE/ISE in the channel's unit × s, ITAE in unit × s².
+* **The step** of a channel is the largest setpoint change in its schedule (the first entry counts as
+  a step from the initial state). Overshoot and 2 % settling time are measured on the window from that
+  step to the next event (a setpoint change or a disturbance) or the end, against the new setpoint:
+  overshoot = (max y − r)/Δr · 100 % (in the direction of the step), settling = last time
+  |y − r| > 2 % |Δr|, from the step.
+* **IAE beside its bound**: no causal controller moves a measurement before its dead time has passed,
+  so a step Δr costs at least (θ + T)·|Δr| of IAE (θ: the channel's measurement delay from the plant
+  configuration). ``iae_step`` is the IAE over the step window, ``iae_over_bound`` their ratio.
+* **Steady state**: mean error and the band max|e| over the final ``steady_window_s`` of the run.
+* **Disturbance** (the first one of the run, at t_d): peak |e| after t_d, and the recovery time: the
+  last time |e| > band_pct % of the setpoint after t_d, minus t_d (0 when it never left the band).
+* **Coordination** from the *actual* flows entering the combustor (the plant state; that is what sets
+  the gas temperature), and the same from the readings under ``ratio_error_measured_*``:
+  ratio error = (air / fuel mass flow − AFR)/AFR; ``rich_time_s`` counts the time with the actual AFR
+  below the configured minimum (daemon ``limits.afr_min`` unless the scenario gives one).
+  ``follow_gain_air`` = Σ a·f / Σ f² over the disturbance window, with a and f the air and fuel actual
+  deviations from their setpoints, each normalised by its setpoint: 0 when air ignores a fuel upset, 1
+  when it follows it exactly in proportion; ``follow_gain_fuel`` the same the other way round.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..control import metrics as cm
+from .scenario import CHANNELS, CheckSpec, RunSpec, Scenario
+
+UNIT = {"fuel": "lpm", "air": "kg_s"}
+
+
+@dataclass(frozen=True)
+class Step:
+    t_s: float
+    r_before: float
+    r_after: float
+
+    @property
+    def delta(self) -> float:
+        return self.r_after - self.r_before
+
+
+def column(rows: Sequence[Mapping[str, Any]], name: str) -> np.ndarray:
+    return np.array([float("nan") if r.get(name) is None else float(r[name]) for r in rows], dtype=float)
+
+
+def channel_steps(sc: Scenario, channel: str) -> list[Step]:
+    key = f"{channel}_{'lpm' if channel == 'fuel' else 'kg_s'}"
+    r = float(getattr(sc.initial, key))
+    steps = []
+    for change in sc.setpoints:
+        v = getattr(change, key)
+        if v is not None and v != r:
+            steps.append(Step(change.t_s, r, float(v)))
+            r = float(v)
+    return steps
+
+
+def main_step(sc: Scenario, channel: str) -> Step | None:
+    steps = channel_steps(sc, channel)
+    if not steps:
+        return None
+    return max(steps, key=lambda s: abs(s.delta))  # max() keeps the first of equals
+
+
+def event_times(sc: Scenario, run: RunSpec) -> list[float]:
+    dist = sc.disturbances if run.disturbances is None else run.disturbances
+    return sorted({c.t_s for c in sc.setpoints} | {d.t_s for d in dist})
+
+
+def first_disturbance_time(sc: Scenario, run: RunSpec) -> float | None:
+    dist = sc.disturbances if run.disturbances is None else run.disturbances
+    return min((d.t_s for d in dist), default=None)
+
+
+def _window(t: np.ndarray, start: float, end: float) -> np.ndarray:
+    return (t >= start - 1e-9) & (t < end - 1e-9)  # the same half-open window as control.metrics
+
+
+def channel_metrics(
+    sc: Scenario, run: RunSpec, rows: Sequence[Mapping[str, Any]], channel: str, dead_time_s: float
+) -> dict[str, float | None]:
+    """Figures of one channel (units: the channel's own, × s for integrals, × s² for ITAE)."""
+    T = sc.period_s
+    t = column(rows, "t_s")
+    y = column(rows, f"{channel}_{UNIT[channel]}")
+    r = column(rows, f"sp_{channel}_{UNIT[channel]}")
+    u = column(rows, f"{channel}_cmd_v")
+    out: dict[str, float | None] = {}
+    step = main_step(sc, channel)
+    t0 = step.t_s if step is not None else 0.0
+    out["iae"] = cm.iae(t, r, y, T=T)
+    out["ise"] = cm.ise(t, r, y, T=T)
+    out["itae"] = cm.itae(t, r, y, t0=t0, T=T)
+    out["tv_input"] = cm.total_variation(u)
+    if step is not None:
+        later = [x for x in event_times(sc, run) if x > step.t_s + 1e-9]
+        end = later[0] if later else None
+        out["iae_step"] = cm.iae(t, r, y, t0=step.t_s, t1=end, T=T)
+        out["iae_bound"] = cm.dead_time_iae_bound(step.delta, dead_time_s, T)
+        out["iae_over_bound"] = out["iae_step"] / out["iae_bound"] if out["iae_bound"] else None
+        out["overshoot_pct"] = cm.overshoot_pct(t, y, step.r_before, step.r_after, t0=step.t_s, t1=end)
+        band = sc.metrics.band_pct / 100.0 * abs(step.delta)
+        out["settling_time_s"] = cm.settling_time(t, y, step.r_after, band, t0=step.t_s, t1=end)
+    else:
+        for k in ("iae_step", "iae_bound", "iae_over_bound", "overshoot_pct", "settling_time_s"):
+            out[k] = None
+    w = sc.metrics.steady_window_s
+    out["steady_state_error"] = cm.steady_state_error(t, r, y, window_s=w)
+    out["steady_state_band"] = cm.steady_state_band(t, r, y, window_s=w)
+    td = first_disturbance_time(sc, run)
+    out["disturbance_peak_dev"] = None
+    out["disturbance_recovery_s"] = None
+    if td is not None:
+        later = [x for x in event_times(sc, run) if x > td + 1e-9]
+        end = later[0] if later else None
+        m = _window(t, td, end if end is not None else math.inf)
+        if m.any():
+            r_d = float(r[m][0])  # the setpoint the disturbance pushes the flow away from
+            out["disturbance_peak_dev"] = float(np.max(np.abs(r[m] - y[m])))
+            band = sc.metrics.band_pct / 100.0 * abs(r_d)
+            out["disturbance_recovery_s"] = cm.settling_time(t, y, r_d, band, t0=td, t1=end)
+    return out
+
+
+def coordination_metrics(
+    sc: Scenario, run: RunSpec, rows: Sequence[Mapping[str, Any]], density_kg_l: float, afr_min: float
+) -> dict[str, float | None]:
+    """AFR figures from the actual flows (and from the readings, ``*_measured_*``). The ratio-error
+    integral is in % · s (``ratio_error_iae``), its peak in %."""
+    T = sc.period_s
+    t = column(rows, "t_s")
+    afr = column(rows, "sp_afr")
+    t0 = sc.metrics.coordination_from_s
+    out: dict[str, float | None] = {}
+    for tag, fuel_col, air_col in (
+        ("", "actual_fuel_lpm", "actual_air_kg_s"),
+        ("_measured", "fuel_lpm", "air_kg_s"),
+    ):
+        fuel = column(rows, fuel_col)
+        air = column(rows, air_col)
+        err = cm.ratio_error(fuel, air, afr, density_kg_per_l=density_kg_l)
+        out[f"ratio_error{tag}_peak_pct"] = cm.ratio_error_peak_pct(t, err, t0=t0)
+        out[f"ratio_error{tag}_iae"] = cm.ratio_error_iae(t, err, t0=t0, T=T)
+        if not tag:
+            m = t >= t0 - 1e-9
+            out["rich_time_s"] = cm.rich_time_s(fuel[m], air[m], afr_min, density_kg_per_l=density_kg_l, T=T)
+    td = first_disturbance_time(sc, run)
+    out["follow_gain_air"] = None
+    out["follow_gain_fuel"] = None
+    if td is not None:
+        f = column(rows, "actual_fuel_lpm") / column(rows, "sp_fuel_lpm") - 1.0
+        a = column(rows, "actual_air_kg_s") / column(rows, "sp_air_kg_s") - 1.0
+        t1 = td + sc.metrics.disturbance_window_s
+        out["follow_gain_air"] = cm.follow_gain(t, a, f, t0=td, t1=t1)
+        out["follow_gain_fuel"] = cm.follow_gain(t, f, a, t0=td, t1=t1)
+    return out
+
+
+def run_metrics(
+    sc: Scenario,
+    run: RunSpec,
+    rows: Sequence[Mapping[str, Any]],
+    *,
+    dead_times_s: Mapping[str, float],
+    density_kg_l: float,
+    afr_min: float,
+) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "channels": {c: channel_metrics(sc, run, rows, c, dead_times_s[c]) for c in CHANNELS},
+        "coordination": (
+            coordination_metrics(sc, run, rows, density_kg_l, afr_min) if sc.metrics.coordination else None
+        ),
+    }
+    return out
+
+
+def metric_value(run_metrics_obj: Mapping[str, Any], metric: str) -> float | None:
+    head, key = metric.split(".", 1)
+    section = run_metrics_obj["coordination"] if head == "coordination" else run_metrics_obj["channels"][head]
+    if section is None:
+        return None
+    v = section.get(key)
+    return None if v is None or not math.isfinite(float(v)) else float(v)
+
+
+def evaluate_checks(sc: Scenario, per_run: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Each check against its limit; a metric that could not be computed (None) fails its check."""
+    results = []
+    for c in sc.checks:
+        run = c.run or sc.runs[0].name
+        value = metric_value(per_run[run], c.metric)
+        lo, hi = c.min, c.max
+        hi = _min_opt(hi, _relative(c, c.max_factor_of, per_run))
+        lo = _max_opt(lo, _relative(c, c.min_factor_of, per_run))
+        ok = value is not None and (hi is None or value <= hi) and (lo is None or value >= lo)
+        if (c.max_factor_of is not None and hi is None) or (c.min_factor_of is not None and lo is None):
+            ok = False  # the reference figure is missing: the check cannot pass
+        entry: dict[str, Any] = {"name": c.label, "metric": c.metric, "run": run, "value": value}
+        if hi is not None or c.max_factor_of is not None:
+            entry["limit"] = hi
+        if lo is not None or c.min_factor_of is not None:
+            entry["min_limit"] = lo
+        entry["passed"] = bool(ok)
+        results.append(entry)
+    return results
+
+
+def _relative(c: CheckSpec, ref: Any, per_run: Mapping[str, Mapping[str, Any]]) -> float | None:
+    if ref is None:
+        return None
+    v = metric_value(per_run[ref.run], ref.metric or c.metric)
+    return None if v is None else ref.factor * v
+
+
+def _min_opt(a: float | None, b: float | None) -> float | None:
+    return b if a is None else (a if b is None else min(a, b))
+
+
+def _max_opt(a: float | None, b: float | None) -> float | None:
+    return b if a is None else (a if b is None else max(a, b))
