@@ -19,6 +19,8 @@ quality:
   stale_ticks: 2                 # plc_cycle unchanged this many ticks: every input BAD (stale)
   stuck_ticks: 5                 # bit-identical reading this many ticks while its command moved
   stuck_min_cmd_change_v: 0.2    #   by at least this much in total: BAD (frozen transmitter)
+  fuel_dead_ticks: 4             # ticks before a command change can show in the reading (3 s delay + lag)
+  air_dead_ticks: 2              #   (air: 1 s delay + 0.5 s servo lag)
   echo_lag_ticks: 2              # heartbeat_echo further behind: alarm (PLC not accepting writes)
 fallback:
   hold_ticks: 3            # bad input / link loss: hold the outputs this many ticks, then the safe state

@@ -60,3 +60,89 @@ async def emu_client(emu_lockstep) -> AsyncIterator[object]:
         yield client
     finally:
         client.close()
+
+
+# -- reliability / fault injection (issue 6) -------------------------------------------------------------
+REL_FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
+
+
+class RecordingLog:
+    """A duck-typed logger for ControlLoop (``log=``): keeps every event so tests can assert on the log."""
+
+    def __init__(self) -> None:
+        self.events: list[tuple[str, str, dict[str, object]]] = []
+
+    def _add(self, level: str, event: str, **kw: object) -> None:
+        self.events.append((level, event, kw))
+
+    def debug(self, event: str, **kw: object) -> None:
+        self._add("debug", event, **kw)
+
+    def info(self, event: str, **kw: object) -> None:
+        self._add("info", event, **kw)
+
+    def warning(self, event: str, **kw: object) -> None:
+        self._add("warning", event, **kw)
+
+    def error(self, event: str, **kw: object) -> None:
+        self._add("error", event, **kw)
+
+    def named(self, event: str) -> list[dict[str, object]]:
+        return [kw for _, e, kw in self.events if e == event]
+
+
+def rel_historian_rows(rig: object) -> list[dict[str, object]]:
+    """Every historian row of a rig, oldest first, as dicts (read-only SQLite connection)."""
+    from shsts_rt.daemon.historian import read_rows
+
+    cols, rows = read_rows(rig.historian.path)  # type: ignore[attr-defined]
+    return [dict(zip(cols, r, strict=True)) for r in rows]
+
+
+@pytest.fixture
+def rel_rig(tmp_path):
+    """Factory: ``async with rel_rig(proxy=False, timeout_s=0.25, settle=..., cfg=None, **kw) as (rig, proxy,
+    log)``: the daemon's lockstep rig (real NSMPC, real ModbusPort over loopback, FakeClock, historian) with a
+    RecordingLog, and optionally a :class:`shsts_rt.hil.soak.FaultProxy` between the port and the emulator."""
+    import contextlib
+    import dataclasses
+
+    from shsts_rt.control import build_controller
+    from shsts_rt.daemon.config import load_daemon_config
+    from shsts_rt.daemon.testing import lockstep_rig
+    from shsts_rt.hil.soak import FaultProxy
+    from shsts_rt.io.modbus import ModbusPort
+
+    counter = iter(range(1000))
+
+    @contextlib.asynccontextmanager
+    async def make(
+        *,
+        proxy: bool = False,
+        timeout_s: float = 0.25,
+        settle=(REL_FUEL_068, 1.0),
+        cfg=None,
+        controller=None,
+        **kw,
+    ):
+        cfg = cfg or load_daemon_config()
+        cfg = dataclasses.replace(cfg, plc=dataclasses.replace(cfg.plc, timeout_s=timeout_s))
+        log = RecordingLog()
+        ctrl = controller if controller is not None else build_controller(cfg.control, "nsmpc")
+        sub = tmp_path / f"rig{next(counter)}"
+        async with lockstep_rig(sub, settle=settle, cfg=cfg, log=log, controller=ctrl, **kw) as rig:
+            px = None
+            if proxy:
+                px = FaultProxy(rig.emu.port)
+                await px.start()
+                rig.port.close()
+                port = ModbusPort(rig.core.regmap, "127.0.0.1", px.port, timeout_s=timeout_s)
+                rig.port = rig.loop.port = port
+            try:
+                yield rig, px, log
+            finally:
+                rig.loop.port.close()
+                if px is not None:
+                    await px.stop()
+
+    return make

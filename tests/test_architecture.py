@@ -1,11 +1,25 @@
 """Dependency direction (architecture.md): control/ and plant/ are pure; only two places import pymodbus."""
 
 import ast
+import sys
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parent.parent / "shsts_rt"
-PURE_ALLOWED = {"numpy", "scipy", "math", "dataclasses", "typing", "collections", "__future__", "enum",
-                "functools", "itertools", "abc", "shsts_rt", "copy", "bisect", "warnings", "random"}
+# control/ and plant/: numpy, scipy, shsts_rt and the standard library, minus anything that does I/O
+# or concurrency (the loop owns those).
+IO_MODULES = {
+    "asyncio",
+    "socket",
+    "selectors",
+    "subprocess",
+    "threading",
+    "signal",
+    "sqlite3",
+    "select",
+    "multiprocessing",
+    "time",
+}
+PURE_ALLOWED = ({"numpy", "scipy", "shsts_rt", "yaml"} | set(sys.stdlib_module_names)) - IO_MODULES
 PYMODBUS_ALLOWED = {"io", "emulator"}  # the Modbus port and the emulator server
 
 

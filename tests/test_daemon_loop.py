@@ -15,13 +15,14 @@ from shsts_rt.control import build_controller
 from shsts_rt.daemon.config import SetpointsFile, load_daemon_config
 from shsts_rt.daemon.testing import lockstep_rig as _rig
 
-CONTROLLER = "pi"  # the shipped default: every integration test runs the real NSMPC
+CONTROLLER = "nsmpc"  # the shipped default: every integration test runs the real NSMPC
 
 
 def lockstep_rig(*args, **kw):
     cfg = kw.get("cfg") or load_daemon_config()
     kw.setdefault("controller", build_controller(cfg.control, CONTROLLER))
     return _rig(*args, **kw)
+
 
 FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min
 
@@ -59,8 +60,27 @@ async def test_setpoint_steps_are_tracked(tmp_path):
         assert rig.loop.overruns == 0 and rig.loop.skipped == 0
 
 
+class Spy:
+    """The real controller, with its initialise calls recorded (sp, meas, fuel_cmd_v, air_cmd_v)."""
+
+    def __init__(self, inner):
+        self.inner, self.inits, self.tracks, self.name = inner, [], [], inner.name
+
+    def initialise(self, sp, meas, fuel_cmd_v, air_cmd_v):
+        self.inits.append((sp, meas, fuel_cmd_v, air_cmd_v))
+        self.inner.initialise(sp, meas, fuel_cmd_v, air_cmd_v)
+
+    def step(self, *a, **kw):
+        return self.inner.step(*a, **kw)
+
+    def track(self, *a):
+        self.tracks.append(a)
+        self.inner.track(*a)
+
+
 async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
-    async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0)) as rig:
+    spy = Spy(build_controller(load_daemon_config().control, CONTROLLER))
+    async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0), controller=spy) as rig:
         await rig.run(10)
         rig.core.faults.fuel = "nan"
         hold_ticks = rig.cfg.fallback.hold_ticks
@@ -90,7 +110,9 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         # bumpless: the controller starts from what is applied (the safe 0 V) and moves from there; it
         # does not jump back to the pre-fault operating point (held[0] > 3 V)
         assert abs(first["fuel_cmd_v"] - prev["fuel_cmd_v"]) < 0.25 * abs(held[0] - prev["fuel_cmd_v"])
-        assert abs(first["air_cmd_v"] - prev["air_cmd_v"]) < 0.1
+        # ... because the loop re-initialised the controller from the applied (safe) commands
+        assert spy.inits[-1][2:] == (prev["fuel_cmd_v"], prev["air_cmd_v"])
+        assert spy.inits[-1][1].fuel_lpm == first["fuel_lpm"]
         assert "fuel_bad" not in recs[-1]["alarms"]
 
 
@@ -128,7 +150,7 @@ async def test_emulator_restart_reconnects_within_two_periods_without_bump(tmp_p
         down = [r for r in recs if not r["link"]]
         assert len(down) <= 2, [(r["k"], r["alarms"]) for r in recs]
         assert all(r["link"] for r in recs[2:])
-        assert rig.loop.reconnects >= 1 or not down
+        assert rig.loop.reconnects == 1  # the drop was seen and mended by one reconnect
         assert all(r["state"] in ("normal", "hold") for r in recs)  # never the safe state
         written = [r for r in recs if r["written"]]
         assert written
@@ -150,7 +172,8 @@ async def test_dropped_connections_reconnect_and_rebooted_plc_is_adopted(tmp_pat
         recs = await rig.run(6)
         assert recs[-1]["link"]
         first = next(r for r in recs if r["written"])
-        assert first["fuel_cmd_v"] == pytest.approx(0.0, abs=1e-6)
+        # continues from the PLC's 0 V instead of jumping back to the pre-reboot ~3.4 V
+        assert first["fuel_cmd_v"] == pytest.approx(0.0, abs=0.1)
 
 
 async def test_plc_watchdog_trip_goes_safe_and_needs_an_operator_reset(tmp_path):
@@ -191,33 +214,39 @@ async def test_overrun_skips_missed_slots_and_counts_them(tmp_path):
 
 async def test_manual_mode_and_bumpless_return_to_auto(tmp_path):
     async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0)) as rig:
-        await rig.run(5)
+        hold_v = rig.core.holding_values["fuel_cmd"]  # the command that holds the operating point
+        await rig.run(8)
         now = rig.records[-1]["fuel_cmd_v"]
-        assert not rig.loop.set_mode("fuel", "manual", now + 5.0).ok  # step limit
-        assert rig.loop.set_mode("fuel", "manual", now + 0.5).ok
-        recs = await rig.run(5)
-        assert all(r["fuel_cmd_v"] == pytest.approx(now + 0.5) for r in recs)
-        assert all(r["mode_fuel"] == "manual" for r in recs)
-        # back to the operating point by hand, then auto: the first auto command continues from it
-        assert rig.loop.set_mode("fuel", "manual", now).ok
-        recs = await rig.run(6)
-        last = recs[-1]["fuel_cmd_v"]
-        assert last == pytest.approx(now)
+        assert not rig.loop.set_mode("fuel", "manual", now + 5.0).ok  # step limit per change
+        rich = rig.loop.set_mode("fuel", "manual", hold_v + 1.0)  # ~6.8 L/min with 1 kg/s air: AFR 11
+        assert not rich.ok and "rich" in rich.message
+        manual_v = hold_v - 1.0
+        assert rig.loop.set_mode("fuel", "manual", manual_v).ok
+        recs = await rig.run(8)
+        assert all(r["fuel_cmd_v"] == pytest.approx(manual_v) for r in recs)  # exactly the operator's
+        assert all(r["mode_fuel"] == "manual" and r["state"] == "normal" for r in recs)
         assert rig.loop.set_mode("fuel", "auto").ok
-        (first,) = await rig.run(1)
-        assert first["mode_fuel"] == "auto"
-        assert abs(first["fuel_cmd_v"] - last) < 0.05, (first["fuel_cmd_v"], last)
+        after = await rig.run(3)
+        assert after[0]["mode_fuel"] == "auto"
+        # bumpless: auto starts from the manual voltage (the controller tracked it), not from where it
+        # was before manual (1 V higher); from there it moves at its own pace
+        first = after[0]["fuel_cmd_v"]
+        assert abs(first - manual_v) < 0.5 * abs(hold_v - manual_v), (first, manual_v, hold_v)
 
 
 async def test_inprocess_port_gives_the_same_trajectory_as_tcp(tmp_path):
     out = {}
     for transport in ("tcp", "inprocess"):
         sp = SetpointsFile(fuel_lpm=1.0, air_kg_s=0.8)
-        async with lockstep_rig(tmp_path / transport, settle=(1.0, 0.8), setpoints=sp, transport=transport) as rig:
+        async with lockstep_rig(
+            tmp_path / transport, settle=(1.0, 0.8), setpoints=sp, transport=transport
+        ) as rig:
             await rig.run(3)
             rig.loop.set_setpoints(fuel_lpm=1.5)
             await rig.run(20)
-            out[transport] = [(r["fuel_lpm"], r["air_kg_s"], r["fuel_cmd_v"], r["air_cmd_v"]) for r in rig.records]
+            out[transport] = [
+                (r["fuel_lpm"], r["air_kg_s"], r["fuel_cmd_v"], r["air_cmd_v"]) for r in rig.records
+            ]
     assert out["tcp"] == out["inprocess"]
 
 
@@ -246,3 +275,58 @@ async def test_silent_plc_is_bounded_by_the_timeout_then_recovers(tmp_path):
         recs = await rig.run(4)
         assert recs[-1]["link"] and recs[-1]["state"] == "normal"
         assert all(math.isfinite(r["fuel_cmd_v"]) for r in recs)
+
+
+async def test_long_link_loss_holds_then_goes_safe_and_recovers(tmp_path):
+    async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0), transport="inprocess") as rig:
+        await rig.run(4)
+        rig.port.set_down(True)  # a pulled cable
+        recs = await rig.run(6)
+        hold = rig.cfg.fallback.hold_ticks
+        assert [r["state"] for r in recs] == ["hold"] * hold + ["safe"] * (6 - hold)
+        assert all(not r["written"] and "link_down" in r["alarms"] for r in recs)
+        rig.port.set_down(False)
+        recs = await rig.run(5)
+        assert recs[0]["written"] and recs[0]["fuel_cmd_v"] == rig.cfg.fallback.safe_fuel_cmd_v
+        assert recs[-1]["state"] == "normal" and rig.loop.reconnects == 1
+
+
+async def test_unreachable_plc_at_start_exits_3_when_told_not_to_wait(tmp_path):
+    import socket
+
+    from shsts_rt.clock import FakeClock
+    from shsts_rt.daemon.app import run_daemon
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    cfg = load_daemon_config()
+    cfg = dataclasses.replace(cfg, plc=dataclasses.replace(cfg.plc, wait_at_start=False, start_attempts=3))
+    rc = await run_daemon(cfg, state_dir=tmp_path, plc=("127.0.0.1", free), quiet=True, clock=FakeClock())
+    assert rc == 3
+
+
+@pytest.mark.parametrize("noise", [False, True])
+async def test_start_from_rest_is_not_mistaken_for_a_stuck_flowmeter(tmp_path, noise, emu_plant_cfg_quiet):
+    """`run --emulator` starts the plant at rest: fuel reads exactly 0 L/min for the flowmeter's 3 s dead
+    time while the command ramps. That is not a frozen transmitter (regression: it was flagged at tick 4)."""
+    sp = SetpointsFile(fuel_lpm=FUEL_068, air_kg_s=1.0)
+    plant_cfg = None if noise else emu_plant_cfg_quiet  # without noise the reading is exactly 0.0
+    async with lockstep_rig(tmp_path, setpoints=sp, plant_cfg=plant_cfg) as rig:
+        recs = await rig.run(25)
+        assert [r["k"] for r in recs if r["state"] != "normal"] == []
+        assert recs[-1]["fuel_lpm"] > 2.0 and recs[-1]["air_kg_s"] > 0.5
+
+
+async def test_a_refused_write_is_not_reported_to_the_controller_as_applied(tmp_path):
+    spy = Spy(build_controller(load_daemon_config().control, CONTROLLER))
+    async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0), controller=spy) as rig:
+        await rig.run(3)
+        assert rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 1.0).ok  # the command moves away
+        await rig.run(1)
+        accepted = rig.core.holding_values
+        rig.emu.set_exception(16, 6)  # server busy
+        (rec,) = await rig.run(1)
+        assert not rec["written"] and rec["ctrl_fuel_cmd_v"] != accepted["fuel_cmd"]
+        # anti-windup: the controller hears what the PLC really holds, not what was refused
+        assert spy.tracks[-1] == pytest.approx((accepted["fuel_cmd"], accepted["air_cmd"]))

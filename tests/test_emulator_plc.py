@@ -3,6 +3,8 @@
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from shsts_rt.registers import (
     CMD_REMOTE_ENABLE,
@@ -277,3 +279,24 @@ def test_core_with_noise_is_seeded(emu_make_core):
     assert run(5) == run(5)
     assert run(5) != run(6)
 
+
+@settings(max_examples=100, deadline=None)
+@given(
+    fuel=st.floats(-20, 20, allow_nan=False, width=32),
+    air=st.floats(-20, 20, allow_nan=False, width=32),
+)
+def test_range_check_property(emu_regmap, emu_plant_cfg_quiet, fuel, air):
+    """Any float32 command pair is accepted iff it lies inside the map's limits; a rejected write leaves
+    both images and the plant untouched."""
+    from shsts_rt.emulator.plc import PlcCore
+    from shsts_rt.plant import Plant
+
+    core = PlcCore(Plant(emu_plant_cfg_quiet), emu_regmap, "lockstep")
+    before = (core.read_holding(), core.read_inputs(), core.plant.t)
+    code = write(core, fuel=fuel, air=air, hb=1)
+    inside = 0.0 <= fuel <= 10.0 and -10.0 <= air <= 10.0
+    assert (code is None) == inside
+    if inside:
+        assert core.holding_values["fuel_cmd"] == fuel and core.plant.t == 1.0
+    else:
+        assert code == 3 and (core.read_holding(), core.read_inputs(), core.plant.t) == before

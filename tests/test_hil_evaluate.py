@@ -30,9 +30,16 @@ def _rows(t, fuel, sp_fuel, air=None, sp_air=None, act_fuel=None, act_air=None, 
     fuel_cmd = np.zeros(n) if fuel_cmd is None else fuel_cmd
     return [
         {
-            "t_s": float(t[i]), "sp_fuel_lpm": float(sp_fuel[i]), "sp_air_kg_s": float(sp_air[i]), "sp_afr": 14.7,
-            "fuel_lpm": float(fuel[i]), "air_kg_s": float(air[i]), "actual_fuel_lpm": float(act_fuel[i]),
-            "actual_air_kg_s": float(act_air[i]), "fuel_cmd_v": float(fuel_cmd[i]), "air_cmd_v": 0.0,
+            "t_s": float(t[i]),
+            "sp_fuel_lpm": float(sp_fuel[i]),
+            "sp_air_kg_s": float(sp_air[i]),
+            "sp_afr": 14.7,
+            "fuel_lpm": float(fuel[i]),
+            "air_kg_s": float(air[i]),
+            "actual_fuel_lpm": float(act_fuel[i]),
+            "actual_air_kg_s": float(act_air[i]),
+            "fuel_cmd_v": float(fuel_cmd[i]),
+            "air_cmd_v": 0.0,
         }
         for i in range(n)
     ]
@@ -143,6 +150,7 @@ metrics: {coordination: true}
 checks:
   - {metric: coordination.ratio_error_peak_pct, run: a, max_factor_of: {run: b, factor: 0.5}}
   - {metric: coordination.follow_gain_air, run: a, min: 0.1}
+  - {metric: coordination.follow_gain_air, run: b, min: 0.0, strict: true}
 """,
     )
 
@@ -150,9 +158,25 @@ checks:
         return {"channels": {}, "coordination": {"ratio_error_peak_pct": peak, "follow_gain_air": gain}}
 
     res = evaluate.evaluate_checks(sc, {"a": fig(4.0, 0.3), "b": fig(10.0, 0.0)})
-    assert [r["passed"] for r in res] == [True, True]
+    assert [r["passed"] for r in res] == [True, True, False]  # b's gain 0 is not > 0
     assert res[0]["limit"] == pytest.approx(5.0)
-    res = evaluate.evaluate_checks(sc, {"a": fig(6.0, 0.05), "b": fig(10.0, 0.0)})
-    assert [r["passed"] for r in res] == [False, False]
+    res = evaluate.evaluate_checks(sc, {"a": fig(6.0, 0.05), "b": fig(10.0, 1e-6)})
+    assert [r["passed"] for r in res] == [False, False, True]
     res = evaluate.evaluate_checks(sc, {"a": fig(1.0, 0.5), "b": fig(None, 0.0)})
     assert res[0]["passed"] is False  # no reference figure: the check cannot pass
+
+
+def test_noise_free_reading_is_the_actual_flow_delayed_by_the_dead_time(tmp_path):
+    text = STEP_AND_DISTURBANCE.replace(
+        "metrics: {steady_window_s: 10}", "metrics: {steady_window_s: 10, step_signal: noise_free_reading}"
+    )
+    sc = _scenario(tmp_path, text)
+    t = np.arange(60.0)
+    actual = np.where(t < 1, 0.0, 1.0)
+    reading = np.where(t < 4, 0.0, 1.0) + 0.004 * np.cos(np.pi * t)  # +-0.4 % "noise" on the reading
+    rows = _rows(t, reading, np.ones(60), act_fuel=actual)
+    clean = evaluate.noise_free_reading(sc, rows, "fuel", dead_time_s=3.0)
+    assert clean.tolist() == np.where(t < 4, 0.0, 1.0).tolist()
+    m = evaluate.channel_metrics(sc, sc.runs[0], rows, "fuel", dead_time_s=3.0)
+    assert m["overshoot_pct"] == 0.0  # the noise is not an overshoot
+    assert m["steady_state_band"] == pytest.approx(0.004)  # but it is in the accuracy band

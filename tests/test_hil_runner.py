@@ -24,7 +24,13 @@ PAPER = scenario_paths()
 
 
 def _ns(scenario: Path | str, out: Path, **kw: object) -> argparse.Namespace:
-    base = {"scenario": str(scenario), "out": str(out), "controller": None, "inprocess": False, "no_plots": True}
+    base = {
+        "scenario": str(scenario),
+        "out": str(out),
+        "controller": None,
+        "inprocess": False,
+        "no_plots": True,
+    }
     base.update(kw)
     return argparse.Namespace(**base)
 
@@ -76,11 +82,25 @@ def test_output_files_follow_the_interface(tmp_path):
     assert set(m["runs"]) == {"main", "nopred"}
     assert m["runs"]["nopred"]["controller"] == "nsmpc_nopred"  # a reference run keeps its controller
     for c in m["checks"]:
-        assert {"name", "value", "limit", "passed"} <= set(c) or {"name", "value", "min_limit", "passed"} <= set(c)
+        assert {"name", "value", "limit", "passed"} <= set(c) or {
+            "name",
+            "value",
+            "min_limit",
+            "passed",
+        } <= set(c)
     with open(tmp_path / "trend.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == sc.ticks
-    for col in ("t_s", "sp_fuel_lpm", "fuel_lpm", "actual_fuel_lpm", "fuel_cmd_v", "air_cmd_v", "q_fuel", "state"):
+    for col in (
+        "t_s",
+        "sp_fuel_lpm",
+        "fuel_lpm",
+        "actual_fuel_lpm",
+        "fuel_cmd_v",
+        "air_cmd_v",
+        "q_fuel",
+        "state",
+    ):
         assert col in rows[0]
     assert [float(r["t_s"]) for r in rows[:3]] == [0.0, 1.0, 2.0]
     assert (tmp_path / "trend_nopred.csv").exists()
@@ -117,7 +137,10 @@ checks:
 
 def test_bad_scenario_and_bad_controller_give_exit_code_2(tmp_path, capsys):
     p = tmp_path / "figb.yaml"
-    p.write_text("duration_s: 10\nsetpoints: [{t_s: 0, fuel_lpm: 1.0, air_kg_s: 1.0}]\nchecks: [{metric: x.y, max: 1}]\n")
+    p.write_text(
+        "duration_s: 10\nsetpoints: [{t_s: 0, fuel_lpm: 1.0, air_kg_s: 1.0}]\n"
+        "checks: [{metric: x.y, max: 1}]\n"
+    )
     assert runner.run_cli(_ns(p, tmp_path / "o1")) == 2
     err = capsys.readouterr().err
     assert "checks[0].metric: unknown metric 'x.y'" in err and str(p) in err
@@ -166,3 +189,58 @@ checks: [{metric: fuel.iae, max: 100}]
     assert run.rows[9]["plant_t_s"] == 9.0 and run.rows[-1]["plant_t_s"] == run.rows[-1]["t_s"] - 1.0
     with pytest.raises(runner.ScenarioRunError, match="faults need the Modbus path"):
         runner.run_scenario(sc, inprocess=True)
+
+
+def test_without_matplotlib_plots_are_skipped_with_a_notice(tmp_path, capsys, monkeypatch):
+    from shsts_rt.hil import plots
+
+    monkeypatch.setattr(plots, "available", lambda: False)
+    path = scenario_paths()[0].parent / "fig11_air_step_experiment.yaml"
+    runner.run_cli(_ns(path, tmp_path, no_plots=False, inprocess=True))
+    err = capsys.readouterr().err
+    assert "plots skipped: matplotlib is not installed" in err
+    assert (tmp_path / "metrics.json").exists() and not list(tmp_path.glob("*.png"))
+
+
+def test_the_runner_does_not_import_matplotlib_until_it_draws():
+    import subprocess
+    import sys
+
+    code = "import sys, shsts_rt.hil.runner, shsts_rt.hil.bench; print('matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
+def test_command_line_wiring(tmp_path):
+    from shsts_rt.cli import main
+
+    path = scenario_paths()[0].parent / "fig5_fuel_disturbance.yaml"
+    code = main(["hil", "run", str(path), "--out", str(tmp_path), "--inprocess", "--no-plots"])
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["transport"] == "inprocess" and m["scenario"] == "fig5_fuel_disturbance"
+    assert code == (0 if m["passed"] else 1)
+    assert set(m["runs"]) == {"plus", "minus"}
+    # the two runs really differ: +0.1 V pushes the fuel up, -0.1 V down
+    assert m["runs"]["plus"]["channels"]["fuel"]["disturbance_peak_dev"] > 0.05
+    assert m["runs"]["minus"]["channels"]["fuel"]["disturbance_peak_dev"] > 0.05
+
+
+def test_an_unscheduled_link_fault_fails_the_run(tmp_path, monkeypatch):
+    from shsts_rt.io import inprocess
+    from shsts_rt.io.port import LinkDown
+
+    real = inprocess.InProcessPort.read_inputs
+    calls = {"n": 0}
+
+    async def flaky(self):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise LinkDown("injected by the test")
+        return await real(self)
+
+    monkeypatch.setattr(inprocess.InProcessPort, "read_inputs", flaky)
+    sc = load_scenario(scenario_paths()[0].parent / "fig5_fuel_disturbance.yaml")
+    res = runner.run_scenario(sc, inprocess=True)
+    bad = [c for c in res.checks if c["metric"] == "link_faults"]
+    assert [c["run"] for c in bad] == ["plus"] and bad[0]["value"] == 1.0
+    assert res.passed is False

@@ -150,6 +150,26 @@ def test_air_ramp_matches_eq11(quiet, model):
     assert ys[-1] - ys[-2] == pytest.approx(0.2611, rel=1e-3)
 
 
+def test_readings_match_eqs_2_and_12_with_their_dead_times(quiet):
+    """Measured = continuous TF response shifted by tau (eq 2: 3 s fuel; eq 12: 1 s air), at dt = 0.5 s."""
+    p = Plant(quiet)
+    dt, n = 0.5, 40
+    meas = [p.measured()]
+    for _ in range(n):
+        p.step(1.5, 0.2, dt)  # 0.2 V x 20 s stays below 1.32 kg/s (choked: eq 9 == eq 10)
+        meas.append(p.measured())
+    m = np.array(meas)
+    t = np.arange(n + 1) * dt
+    for col, (num, den), tau in (
+        (0, fuel_coefficients(quiet.fuel).tf_lpm(), quiet.fuel.delay_s),
+        (1, airmod.tf_linear(quiet.air), quiet.air.delay_s),
+    ):
+        ref = _lsim(num, den, t, np.ones(n + 1) * (1.5 if col == 0 else 0.2))
+        shift = int(round(tau / dt))
+        delayed = np.concatenate([np.zeros(shift), ref[:-shift]])
+        assert np.max(np.abs(m[:, col] - delayed)) <= 0.01 * np.max(np.abs(ref))
+
+
 def test_one_big_step_equals_many_small_steps(quiet):
     a, b = Plant(quiet), Plant(quiet)
     a.settle(1.0, 0.9)
@@ -349,3 +369,18 @@ def test_plant_time_does_not_drift_with_small_steps(quiet):
     for _ in range(100_000):
         p._advance_time(0.01)  # the time bookkeeping only; t = t_base + n*h
     assert p.t == pytest.approx(1000.0, abs=1e-9)
+
+
+def test_summary_numbers_agree_with_the_model(cfg):
+    from shsts_rt.plant import plant_summary
+
+    s = plant_summary(cfg)
+    v = ValveFlow(cfg.air)
+    q_sub = s["air"]["subsonic_above_kg_s"]
+    assert q_sub == pytest.approx(1.3207, abs=1e-3)
+    ks3 = k_s3(cfg.air)
+    below, above = v.inverse(q_sub - 0.01), v.inverse(q_sub + 0.05)
+    assert v(below) == pytest.approx(ks3 * below, rel=1e-6)  # choked: eq 9 == eq 10
+    assert v(above) < ks3 * above * (1 - 1e-4)  # subsonic: the back-pressure bites
+    assert s["fuel"]["volts_for_lpm"]["1.0"] * s["fuel"]["static_gain_lpm_per_v"] == pytest.approx(1.0)
+    assert s["air"]["stroke_mm_for_kg_s"]["1.0"] == pytest.approx(1e3 * v.inverse(1.0))

@@ -9,7 +9,8 @@ initial: {fuel_lpm: 1.0, air_kg_s: 0.8}
 setpoints:
   - {t_s: 0, fuel_lpm: 1.0, air_kg_s: 0.8, afr: 14.7}
   - {t_s: 10, air_kg_s: 1.0}
-plant: {sensors.noise: true}
+plant: {sensors.noise: true}   # the experiment: flowmeter noise and quantisation (config/plant.yaml)
+metrics: {step_signal: noise_free_reading}   # overshoot/settling without the noise; band and sse on the raw reading
 plot: {layout: flows, channels: [air]}
 checks:
   - {metric: air.overshoot_pct, max: 1.0}

@@ -4,6 +4,8 @@ figure: "Fig. 4"
 title: "fuel flow step 0 -> 1 L/min with a1 +20 % and -20 %, controller unchanged"
 duration_s: 100
 seed: 4
+# The paper's Figs 3-8 are noise-free Matlab simulations: exact flowmeter readings (no noise, no quantisation).
+plant: {sensors.noise: false, sensors.fuel_quantum_lpm: 0.0, sensors.air_quantum_kg_s: 0.0}
 initial: {fuel_lpm: 0.0, air_kg_s: 1.0}
 setpoints:
   - {t_s: 0, fuel_lpm: 1.0, air_kg_s: 1.0, afr: 14.7}

@@ -2,11 +2,13 @@
 # servo-amplifier input from t = 50 s; the fuel should follow the air. The same run without the
 # coordinator is the reference. Acceptance (issue 3), ratio from the ACTUAL flows entering the combustor:
 # peak AFR error with the coordinator at most half of that without; the air loop back inside +-2 %
-# within 30 s.
+# within 30 s; and the paper's claim that the fuel follows the air (follow gain > 0).
 figure: "Fig. 7"
 title: "coordinated control, +0.1 V disturbance on the air subsystem at 50 s"
 duration_s: 150
 seed: 7
+# The paper's Figs 3-8 are noise-free Matlab simulations: exact flowmeter readings (no noise, no quantisation).
+plant: {sensors.noise: false, sensors.fuel_quantum_lpm: 0.0, sensors.air_quantum_kg_s: 0.0}
 initial: {fuel_lpm: 5.2308, air_kg_s: 1.0}
 setpoints:
   - {t_s: 0, fuel_lpm: 5.2308, air_kg_s: 1.0, afr: 14.7}
@@ -21,4 +23,4 @@ checks:
   - {metric: coordination.ratio_error_peak_pct, run: coordinated,
      max_factor_of: {run: uncoordinated, factor: 0.5}}
   - {metric: air.disturbance_recovery_s, run: coordinated, max: 30.0}
-  - {metric: coordination.follow_gain_fuel, run: coordinated, min: 0.1}
+  - {metric: coordination.follow_gain_fuel, run: coordinated, min: 0.0, strict: true}

@@ -10,8 +10,16 @@ from .api import ControlOutput, InputError, Measurements, RigController, Setpoin
 from .config import CONTROLLER_NAMES, ControlConfig, build_control_config, load_control_config
 
 __all__ = [
-    "CONTROLLER_NAMES", "ControlConfig", "ControlOutput", "InputError", "Measurements", "RigController",
-    "Setpoints", "build_control_config", "build_controller", "load_control_config",
+    "CONTROLLER_NAMES",
+    "ControlConfig",
+    "ControlOutput",
+    "InputError",
+    "Measurements",
+    "RigController",
+    "Setpoints",
+    "build_control_config",
+    "build_controller",
+    "load_control_config",
 ]
 
 
@@ -24,11 +32,21 @@ def build_controller(cfg: ControlConfig | None = None, name: str | None = None) 
     name = cfg.default if name is None else name
     dt = cfg.period_s
     if name == "nsmpc":
-        return RigLoop(name, cfg, NsmpcChannel("fuel", cfg.fuel, dt), NsmpcChannel("air", cfg.air, dt),
-                       coordinated=cfg.coordinator.enabled)
+        return RigLoop(
+            name,
+            cfg,
+            NsmpcChannel("fuel", cfg.fuel, dt),
+            NsmpcChannel("air", cfg.air, dt),
+            coordinated=cfg.coordinator.enabled,
+        )
     if name == "nsmpc_nopred":
-        return RigLoop(name, cfg, NsmpcChannel("fuel", cfg.fuel, dt, predictor="none"),
-                       NsmpcChannel("air", cfg.air, dt, predictor="none"), coordinated=cfg.coordinator.enabled)
+        return RigLoop(
+            name,
+            cfg,
+            NsmpcChannel("fuel", cfg.fuel, dt, predictor="none"),
+            NsmpcChannel("air", cfg.air, dt, predictor="none"),
+            coordinated=cfg.coordinator.enabled,
+        )
     if name in ("pi", "smith_pi"):
         f, a = pi_channels(cfg, smith=name == "smith_pi")
         return RigLoop(name, cfg, f, a, coordinated=False, feedforward=False)

@@ -16,8 +16,10 @@ SIMC rules (plant-and-control-notes.md sec. 5), tau_c = tau_c_factor x theta:
                        tau_I = min(tau1, 4 (tau_c + theta))
   integrating + delay  k' e^{-theta s}/s:           K_c = 1 / (k' (tau_c + theta)), tau_I = 4 (tau_c + theta)
 theta = delay + T/2 (zero-order hold) + the lags that are not the dominant one (lag model: every lag but
-the largest; integrating model: every lag). PI in velocity form: clamping the output is then its own
-anti-windup, and (re)starting from the actuator's value is bumpless.
+the largest; integrating model: every lag). tau_c is floored at one sample T: SIMC's continuous-time rule
+does not hold for a closed loop faster than the sampling (with the Smith predictor theta is only ~0.5 s,
+and tau_c = 0.5 s at T = 1 s gave 25 % overshoot on the fuel step). PI in velocity form: clamping the
+output is then its own anti-windup, and (re)starting from the actuator's value is bumpless.
 """
 
 from __future__ import annotations
@@ -27,17 +29,19 @@ from .nsmpc import ReferenceTrajectory
 from .predictor import make_predictor
 
 
-def simc_pi(model: ModelConfig, dt: float, tau_c_factor: float = 1.0, predicted: bool = False) -> tuple[float, float]:
+def simc_pi(
+    model: ModelConfig, dt: float, tau_c_factor: float = 1.0, predicted: bool = False
+) -> tuple[float, float]:
     """(K_c, tau_I) by SIMC. ``predicted``: the delay is compensated by a Smith predictor."""
     lags = sorted((t for t in model.time_constants_s if t > 0), reverse=True)
     delay = 0.0 if predicted else model.delay_s
     if model.kind == "integrating":
         theta = delay + dt / 2 + sum(lags)
-        tau_c = tau_c_factor * theta
+        tau_c = max(tau_c_factor * theta, dt)
         return 1.0 / (model.gain * (tau_c + theta)), 4.0 * (tau_c + theta)
     tau1 = lags[0] if lags else 0.0
     theta = delay + dt / 2 + sum(lags[1:])
-    tau_c = tau_c_factor * theta
+    tau_c = max(tau_c_factor * theta, dt)
     kc = tau1 / (model.gain * (tau_c + theta)) if tau1 > 0 else 0.0
     tau_i = min(tau1, 4.0 * (tau_c + theta)) if tau1 > 0 else 0.0
     if kc == 0.0:  # a pure gain: integral-only control, K_I = 1 / (k (tau_c + theta))
@@ -48,13 +52,27 @@ def simc_pi(model: ModelConfig, dt: float, tau_c_factor: float = 1.0, predicted:
 class PiChannel:
     """Velocity-form PI on the measurement or on the model prediction."""
 
-    def __init__(self, name: str, cfg: ChannelConfig, dt: float, smith: bool, tau_c_factor: float,
-                 ref_tau_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        name: str,
+        cfg: ChannelConfig,
+        dt: float,
+        smith: bool,
+        tau_c_factor: float,
+        ref_tau_s: float = 0.0,
+    ) -> None:
         self.name = name
         self.cfg = cfg
         p = cfg.predictor
-        self.predictor = make_predictor("model" if smith else "none", cfg.model, dt, p.ar_coeffs,
-                                        p.ar_horizon, p.trend_gain, p.trend_filter)
+        self.predictor = make_predictor(
+            "model" if smith else "none",
+            cfg.model,
+            dt,
+            p.ar_coeffs,
+            p.ar_horizon,
+            p.trend_gain,
+            p.trend_filter,
+        )
         kc, tau_i = simc_pi(cfg.model, dt, tau_c_factor, predicted=smith)
         self.kc = kc
         self.ki = -tau_i if tau_i < 0 else (kc / tau_i if tau_i > 0 else 0.0)  # integral gain, V/(unit s)
@@ -65,10 +83,7 @@ class PiChannel:
         self.e = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
-        if hasattr(self.predictor, "steady_state"):
-            self.predictor.reset(y, u)  # type: ignore[call-arg]
-        else:
-            self.predictor.reset(y)
+        self.predictor.reset(y, u)
         self.traj.reset(y if self.traj.tau_s > 0 else sp)
         self.y_hat = y
         self.e_prev = None
@@ -81,8 +96,9 @@ class PiChannel:
     def reference(self, sp: float, dt: float) -> float:
         return self.traj.step(sp, dt)
 
-    def control(self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True,
-                ref_rate: float = 0.0) -> float:
+    def control(
+        self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
+    ) -> float:
         e = ref - self.y_hat
         self.e = e
         de = 0.0 if self.e_prev is None else e - self.e_prev
@@ -96,13 +112,20 @@ class PiChannel:
         self.u = u  # velocity form: the next increment starts from what was applied
 
     def components(self) -> dict[str, float]:
-        c = {"pred": self.y_hat, "ref": self.traj.r if self.traj.r is not None else 0.0, "e": self.e,
-             "kc": self.kc, "ki": self.ki}
+        c = {
+            "pred": self.y_hat,
+            "ref": self.traj.r if self.traj.r is not None else 0.0,
+            "e": self.e,
+            "kc": self.kc,
+            "ki": self.ki,
+        }
         c.update(self.predictor.components())
         return c
 
 
 def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
     b = cfg.baselines
-    return (PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor),
-            PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, b.air_ref_tau_s))
+    return (
+        PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor),
+        PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, b.air_ref_tau_s),
+    )

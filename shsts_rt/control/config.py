@@ -127,7 +127,9 @@ class RbfConfig:
     e_scale: float = field(default=1.0, metadata=rng(gt=0))
     s_clip: float = field(default=3.0, metadata=rng(gt=0))
     w_max: float = field(default=20.0, metadata=rng(gt=0))
-    leak: float = field(default=0.5, metadata=rng(ge=0, le=1))  # share of the weights moved into u_bias per tick
+    leak: float = field(
+        default=0.5, metadata=rng(ge=0, le=1)
+    )  # share of the weights moved into u_bias per tick
     sign: Literal[1, -1] = 1
 
     def check(self) -> list[tuple[str, str]]:
@@ -207,16 +209,24 @@ class CoordinatorConfig:
 
     enabled: bool = True
     fuzzy: bool = True  # False: fixed gains kp0/ki0 (the ablation)
-    kp0_fuel: float = field(default=4.0, metadata=rng(ge=0, le=100))
-    ki0_fuel: float = field(default=0.2, metadata=rng(ge=0, le=100))
+    kp0_fuel: float = field(default=1.0, metadata=rng(ge=0, le=100))
+    ki0_fuel: float = field(default=0.0, metadata=rng(ge=0, le=100))
     kp0_air: float = field(default=0.5, metadata=rng(ge=0, le=100))
-    ki0_air: float = field(default=0.05, metadata=rng(ge=0, le=100))
+    ki0_air: float = field(default=0.0, metadata=rng(ge=0, le=100))
     dkp_fuel: float = field(default=0.02, metadata=rng(ge=0))  # paper: fuel Delta-K_p on (-0.02, 0.02)
     dki_fuel: float = field(default=0.05, metadata=rng(ge=0))  # paper: fuel Delta-K_I on (-0.05, 0.05)
     dkp_air: float = field(default=0.05, metadata=rng(ge=0))  # paper: air Delta-K_p on (-0.05, 0.05)
     dki_air: float = field(default=0.01, metadata=rng(ge=0))  # paper: air Delta-K_I on (-0.01, 0.01)
     e_range: float = field(default=0.1, metadata=rng(gt=0))  # e_sync that maps to E = 1
     ec_range: float = field(default=0.05, metadata=rng(gt=0))  # per second, maps to EC = 1
+    hold_after_change_s: float = field(
+        default=20.0, metadata=rng(ge=0, le=3600)
+    )  # off after a setpoint change
+    follow: Literal["own", "total"] = (
+        "own"  # what the fuel follows: the air's own upset or its total deviation
+    )
+    self_weight: float = field(default=0.0, metadata=rng(ge=0, le=1))  # weight of own_i in the P terms
+    lead_s: float = field(default=0.0, metadata=rng(ge=0, le=10))  # extrapolate the deviations this far
     max_corr: float = field(default=0.15, metadata=rng(ge=0, le=1))  # |correction| / setpoint bound
     grid_points: int = field(default=201, metadata=rng(ge=21, le=5001))  # defuzzification grid
 

@@ -13,8 +13,11 @@ the measured air; on a decrease the fuel follows at once and the air waits for t
 
 The fuel *command* guard (``rich_cmd_guard``): the selects bound references, not the loop's own
 transients, so the fuel command is also capped where the model says the fuel flow one period ahead would
-exceed A / R_min: u_max = u_prev + (A/R_min - y_hat_fuel) / gain_fuel, with y_hat_fuel the channel's best
-estimate of the actual fuel flow now. Every select that acts is reported by name in ``limited``.
+exceed A / R_min: u_max = u_prev + (A/R_min - y_hat_fuel) / gain_fuel, with y_hat_fuel a model-based
+(Smith-form) estimate of the actual fuel flow now that the rig loop keeps for the guard alone, so a
+controller without a predictor does not weaken it; A is the smaller of the reading and the guard's own
+estimate of the actual air flow (a falling air flow is seen before the 1 s-late reading shows it). Both
+substitutions only ever tighten a limit. Every select that acts is reported by name in ``limited``.
 """
 
 from __future__ import annotations
@@ -39,8 +42,13 @@ def slew(u: float, u_prev: float, rate: float, dt: float) -> float:
     return clamp(u, u_prev - rate * dt, u_prev + rate * dt)
 
 
-def cross_limit(cfg: EnvelopeConfig, fuel_demand_lpm: float, air_demand_kg_s: float,
-                fuel_meas_lpm: float, air_meas_kg_s: float) -> tuple[float, float, list[str]]:
+def cross_limit(
+    cfg: EnvelopeConfig,
+    fuel_demand_lpm: float,
+    air_demand_kg_s: float,
+    fuel_meas_lpm: float,
+    air_meas_kg_s: float,
+) -> tuple[float, float, list[str]]:
     """(fuel_ref L/min, air_ref kg/s, names of the selects that acted)."""
     rho = cfg.fuel_density_kg_per_l
     acted: list[str] = []
@@ -68,8 +76,9 @@ def cross_limit(cfg: EnvelopeConfig, fuel_demand_lpm: float, air_demand_kg_s: fl
     return fuel, air, acted
 
 
-def fuel_cmd_cap(cfg: EnvelopeConfig, u_prev: float, fuel_hat_lpm: float, air_meas_kg_s: float,
-                 gain_lpm_per_v: float) -> float:
+def fuel_cmd_cap(
+    cfg: EnvelopeConfig, u_prev: float, fuel_hat_lpm: float, air_meas_kg_s: float, gain_lpm_per_v: float
+) -> float:
     """Highest fuel command (V) whose predicted flow stays within measured air / afr_min."""
     fuel_hi = kg_s_to_lpm(max(air_meas_kg_s, 0.0) / cfg.afr_min, cfg.fuel_density_kg_per_l)
     return u_prev + (fuel_hi - fuel_hat_lpm) / gain_lpm_per_v

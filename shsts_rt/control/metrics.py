@@ -21,17 +21,23 @@ def _window(t: np.ndarray, t0: float, t1: float | None = None) -> np.ndarray:
     return m
 
 
-def iae(t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0) -> float:
+def iae(
+    t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0
+) -> float:
     m = _window(t, t0, t1)
     return float(np.sum(np.abs(r[m] - y[m])) * T)
 
 
-def ise(t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0) -> float:
+def ise(
+    t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0
+) -> float:
     m = _window(t, t0, t1)
     return float(np.sum((r[m] - y[m]) ** 2) * T)
 
 
-def itae(t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0) -> float:
+def itae(
+    t: np.ndarray, r: np.ndarray, y: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0
+) -> float:
     m = _window(t, t0, t1)
     return float(np.sum((t[m] - t0) * np.abs(r[m] - y[m])) * T)
 
@@ -41,8 +47,9 @@ def final_value(t: np.ndarray, y: np.ndarray, window_s: float = 10.0) -> float:
     return float(np.mean(y[t >= t[-1] - window_s + 1e-9]))
 
 
-def overshoot_pct(t: np.ndarray, y: np.ndarray, y0: float, y_final: float, t0: float = 0.0,
-                  t1: float | None = None) -> float:
+def overshoot_pct(
+    t: np.ndarray, y: np.ndarray, y0: float, y_final: float, t0: float = 0.0, t1: float | None = None
+) -> float:
     """Peak beyond y_final in the step's direction, % of |y_final - y0| (0 if none)."""
     dr = y_final - y0
     if dr == 0:
@@ -52,8 +59,9 @@ def overshoot_pct(t: np.ndarray, y: np.ndarray, y0: float, y_final: float, t0: f
     return float(max(0.0, (peak - y_final) * np.sign(dr) / abs(dr) * 100.0))
 
 
-def settling_time(t: np.ndarray, y: np.ndarray, y_final: float, band: float, t0: float = 0.0,
-                  t1: float | None = None) -> float:
+def settling_time(
+    t: np.ndarray, y: np.ndarray, y_final: float, band: float, t0: float = 0.0, t1: float | None = None
+) -> float:
     """Seconds from t0 to the last sample outside |y - y_final| <= band (0 if never outside).
 
     Returns inf if the last sample of the window is still outside the band."""
@@ -77,8 +85,9 @@ def total_variation(u: np.ndarray) -> float:
     return float(np.sum(np.abs(np.diff(u))))
 
 
-def ratio_error(fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr: float | np.ndarray,
-                density_kg_per_l: float = 0.78) -> np.ndarray:
+def ratio_error(
+    fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr: float | np.ndarray, density_kg_per_l: float = 0.78
+) -> np.ndarray:
     """(air / fuel mass flow - AFR) / AFR per sample (nan where there is no fuel)."""
     fuel_kg = np.asarray(fuel_lpm) * density_kg_per_l / 60.0
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -91,14 +100,17 @@ def ratio_error_peak_pct(t: np.ndarray, err: np.ndarray, t0: float = 0.0, t1: fl
     return float(np.nanmax(np.abs(err[m])) * 100.0)
 
 
-def ratio_error_iae(t: np.ndarray, err: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0) -> float:
+def ratio_error_iae(
+    t: np.ndarray, err: np.ndarray, t0: float = 0.0, t1: float | None = None, T: float = 1.0
+) -> float:
     """Integral of |ratio error|, % s."""
     m = _window(t, t0, t1)
     return float(np.nansum(np.abs(err[m])) * 100.0 * T)
 
 
-def rich_time_s(fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr_min: float, density_kg_per_l: float = 0.78,
-                T: float = 1.0) -> float:
+def rich_time_s(
+    fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr_min: float, density_kg_per_l: float = 0.78, T: float = 1.0
+) -> float:
     """Seconds with the actual AFR below afr_min."""
     fuel_kg = np.asarray(fuel_lpm) * density_kg_per_l / 60.0
     rich = (fuel_kg > 0) & (np.asarray(air_kg_s) < afr_min * fuel_kg)
@@ -118,8 +130,9 @@ def steady_state_band(t: np.ndarray, r: np.ndarray, y: np.ndarray, window_s: flo
     return float(np.max(np.abs(r[m] - y[m])))
 
 
-def follow_gain(t: np.ndarray, follower: np.ndarray, leader: np.ndarray, t0: float = 0.0,
-                t1: float | None = None) -> float:
+def follow_gain(
+    t: np.ndarray, follower: np.ndarray, leader: np.ndarray, t0: float = 0.0, t1: float | None = None
+) -> float:
     """How much one flow follows the other's deviation: sum(a f) / sum(f^2) over [t0, t1).
 
     ``leader`` and ``follower`` are deviations from their setpoints, each normalised by its setpoint

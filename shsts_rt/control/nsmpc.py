@@ -9,32 +9,57 @@ One tick of :class:`RigLoop` (all controllers share it; only the channel laws di
    through each channel's reference trajectory r_i
 4. coordinate (coordinated mode only, see below): relative corrections corr_f, corr_a of the references
 5. envelope: cross-limiting selects on the references with the *measured* flows
-6. control: each channel's law -> command; fuel also gets the static feed-forward (ref - r)/gain of its
-   correction, so following the air does not wait for the loop's integral action
+6. control, fuel first: each channel's law -> command, plus the feed-forward of the coordinator's
+   correction (fuel: static inverse (ref - r)/gain; air: a one-period velocity pulse), so following
+   does not wait for the loops' integral action; the air correction is computed after the fuel command
+   (the air follows the fuel deviation expected over the next period)
 7. limits: slew, range, rich-command guard; each that acts is named in ``limited``
 8. the channels are told the applied commands (anti-windup, bumpless)
 
 Coordinated mode (decision; the paper does not say how two operator setpoints and a ratio combine): the
-coordinator runs when both setpoints are positive and their ratio is the target AFR within
-``ratio_tolerance`` (the paper's 0.068 kg/s = 5.23 L/min and 1.0 kg/s at 14.7). Each channel then tracks
-its own setpoint and the coordinator corrects both references so each flow follows the other's upset.
+coordinator runs when both setpoints are positive, their ratio is the target AFR within
+``RATIO_TOLERANCE`` and the setpoints have not changed for ``coordinator.hold_after_change_s`` (the
+paper's 0.068 kg/s = 5.23 L/min and 1.0 kg/s at 14.7). Each channel then tracks its own setpoint and
+the coordinator corrects both references so each flow follows the other's upset.
 With setpoints not in the ratio (a single-channel test, light-off) there is no ratio to hold: the channels
-run independently, always inside the envelope.
+run independently, always inside the envelope. During a setpoint change each loop's tracking error
+would look like an upset to the coordinator, which then fought the change (measured: a ratio-consistent
+step 4 -> 5.23 L/min with the coordinator on at once dipped both flows and spent 1 s rich); there the
+cross-limiting selects govern the ratio ("air leads on increase, fuel leads on decrease").
 """
 
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, Protocol
+
+import numpy as np
 
 from .api import ControlOutput, InputError, Measurements, Setpoints, require_finite
 from .config import ChannelConfig, ControlConfig
 from .coupling import FuzzyPiCoordinator
 from .limits import clamp, cross_limit, fuel_cmd_cap, lpm_to_kg_s
-from .predictor import make_predictor
+from .predictor import ArPredictor, ModelPredictor, NoPredictor, discrete_model, make_predictor
 from .rbf_smc import RbfSlidingMode
 
+MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
+
+
+class ChannelLaw(Protocol):
+    """What RigLoop needs from a channel (NsmpcChannel, baselines.PiChannel)."""
+
+    traj: ReferenceTrajectory
+    predictor: ArPredictor | ModelPredictor | NoPredictor
+
+    def reset(self, y: float, u: float, sp: float) -> None: ...
+    def predict(self, y: float, u_prev: float) -> float: ...
+    def reference(self, sp: float, dt: float) -> float: ...
+    def control(
+        self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
+    ) -> float: ...
+    def track(self, u: float) -> None: ...
+    def components(self) -> dict[str, float]: ...
 
 
 class ReferenceTrajectory:
@@ -71,8 +96,9 @@ class NsmpcChannel:
         self.name = name
         self.cfg = cfg
         p = cfg.predictor
-        self.predictor = make_predictor(predictor or p.kind, cfg.model, dt, p.ar_coeffs, p.ar_horizon,
-                                        p.trend_gain, p.trend_filter)
+        self.predictor = make_predictor(
+            predictor or p.kind, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter
+        )
         self.law = RbfSlidingMode(cfg.rbf)
         self.traj = ReferenceTrajectory(cfg.ref_tau_s)
         self.y_hat = 0.0
@@ -80,7 +106,7 @@ class NsmpcChannel:
         self.u = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
-        self.predictor.reset(y, u) if hasattr(self.predictor, "steady_state") else self.predictor.reset(y)
+        self.predictor.reset(y, u)
         self.law.reset(u)
         self.traj.reset(y if self.cfg.ref_tau_s > 0 else sp)
         self.y_hat = y
@@ -94,8 +120,9 @@ class NsmpcChannel:
     def reference(self, sp: float, dt: float) -> float:
         return self.traj.step(sp, dt)
 
-    def control(self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True,
-                ref_rate: float = 0.0) -> float:
+    def control(
+        self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
+    ) -> float:
         """RBF-SMC on e = (ref - y_hat)/e_scale, de = (ref_rate - dy_hat/dt)/e_scale."""
         sc = self.cfg.rbf.e_scale
         dy = 0.0 if self.y_hat_prev is None else (self.y_hat - self.y_hat_prev) / dt
@@ -118,9 +145,16 @@ class NsmpcChannel:
 class RigLoop:
     """Both channels, the coordinator and the envelope: a RigController (api.py)."""
 
-    def __init__(self, name: str, cfg: ControlConfig, fuel: object, air: object,
-                 coordinated: bool = True, mode: Literal["independent", "ratio"] = "independent",
-                 feedforward: bool = True) -> None:
+    def __init__(
+        self,
+        name: str,
+        cfg: ControlConfig,
+        fuel: ChannelLaw,
+        air: ChannelLaw,
+        coordinated: bool = True,
+        mode: Literal["independent", "ratio"] = "independent",
+        feedforward: bool = True,
+    ) -> None:
         self.name = name
         self.cfg = cfg
         self.fuel = fuel
@@ -133,6 +167,20 @@ class RigLoop:
         self.corr = (0.0, 0.0)
         self.ff = {"fuel": 0.0, "air": 0.0}  # feed-forward share of the last command, V
         self._env_acted = False
+        self._dev_prev: tuple[float, float] | None = None
+        self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._sp_last: tuple[float, float, float] | None = None
+        self._sp_age_s = 0.0
+        self._shift_model = {
+            ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
+        }
+        self._reset_shift_models()
+        # the rich-command guard keeps its own fuel estimator (Smith form), independent of the law's
+        # predictor: a controller without one (nsmpc_nopred, pi) must not weaken the guard
+        self._guard = ModelPredictor(cfg.fuel.model, cfg.period_s)
+        self._guard_air = ModelPredictor(cfg.air.model, cfg.period_s, trend_gain=1.0, trend_filter=0.6)
+        self._guard_hat = 0.0
+        self._guard_air_hat = 0.0
         self.initialised = False
         self.coord_on = False
 
@@ -141,8 +189,8 @@ class RigLoop:
         self._check(sp, meas, 1.0)
         require_finite(fuel_cmd_v=fuel_cmd_v, air_cmd_v=air_cmd_v)
         fd, ad = self._demands(sp)
-        self.fuel.reset(meas.fuel_lpm, fuel_cmd_v, fd)  # type: ignore[attr-defined]
-        self.air.reset(meas.air_kg_s, air_cmd_v, ad)  # type: ignore[attr-defined]
+        self.fuel.reset(meas.fuel_lpm, fuel_cmd_v, fd)
+        self.air.reset(meas.air_kg_s, air_cmd_v, ad)
         if self.coordinator is not None:
             self.coordinator.reset()
         self.u_prev = {"fuel": float(fuel_cmd_v), "air": float(air_cmd_v)}
@@ -150,6 +198,15 @@ class RigLoop:
         self.corr = (0.0, 0.0)
         self.ff = {"fuel": 0.0, "air": 0.0}
         self._env_acted = False
+        self._dev_prev = None
+        self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
+        self._sp_age_s = 0.0
+        self._reset_shift_models()
+        self._guard.reset(meas.fuel_lpm, fuel_cmd_v)
+        self._guard_air.reset(meas.air_kg_s, air_cmd_v)
+        self._guard_hat = meas.fuel_lpm
+        self._guard_air_hat = meas.air_kg_s
         self.initialised = True
 
     def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -160,10 +217,20 @@ class RigLoop:
                 self.u_prev[ch] = float(u)
                 self.last_out[ch] = float(u)
 
+    def _reset_shift_models(self) -> None:
+        self._shift_x = {ch: np.zeros(len(m[1])) for ch, m in self._shift_model.items()}
+        self._realised = {"fuel": 0.0, "air": 0.0}  # flow moved by the coordination feed-forward so far
+
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
-        require_finite(fuel_lpm_setpoint=sp.fuel_lpm, air_kg_s_setpoint=sp.air_kg_s, afr=sp.afr,
-                       fuel_lpm_measured=meas.fuel_lpm, air_kg_s_measured=meas.air_kg_s, dt=dt)
+        require_finite(
+            fuel_lpm_setpoint=sp.fuel_lpm,
+            air_kg_s_setpoint=sp.air_kg_s,
+            afr=sp.afr,
+            fuel_lpm_measured=meas.fuel_lpm,
+            air_kg_s_measured=meas.air_kg_s,
+            dt=dt,
+        )
         if sp.fuel_lpm < 0 or sp.air_kg_s < 0:
             raise InputError(f"setpoints must be >= 0, got fuel {sp.fuel_lpm} L/min, air {sp.air_kg_s} kg/s")
         if sp.afr <= 0:
@@ -176,14 +243,96 @@ class RigLoop:
             return sp.fuel_lpm, lpm_to_kg_s(sp.fuel_lpm, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr
         return sp.fuel_lpm, sp.air_kg_s
 
-    def _coordinated(self, sp: Setpoints, fd: float, ad: float) -> bool:
-        if self.coordinator is None or fd <= 0 or ad <= 0:
+    def _coordinated(self, sp: Setpoints, fd: float, ad: float, dt: float) -> bool:
+        key = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
+        if key != self._sp_last:
+            self._sp_last = key
+            self._sp_age_s = 0.0
+        else:
+            self._sp_age_s += dt
+        if self._sp_age_s < self.cfg.coordinator.hold_after_change_s:
+            return False  # a setpoint transient is the envelope's business
+        if self.coordinator is None or fd < MIN_FLOW or ad < MIN_FLOW:
+            return False
+        rf, ra = self.fuel.traj.r, self.air.traj.r
+        if rf is None or ra is None or rf < MIN_FLOW or ra < MIN_FLOW:
             return False
         ratio = ad / (lpm_to_kg_s(fd, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr)
         return abs(ratio - 1.0) <= RATIO_TOLERANCE
 
-    def step(self, sp: Setpoints, meas: Measurements, dt: float,
-             manual: dict[str, float] | None = None) -> ControlOutput:
+    def _command(
+        self,
+        ch: str,
+        obj: ChannelLaw,
+        ref: float,
+        base_ref: float,
+        rate_ref: float,
+        y_hat: float,
+        meas: Measurements,
+        dt: float,
+        manual: dict[str, float],
+        limited: list[str],
+        coord_shift: float = 0.0,
+    ) -> float:
+        """One channel's command: law (+ feed-forward) inside slew, range and the rich-command guard."""
+        ccfg: ChannelConfig = getattr(self.cfg, ch)
+        env = self.cfg.envelope
+        u_prev = self.u_prev[ch]
+        lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
+        hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
+        cap_hi = hi
+        if ch == "fuel" and env.rich_cmd_guard:
+            # the guard's own model-based estimate of the actual fuel flow, whatever the law's predictor
+            air_lo = min(meas.air_kg_s, self._guard_air_hat)  # the smaller air: only ever tightens the cap
+            cap = fuel_cmd_cap(env, u_prev, self._guard_hat, air_lo, ccfg.model.gain)
+            cap_hi = max(lo, min(hi, cap))
+        if ch in manual:
+            u = float(manual[ch])
+            self.ff[ch] = 0.0
+            obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)
+            limited.append(f"{ch}.manual")
+        else:
+            ff = 0.0
+            law_ref = ref
+            if self.feedforward and ccfg.model.kind == "lag":
+                ff = (ref - base_ref) / ccfg.model.gain  # static inverse of the coordinator/envelope shift
+            elif self.feedforward:
+                # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
+                # pulse that moves the flow by this tick's change of the coordinator's shift (not the
+                # envelope's: its selects use readings up to 3 s old and must not be chased that hard)
+                step_shift = coord_shift - self._shift_prev[ch]
+                ff = (rate_ref + step_shift / dt) / ccfg.model.gain
+                self._shift_prev[ch] = coord_shift
+                law_ref = (
+                    ref - step_shift
+                )  # the pulse moves the flow by step_shift; the law follows a tick later
+            # the law works on the command without the feed-forward (its bias absorbs the difference)
+            u = obj.control(law_ref, dt, lo - ff, cap_hi - ff, ref_rate=rate_ref) + ff
+            if u > cap_hi:
+                limited.append(
+                    "env.fuel_cmd" if cap_hi < hi else f"{ch}.rate" if hi < ccfg.u_max_v else f"{ch}.range"
+                )
+            elif u < lo:
+                limited.append(f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range")
+            u = clamp(u, lo, cap_hi)
+            self.ff[ch] = ff
+            # the coordination part of the feed-forward drives the shift model (see _realised)
+            ff_coord = ff - (
+                rate_ref / ccfg.model.gain
+                if ccfg.model.kind == "integrating"
+                else (ref - base_ref - coord_shift) / ccfg.model.gain
+            )
+            Ad, Bd, C = self._shift_model[ch]
+            self._shift_x[ch] = Ad @ self._shift_x[ch] + Bd * ff_coord
+            self._realised[ch] = float(C @ self._shift_x[ch])
+        obj.track(u - self.ff[ch])
+        self.u_prev[ch] = u
+        self.last_out[ch] = u
+        return u
+
+    def step(
+        self, sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
+    ) -> ControlOutput:
         self._check(sp, meas, dt)
         manual = dict(manual or {})
         for ch, v in manual.items():
@@ -197,79 +346,98 @@ class RigLoop:
         limited: list[str] = []
 
         # 2 predict (with the command applied over the last period)
-        f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])  # type: ignore[attr-defined]
-        a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])  # type: ignore[attr-defined]
+        f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
+        self._guard_hat = self._guard.update(meas.fuel_lpm, self.u_prev["fuel"])
+        self._guard_air_hat = self._guard_air.update(meas.air_kg_s, self.u_prev["air"])
+        a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])
 
         # 3 demands and reference trajectories
         fd, ad = self._demands(sp)
-        fr = fuel.reference(fd, dt)  # type: ignore[attr-defined]
-        ar = air.reference(ad, dt)  # type: ignore[attr-defined]
+        fr = fuel.reference(fd, dt)
+        ar = air.reference(ad, dt)
 
-        # 4 coordinator: deviations of the predicted flows from the references the loops were tracking
+        # 4 coordinator (coordinated mode): e_sync, fuzzy gains, integral
+        co = self.coordinator
+        self.coord_on = self._coordinated(sp, fd, ad, dt) and not manual
         corr_f = corr_a = 0.0
-        self.coord_on = self._coordinated(sp, fd, ad) and not manual
-        if self.coordinator is not None:
-            if self.coord_on:
-                pf, pa = self.corr
-                corr_f, corr_a = self.coordinator.step(
-                    f_hat - fr * pf, a_hat - ar * pa, fr, ar, dt, freeze=self._env_acted)
-            else:
-                self.coordinator.reset()
+        dev_a_lead = 0.0
+        if co is not None and self.coord_on:
+            dev_f, dev_a = f_hat / fr - 1.0, a_hat / ar - 1.0
+            if self.cfg.coordinator.follow == "own":
+                # the air's own upset: its deviation minus what the coordinator's shifts have moved so far
+                # (a model of the channel driven by the coordination feed-forward alone)
+                dev_a = (a_hat - self._realised["air"]) / ar - 1.0
+            # lead: this tick's fuel command acts over the next period while the air keeps moving, so the
+            # fuel follows the air deviation extrapolated lead_s ahead from the prediction's last change
+            dev_a_lead = dev_a
+            if self._dev_prev is not None:
+                dev_a_lead = dev_a + self.cfg.coordinator.lead_s / dt * (dev_a - self._dev_prev[1])
+            self._dev_prev = (dev_f, dev_a)
+            co.begin(f_hat / fr - 1.0, a_hat / ar - 1.0 + dev_a_lead - dev_a, dt, freeze=self._env_acted)
+            corr_f = co.fuel_correction(dev_a_lead, (f_hat - self._realised["fuel"]) / fr - 1.0)
+        elif co is not None:
+            co.reset()
+            self._dev_prev = None
+
+        # 5 envelope on the fuel reference (measured air), 6-7 fuel command
+        f_ref, _, acted = cross_limit(env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, meas.air_kg_s)
+        acted_all = [a for a in acted if a.startswith("env.fuel")]
+        u_f_prev = self.u_prev["fuel"]
+        u_f = self._command(
+            "fuel", fuel, f_ref, fr, 0.0, f_hat, meas, dt, manual, limited, coord_shift=fr * corr_f
+        )
+
+        # the air follows the fuel deviation expected over the next period, after this fuel command
+        if co is not None and self.coord_on:
+            f_next = f_hat + fuel.predictor.next_delta(u_f)
+            # the fuel's *own* expected deviation (without the shift it was told to make to follow the air):
+            # following the total would close a loop air -> fuel -> air that amplifies every air upset
+            corr_a = co.air_correction(
+                f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
+            )
         self.corr = (corr_f, corr_a)
-        f_dem = fr * (1.0 + corr_f)
-        a_dem = ar * (1.0 + corr_a)
-
-        # 5 envelope (measured flows)
-        f_ref, a_ref, acted = cross_limit(env, f_dem, a_dem, meas.fuel_lpm, meas.air_kg_s)
-        limited += acted
-        self._env_acted = bool(acted)
-
-        # 6-7 control and limits
-        out: dict[str, float] = {}
-        for ch, obj, ref, rate_ref in (("fuel", fuel, f_ref, 0.0), ("air", air, a_ref, air.traj.rate)):  # type: ignore[attr-defined]
-            ccfg: ChannelConfig = getattr(self.cfg, ch)
-            u_prev = self.u_prev[ch]
-            lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
-            hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
-            if ch == "fuel" and env.rich_cmd_guard:
-                cap = fuel_cmd_cap(env, u_prev, f_hat, meas.air_kg_s, ccfg.model.gain)
-                cap_hi = max(lo, min(hi, cap))
-            else:
-                cap_hi = hi
-            if ch in manual:
-                u = float(manual[ch])
-                self.ff[ch] = 0.0
-                obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)  # type: ignore[attr-defined]
-                limited.append(f"{ch}.manual")
-            else:
-                ff = 0.0
-                if self.feedforward and ccfg.model.kind == "lag":
-                    ff = (ref - (fr if ch == "fuel" else ar)) / ccfg.model.gain  # static inverse of the shift
-                elif self.feedforward:
-                    ff = rate_ref / ccfg.model.gain  # integrating: the velocity the trajectory asks for
-                # the law works on the command without the feed-forward: its bias absorbs the change
-                u_law = obj.control(ref, dt, lo - ff, cap_hi - ff, ref_rate=rate_ref)  # type: ignore[attr-defined]
-                u = u_law + ff
-                if u > cap_hi:
-                    limited.append("env.fuel_cmd" if cap_hi < hi else
-                                   f"{ch}.rate" if hi < ccfg.u_max_v else f"{ch}.range")
-                elif u < lo:
-                    limited.append(f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range")
-                u = clamp(u, lo, cap_hi)
-                self.ff[ch] = ff
-            obj.track(u - self.ff[ch])  # type: ignore[attr-defined]
-            out[ch] = u
-            self.u_prev[ch] = u
-            self.last_out[ch] = u
+        # air floor: from the larger of the measured fuel and the guard's estimate of the actual fuel (the
+        # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner)
+        f_floor = max(meas.fuel_lpm, self._guard_hat)
+        _, a_ref, acted = cross_limit(env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s)
+        acted_all += [a for a in acted if a.startswith("env.air")]
+        u_a = self._command(
+            "air",
+            air,
+            a_ref,
+            ar,
+            air.traj.rate,
+            a_hat,
+            meas,
+            dt,
+            manual,
+            limited,
+            coord_shift=ar * corr_a,
+        )
+        # second pass of the rich-command guard, now that the air command is known: the fuel over the next
+        # period must stay within what the air *expected* over that period burns at afr_min
+        if env.rich_cmd_guard and "fuel" not in manual:
+            a_next = min(meas.air_kg_s, self._guard_air_hat) + self._guard_air.next_delta(u_a)
+            cap2 = fuel_cmd_cap(env, u_f_prev, self._guard_hat, a_next, self.cfg.fuel.model.gain)
+            lo_f = max(self.cfg.fuel.u_min_v, u_f_prev - self.cfg.fuel.rate_v_per_s * dt)
+            if u_f > max(lo_f, cap2):
+                u_f = max(lo_f, cap2)
+                limited.append("env.fuel_cmd")
+                fuel.track(u_f - self.ff["fuel"])
+                self.u_prev["fuel"] = self.last_out["fuel"] = u_f
+        limited[:0] = acted_all
+        self._env_acted = bool(acted_all)
+        out = {"fuel": u_f, "air": u_a}
 
         comps: dict[str, float] = {}
         for ch, obj in (("fuel", fuel), ("air", air)):
-            for k, v in obj.components().items():  # type: ignore[attr-defined]
+            for k, v in obj.components().items():
                 comps[f"{ch}.{k}"] = float(v)
-        co = self.coordinator.last if (self.coordinator is not None and self.coord_on) else {}
+        last = co.last if (co is not None and self.coord_on) else {}
         for k in ("e_sync", "kp_f", "ki_f", "kp_a", "ki_a", "fuel_corr", "air_corr"):
-            comps[f"coord.{k}"] = float(co.get(k, 0.0))
+            comps[f"coord.{k}"] = float(last.get(k, 0.0))
         comps["coord.on"] = 1.0 if self.coord_on else 0.0
+        comps["coord.dev_a_lead"] = dev_a_lead
         comps["env.fuel_sp"] = f_ref
         comps["env.air_sp"] = a_ref
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))

@@ -93,7 +93,7 @@ class ArPredictor:
         self.mean = float(mean)  # the fitted mean when the coefficients came from a de-meaned record
         self._hist: deque[float] = deque(maxlen=len(self.a))
 
-    def reset(self, y: float) -> None:
+    def reset(self, y: float, u: float = 0.0) -> None:
         """Steady history y(k-i) = y for all i (bumpless: the first prediction is y itself, up to the
         AR model's DC gain)."""
         self._hist.clear()
@@ -105,6 +105,9 @@ class ArPredictor:
         self._hist.appendleft(y - self.mean)
         return ar_predict(self.a, np.array(self._hist), self.d) + self.mean
 
+    def next_delta(self, u: float) -> float:
+        return 0.0  # no input model
+
     def components(self) -> dict[str, float]:
         return {"resid": 0.0, "trend": 0.0}
 
@@ -114,11 +117,14 @@ class NoPredictor:
 
     d = 0
 
-    def reset(self, y: float) -> None:
+    def reset(self, y: float, u: float = 0.0) -> None:
         pass
 
     def update(self, y: float, u_prev: float = 0.0) -> float:
         return y
+
+    def next_delta(self, u: float) -> float:
+        return 0.0
 
     def components(self) -> dict[str, float]:
         return {"resid": 0.0, "trend": 0.0}
@@ -180,6 +186,7 @@ class ModelPredictor:
         self._resid = 0.0
         self._trend = 0.0
         self._started = False
+        self._u_ss = 0.0
 
     def steady_state(self, y: float, u: float) -> None:
         """Model at rest with output y under constant input u. Lag: the states settle at u and the
@@ -220,12 +227,28 @@ class ModelPredictor:
         self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
         return ym_now + resid + self.trend_gain * self._trend * self.d
 
+    def next_delta(self, u: float) -> float:
+        """Model change of the output over the next period if u is applied now (y_hat(k+1) - y_hat(k))."""
+        u_in = u - self._u_ss if self.model.kind == "integrating" else u
+        return (
+            float(self.C @ (self.Ad @ self.x + self.Bd * u_in))
+            - float(self.C @ self.x)
+            + self.trend_gain * self._trend
+        )
+
     def components(self) -> dict[str, float]:
         return {"resid": self._resid, "trend": self._trend}
 
 
-def make_predictor(kind: str, model: ModelConfig, dt: float, ar_coeffs: tuple[float, ...], horizon: int,
-                   trend_gain: float, trend_filter: float) -> ArPredictor | ModelPredictor | NoPredictor:
+def make_predictor(
+    kind: str,
+    model: ModelConfig,
+    dt: float,
+    ar_coeffs: tuple[float, ...],
+    horizon: int,
+    trend_gain: float,
+    trend_filter: float,
+) -> ArPredictor | ModelPredictor | NoPredictor:
     if kind == "model":
         return ModelPredictor(model, dt, trend_gain, trend_filter)
     if kind == "levinson":

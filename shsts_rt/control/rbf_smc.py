@@ -48,8 +48,9 @@ def rbf_output(w: np.ndarray, h: np.ndarray) -> float:
     return float(np.dot(w, h))
 
 
-def weight_update(w: np.ndarray, w_prev: np.ndarray, s: float, h: np.ndarray, eta: float, alpha: float,
-                  sign: int = 1) -> np.ndarray:
+def weight_update(
+    w: np.ndarray, w_prev: np.ndarray, s: float, h: np.ndarray, eta: float, alpha: float, sign: int = 1
+) -> np.ndarray:
     """Eqs 25-26: w(t) = w(t-1) + eta sign s h + alpha (w(t-1) - w(t-2))."""
     return w + eta * sign * s * h + alpha * (w - w_prev)
 
@@ -91,8 +92,9 @@ class RbfSlidingMode:
         self.s_raw = self.cfg.c * e + de
         return max(-self.cfg.s_clip, min(self.cfg.s_clip, self.s_raw))
 
-    def step(self, e: float, de: float, u_lo: float = -math.inf, u_hi: float = math.inf,
-             adapt: bool = True) -> float:
+    def step(
+        self, e: float, de: float, u_lo: float = -math.inf, u_hi: float = math.inf, adapt: bool = True
+    ) -> float:
         """One period: s from (e, de), weight update (eqs 25-26, guarded), output (eq 20 + bias).
 
         ``u_lo``/``u_hi`` are the limits the output will be held to (range, slew, envelope): an update

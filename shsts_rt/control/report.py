@@ -56,8 +56,15 @@ def _controller(cfg: ControlConfig, name: str, coordinated: bool = True) -> Any:
     return build_controller(cfg, name)
 
 
-def _run(cfg: ControlConfig, name: str, plant: Any, start: tuple[float, float], sched: Any, duration: float,
-         coordinated: bool = True) -> dict[str, Any]:
+def _run(
+    cfg: ControlConfig,
+    name: str,
+    plant: Any,
+    start: tuple[float, float],
+    sched: Any,
+    duration: float,
+    coordinated: bool = True,
+) -> dict[str, Any]:
     u0 = plant.settle(*start)
     ctl = _controller(cfg, name, coordinated)
     return simulate(plant, ctl, sched, duration, cfg.period_s, init_cmds=u0)
@@ -91,9 +98,12 @@ def fuel_disturbance(cfg: ControlConfig, name: str, offset_v: float) -> dict[str
     plant = _plant(disturbances=_dist("fuel", offset_v))
     r = _run(cfg, name, plant, (1.0, 1.0), Setpoints(1.0, 1.0), 120.0)
     t, y = r["t"], r["fuel_meas"]
-    return {"recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
-            "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
-            "iae": M.iae(t, r["fuel_sp"], y, 50.0), "sse": M.steady_state_error(t, r["fuel_sp"], y)}
+    return {
+        "recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
+        "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
+        "iae": M.iae(t, r["fuel_sp"], y, 50.0),
+        "sse": M.steady_state_error(t, r["fuel_sp"], y),
+    }
 
 
 def air_step(cfg: ControlConfig, name: str, noise: bool = False) -> dict[str, float]:
@@ -123,13 +133,17 @@ def air_disturbance(cfg: ControlConfig, name: str, offset_v: float = 0.1) -> dic
     plant = _plant(disturbances=_dist("air", offset_v))
     r = _run(cfg, name, plant, (0.0, 1.0), Setpoints(0.0, 1.0), 150.0)
     t, y = r["t"], r["air_meas"]
-    return {"recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
-            "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
-            "iae": M.iae(t, r["air_sp"], y, 50.0), "sse": M.steady_state_error(t, r["air_sp"], y)}
+    return {
+        "recovery_s": M.settling_time(t, y, 1.0, 0.02, 50.0),
+        "peak_dev": float(np.max(np.abs(y[t >= 50] - 1.0))),
+        "iae": M.iae(t, r["air_sp"], y, 50.0),
+        "sse": M.steady_state_error(t, r["air_sp"], y),
+    }
 
 
-def coordinated(cfg: ControlConfig, name: str, channel: str, offset_v: float = 0.1,
-                coordinated: bool = True) -> dict[str, Any]:
+def coordinated(
+    cfg: ControlConfig, name: str, channel: str, offset_v: float = 0.1, coordinated: bool = True
+) -> dict[str, Any]:
     """Figs. 7/8: 0.068 kg/s fuel, 1 kg/s air, AFR 14.7; offset_v on ``channel`` at t = 50 s; 150 s.
     Ratio error from the actual flows entering the combustor."""
     plant = _plant(disturbances=_dist(channel, offset_v))
@@ -170,7 +184,9 @@ CASES: dict[str, Callable[[ControlConfig, str], dict[str, Any]]] = {
 }
 
 
-def measure(cfg: ControlConfig | None = None, names: tuple[str, ...] = CONTROLLER_NAMES) -> dict[str, dict[str, Any]]:
+def measure(
+    cfg: ControlConfig | None = None, names: tuple[str, ...] = CONTROLLER_NAMES
+) -> dict[str, dict[str, Any]]:
     cfg = cfg or ControlConfig()
     table: dict[str, dict[str, Any]] = {}
     for n in names:
@@ -215,12 +231,80 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
     names = list(table)
     out = ["| case | limit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for label, case, key, lim in rows:
-        out.append(f"| {label} | {lim} | " + " | ".join(_fmt(table[n][case][key]) for n in names) + " |")
+        # ratio control slaves the air to fuel x AFR: the air-only cases (no fuel) do not apply to it
+        cells = ["n/a" if n == "ratio" and case.startswith("air_") else _fmt(table[n][case][key]) for n in names]
+        out.append(f"| {label} | {lim} | " + " | ".join(cells) + " |")
     return "\n".join(out)
+
+
+def _with(cfg: ControlConfig, path: str, value: Any) -> ControlConfig:
+    return configutil.replace_path(cfg, path, value)
+
+
+def ablation(cfg: ControlConfig | None = None) -> str:
+    """Each undocumented-by-the-paper choice switched back, one at a time (markdown)."""
+    cfg = cfg or ControlConfig()
+    lines = [
+        "| variant (NSMPC) | fuel step overshoot % | settling s | IAE / bound | fuel +0.1 V back in s |",
+        "|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("default (model predictor, leak 0.5)", cfg),
+        ("Levinson predictor, paper coefficients, d = 5", _with(cfg, "fuel.predictor.kind", "levinson")),
+        ("no predictor (= nsmpc_nopred)", _with(cfg, "fuel.predictor.kind", "none")),
+        ("paper weight law without consolidation (leak 0)", _with(cfg, "fuel.rbf.leak", 0.0)),
+    ]:
+        f, d = fuel_step(c, "nsmpc"), fuel_disturbance(c, "nsmpc", 0.1)
+        lines.append(
+            f"| {label} | {_fmt(f['overshoot_pct'])} | {_fmt(f['settling_s'])} | "
+            f"{_fmt(f['iae_ratio'])} | {_fmt(d['recovery_s'])} |"
+        )
+    lines += [
+        "",
+        "| variant (NSMPC, air) | air step overshoot % | settling s | air +0.1 V back in s | sse kg/s |",
+        "|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("default (trajectory 4 s, residual trend 1)", cfg),
+        ("no reference trajectory", _with(cfg, "air.ref_tau_s", 0.0)),
+        ("plain Smith predictor (trend 0)", _with(cfg, "air.predictor.trend_gain", 0.0)),
+        ("Levinson predictor", _with(cfg, "air.predictor.kind", "levinson")),
+    ]:
+        a, d = air_step(c, "nsmpc"), air_disturbance(c, "nsmpc", 0.1)
+        lines.append(
+            f"| {label} | {_fmt(a['overshoot_pct'])} | {_fmt(a['settling_s'])} | "
+            f"{_fmt(d['recovery_s'])} | {_fmt(d['sse'])} |"
+        )
+    lines += [
+        "",
+        "| coordinator variant | Fig 7 peak % | Fig 7 ratio IAE % s | Fig 8 ratio IAE % s | "
+        "Fig 8 air dev % |",
+        "|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("off (coordinator.enabled false)", _with(cfg, "coordinator.enabled", False)),
+        ("default", cfg),
+        ("fixed gains (fuzzy off)", _with(cfg, "coordinator.fuzzy", False)),
+        ("follow the other's total deviation", _with(cfg, "coordinator.follow", "total")),
+        ("symmetric self-terms (self_weight 1)", _with(cfg, "coordinator.self_weight", 1.0)),
+        (
+            "base integral ki0 0.05 / 0.01",
+            _with(_with(cfg, "coordinator.ki0_fuel", 0.05), "coordinator.ki0_air", 0.01),
+        ),
+        ("lead 1 s on the air deviation", _with(cfg, "coordinator.lead_s", 1.0)),
+    ]:
+        a, f = coordinated(c, "nsmpc", "air"), coordinated(c, "nsmpc", "fuel")
+        lines.append(
+            f"| {label} | {_fmt(a['ratio_peak_pct'])} | {_fmt(a['ratio_iae'])} | "
+            f"{_fmt(f['ratio_iae'])} | {_fmt(f['air_peak_dev_pct'])} |"
+        )
+    return "\n".join(lines)
 
 
 def main() -> int:
     print(markdown(measure()))
+    print()
+    print(ablation())
     return 0
 
 

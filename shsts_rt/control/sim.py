@@ -44,15 +44,31 @@ def setpoint_at(schedule: SpSchedule, t: float) -> Setpoints:
     return current
 
 
-def simulate(plant: PlantLike, controller: RigController, sp_schedule: SpSchedule, duration_s: float,
-             dt: float = 1.0, init_cmds: tuple[float, float] | None = None) -> dict[str, Any]:
+def simulate(
+    plant: PlantLike,
+    controller: RigController,
+    sp_schedule: SpSchedule,
+    duration_s: float,
+    dt: float = 1.0,
+    init_cmds: tuple[float, float] | None = None,
+) -> dict[str, Any]:
     """Run ``duration_s / dt`` ticks; returns numpy arrays keyed t, fuel_sp, air_sp, afr, fuel_meas,
     air_meas, fuel_act, air_act, fuel_cmd, air_cmd, plus ``components`` (dict of arrays, one per key) and
     ``limited`` (list of tuples). ``init_cmds``: call ``controller.initialise`` with these commands (the
     actuators' present values, e.g. from ``plant.settle``) before the first tick."""
     n = int(round(duration_s / dt))
-    keys = ("t", "fuel_sp", "air_sp", "afr", "fuel_meas", "air_meas", "fuel_act", "air_act", "fuel_cmd",
-            "air_cmd")
+    keys = (
+        "t",
+        "fuel_sp",
+        "air_sp",
+        "afr",
+        "fuel_meas",
+        "air_meas",
+        "fuel_act",
+        "air_act",
+        "fuel_cmd",
+        "air_cmd",
+    )
     rec: dict[str, list[float]] = {k: [] for k in keys}
     comps: dict[str, list[float]] = {}
     limited: list[tuple[str, ...]] = []
@@ -67,8 +83,11 @@ def simulate(plant: PlantLike, controller: RigController, sp_schedule: SpSchedul
         out = controller.step(sp, meas, dt)
         uf, ua = f32(out.fuel_cmd_v), f32(out.air_cmd_v)
         af, aa = plant.actual()
-        for key, v in zip(keys, (t, sp.fuel_lpm, sp.air_kg_s, sp.afr, meas.fuel_lpm, meas.air_kg_s, af, aa,
-                                 uf, ua)):
+        for key, v in zip(
+            keys,
+            (t, sp.fuel_lpm, sp.air_kg_s, sp.afr, meas.fuel_lpm, meas.air_kg_s, af, aa, uf, ua),
+            strict=True,
+        ):
             rec[key].append(v)
         for ck, cv in out.components.items():
             comps.setdefault(ck, [0.0] * k).append(cv)

@@ -19,7 +19,7 @@ import os
 import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ..clock import Clock, MonotonicClock
 from ..configutil import ConfigError
@@ -62,9 +62,11 @@ def tick_line(rec: dict[str, Any]) -> str:
         pass
     return (
         f"k={rec['k']:<5d} {rec['state']:<6s} "
-        f"fuel {f(rec['fuel_lpm'], '7.4f')}/{f(rec['sp_fuel_lpm'], '.4f')} L/min cmd {f(rec['fuel_cmd_v'], '6.3f')} V"
+        f"fuel {f(rec['fuel_lpm'], '7.4f')}/{f(rec['sp_fuel_lpm'], '.4f')} L/min "
+        f"cmd {f(rec['fuel_cmd_v'], '6.3f')} V"
         f"{'(M)' if rec['mode_fuel'] == 'manual' else '   '} | "
-        f"air {f(rec['air_kg_s'], '6.4f')}/{f(rec['sp_air_kg_s'], '.4f')} kg/s cmd {f(rec['air_cmd_v'], '6.3f')} V"
+        f"air {f(rec['air_kg_s'], '6.4f')}/{f(rec['sp_air_kg_s'], '.4f')} kg/s "
+        f"cmd {f(rec['air_cmd_v'], '6.3f')} V"
         f"{'(M)' if rec['mode_air'] == 'manual' else '   '} | AFR {afr:>5s} | "
         f"late {1e3 * float(rec['lateness_s']):5.1f} ms | {rec['alarms'] or 'ok'}"
     )
@@ -113,13 +115,14 @@ async def run_daemon(
             from ..emulator.server import Emulator
             from ..plant import Plant, load_plant_config
 
-            mode = "lockstep" if wall_period_s is not None else "realtime"
+            mode: Literal["lockstep", "realtime"] = "lockstep" if wall_period_s is not None else "realtime"
             core = PlcCore(Plant(load_plant_config(), seed=0), regmap, mode=mode, period_s=cfg.loop.period_s)
             emu = await stack.enter_async_context(Emulator(core, host="127.0.0.1", port=0))
             host, tcp_port = "127.0.0.1", emu.port
             log.info("emulator started", mode=mode, host=host, port=tcp_port)
         if port is None:
             port = ModbusPort(regmap, host, tcp_port, timeout_s=cfg.plc.timeout_s)
+        assert port is not None
         stack.callback(port.close)
         if not cfg.plc.wait_at_start:
             for attempt in range(cfg.plc.start_attempts):
@@ -129,7 +132,8 @@ async def run_daemon(
                     await clock.sleep_until(clock.now() + (wall_period_s or cfg.loop.period_s))
             else:
                 print(
-                    f"shsts-rt run: PLC at {host}:{tcp_port} unreachable after {cfg.plc.start_attempts} attempts",
+                    f"shsts-rt run: PLC at {host}:{tcp_port} unreachable after "
+                    f"{cfg.plc.start_attempts} attempts",
                     file=sys.stderr,
                 )
                 return EXIT_UNREACHABLE
@@ -194,7 +198,8 @@ async def run_daemon(
 
 
 def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
-    """operator.socket if set, else $RUNTIME_DIRECTORY/shsts-rt.sock (systemd), else <state_dir>/shsts-rt.sock."""
+    """operator.socket if set, else $RUNTIME_DIRECTORY/shsts-rt.sock (systemd), else
+    <state_dir>/shsts-rt.sock."""
     if cfg.operator.socket:
         return Path(cfg.operator.socket)
     runtime = os.environ.get("RUNTIME_DIRECTORY")

@@ -66,6 +66,10 @@ class QualitySection:
     stale_ticks: int = field(default=2, metadata=rng(ge=1))  # plc_cycle unchanged this many ticks: stale
     stuck_ticks: int = field(default=5, metadata=rng(ge=2))  # bit-identical value this many ticks ...
     stuck_min_cmd_change_v: float = field(default=0.2, metadata=rng(gt=0))  # ... while the command moved this
+    # ticks before a command change can show in the reading: fuel 3 s flowmeter delay + ZOH/lag -> 4;
+    # air 1 s delay + 0.5 s servo lag -> 2 (plant-and-control-notes.md §1-2)
+    fuel_dead_ticks: int = field(default=4, metadata=rng(ge=0))
+    air_dead_ticks: int = field(default=2, metadata=rng(ge=0))
     echo_lag_ticks: int = field(default=2, metadata=rng(ge=1))  # heartbeat_echo behind by more: alarm
 
     def check(self) -> list[tuple[str, str]]:

@@ -3,6 +3,7 @@ console renderer otherwise. Logs go to stderr; the per-tick line of ``run --emul
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
@@ -10,6 +11,20 @@ import sys
 import structlog
 
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
+
+
+class _StderrLogger:
+    """Writes each rendered line to whatever ``sys.stderr`` is *now* (not the object at configure time)."""
+
+    def __init__(self, *args: object) -> None:
+        pass
+
+    def msg(self, message: str) -> None:
+        # stderr closed (shutdown, a detached terminal): logs are best effort
+        with contextlib.suppress(ValueError, OSError):
+            print(message, file=sys.stderr, flush=True)
+
+    log = debug = info = warning = warn = error = critical = exception = fatal = msg
 
 
 def under_systemd() -> bool:
@@ -31,10 +46,14 @@ def configure(fmt: str = "auto", level: str = "info") -> None:
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(_LEVELS.get(level, logging.INFO)),
-        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        logger_factory=_StderrLogger,
         cache_logger_on_first_use=False,
     )
 
 
 def get_logger(name: str = "shsts-rt") -> structlog.typing.FilteringBoundLogger:
+    """The daemon's logger; configures the default (stderr, auto format) if nobody has yet, so log lines
+    never mix into stdout (the per-tick lines and ``status --json`` live there)."""
+    if not structlog.is_configured():
+        configure()
     return structlog.get_logger(name)

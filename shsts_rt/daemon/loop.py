@@ -121,6 +121,7 @@ class ControlLoop:
         self._stop = asyncio.Event()
         self._deadline: float | None = None
         self._link_was_up = False
+        self._ever_connected = False
         self.last_record: dict[str, Any] = {}
         self.last_inputs: dict[str, float] = {}
         # counters
@@ -208,6 +209,10 @@ class ControlLoop:
                     f"refused: {channel} voltage step {v - current:+.3g} V from the present {current:.3g} V "
                     f"exceeds the allowed {step:g} V per change",
                 )
+            if channel == "fuel":
+                rich = self._manual_fuel_rich(v)
+                if rich:
+                    return Reply(False, f"refused: {rich}")
             old_mode, old_v = self.modes[channel], self.manual_v.get(channel)
             self.modes[channel] = "manual"
             self.manual_v[channel] = v
@@ -230,6 +235,22 @@ class ControlLoop:
         self.manual_v.pop(channel, None)
         self.log.info("mode changed", channel=channel, mode="auto")
         return Reply(True, f"accepted: {channel} back in auto (bumpless)")
+
+    def _manual_fuel_rich(self, fuel_v: float) -> str | None:
+        """A manual fuel voltage whose steady-state flow (control.fuel.model.gain, L/min per V) with the
+        measured air would be richer than control.envelope.afr_min: refuse it (never command rich)."""
+        gain = getattr(getattr(getattr(self.cfg.control, "fuel", None), "model", None), "gain", None)
+        air = self.last_inputs.get("air_flow")
+        if gain is None or air is None or not math.isfinite(air):
+            return None
+        fuel_lpm = gain * fuel_v
+        ratio = afr_of(fuel_lpm, air, self._density)
+        if ratio < self._afr_min:
+            return (
+                f"fuel {fuel_v:.3g} V (~{fuel_lpm:.2f} L/min) with the measured air {air:.3f} kg/s would be "
+                f"a rich mixture (AFR {ratio:.1f} < minimum {self._afr_min:g})"
+            )
+        return None
 
     def request_reset(self) -> Reply:
         """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1."""
@@ -367,9 +388,10 @@ class ControlLoop:
                     if not await self.port.connect():
                         raise PortError(f"PLC at {self._plc_name()} unreachable")
                     self._need_resync = True
-                    if self._link_was_up:
+                    if self._ever_connected:
                         self.reconnects += 1
                         self.log.info("link restored", tick=self.k, reconnects=self.reconnects)
+                    self._ever_connected = True
                 inputs = await self.port.read_inputs()
                 if self._need_resync:
                     hr = await self.port.read_holding()
@@ -431,6 +453,9 @@ class ControlLoop:
         fb = self.cfg.fallback
         cmd: tuple[float, float] | None = None
         if self.cmd is not None:  # the actuators are known: we may write
+            # a refused FC16 (Modbus exception) is an alarm for that tick; the controller is told what
+            # the PLC really holds (track, below). If refusals persist, a lockstep PLC's cycle stops
+            # (stale -> hold -> safe) and a realtime PLC's watchdog trips (-> safe at once).
             good = meas is not None and not tripped and not local
             if self.state == "start":
                 if good:
@@ -460,7 +485,6 @@ class ControlLoop:
                 try:
                     out = self._step(meas)
                     cmd, limited = self._limit(out, meas)
-                    self.controller.track(*cmd)
                 except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
                     alarms["controller_error"] = f"controller failed: {exc}"
                     self.log.error("controller error", tick=self.k, error=repr(exc))
@@ -512,6 +536,9 @@ class ControlLoop:
                 self._link_was_up = False
                 self.port.close()
 
+        if out is not None and self.cmd is not None:
+            self.controller.track(*self.cmd)  # what the PLC really holds now (anti-windup)
+
         # -- 8 record ------------------------------------------------------------------------------------
         self._update_alarms(alarms)
         t_end = self.clock.now()
@@ -561,7 +588,11 @@ class ControlLoop:
             except Exception as exc:  # a full disk must not stop the control loop
                 self._update_alarms({**self._alarms, "historian": f"historian write failed: {exc}"})
         if self.on_tick is not None:
-            self.on_tick(rec)
+            try:
+                self.on_tick(rec)
+            except Exception as exc:  # e.g. a closed stdout (`run | head`): the loop must go on
+                self.on_tick = None
+                self.log.error("per-tick output disabled", error=repr(exc))
         self.notifier.watchdog()  # the tick completed its whole sequence: the loop is alive
         return rec
 
@@ -659,11 +690,11 @@ class ControlLoop:
 
     def _set_state(self, state: str, why: str) -> None:
         if state != self.state:
-            self.log.warning("state change", tick=self.k, old=self.state, new=state, reason=why) if state in (
-                "hold",
-                "safe",
-            ) else self.log.info("state change", tick=self.k, old=self.state, new=state, reason=why)
+            emit = self.log.warning if state in ("hold", "safe") else self.log.info
+            emit("state change", tick=self.k, old=self.state, new=state, reason=why)
             self.notifier.status(f"{state}: {why}")
+            if state == "safe":
+                self._resume_requested = False  # an earlier request must not release a new safe state
             self.state = state
         if state in ("hold", "safe"):
             self._good_ticks = 0

@@ -42,7 +42,9 @@ FUEL_VOLUME_UNITS = {"l/min": 1.0, "l/h": 1.0 / 60.0, "lpm": 1.0}
 
 
 def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float) -> float:
-    """Operator text -> canonical value (fuel L/min, air kg/s, afr dimensionless). ValueError: one sentence."""
+    """Operator text -> canonical value (fuel L/min, air kg/s, afr dimensionless).
+
+    Raises ValueError with one sentence naming what is wrong."""
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -197,9 +199,12 @@ class OperatorServer:
             except ValueError as exc:
                 log.warning("setpoint refused", reason=str(exc))
                 return {"ok": False, "message": f"refused: {exc}"}
-            reply = self.loop.set_setpoints(
-                **{"fuel": {"fuel_lpm": v}, "air": {"air_kg_s": v}, "afr": {"afr": v}}[what]
-            )
+            if what == "fuel":
+                reply = self.loop.set_setpoints(fuel_lpm=v)
+            elif what == "air":
+                reply = self.loop.set_setpoints(air_kg_s=v)
+            else:
+                reply = self.loop.set_setpoints(afr=v)
         return reply.as_dict()
 
 
@@ -210,8 +215,6 @@ def _density(loop: ControlLoop) -> tuple[float, float]:
 
 
 def _json_default(o: Any) -> Any:
-    if isinstance(o, float):
-        return None
     return str(o)
 
 
@@ -323,9 +326,11 @@ def format_status(st: dict[str, Any]) -> str:
     lines = [
         f"state {st.get('state')}  tick {st.get('k')}  controller {st.get('controller')}  "
         f"link {'up' if st.get('link') else 'DOWN'}",
-        f"fuel  sp {_f(sp.get('fuel_lpm'), '.4f')} L/min  meas {_f(m.get('fuel_lpm'), '.4f')} ({q.get('fuel')})"
+        f"fuel  sp {_f(sp.get('fuel_lpm'), '.4f')} L/min  "
+        f"meas {_f(m.get('fuel_lpm'), '.4f')} ({q.get('fuel')})"
         f"  cmd {_f(c.get('fuel_cmd_v'), '.3f')} V  mode {modes.get('fuel')}",
-        f"air   sp {_f(sp.get('air_kg_s'), '.4f')} kg/s   meas {_f(m.get('air_kg_s'), '.4f')} ({q.get('air')})"
+        f"air   sp {_f(sp.get('air_kg_s'), '.4f')} kg/s   "
+        f"meas {_f(m.get('air_kg_s'), '.4f')} ({q.get('air')})"
         f"  cmd {_f(c.get('air_cmd_v'), '.3f')} V  mode {modes.get('air')}",
         f"AFR target {_f(sp.get('afr'), 'g')}   period {_f(tm.get('period_s'), 'g')} s  "
         f"lateness {_f(tm.get('lateness_s'), '.4f')} s  tick {_f(tm.get('duration_s'), '.4f')} s  "

@@ -8,9 +8,12 @@ Checks, in order, per channel (fuel L/min, air kg/s):
    input BAD (stale data from a hung PLC program or a frozen gateway);
 4. **plausible rate**: ``|y_k - y_last_good| / (n T)`` above the configured maximum is a spike;
    one sample is rejected (BAD), and the reference stays the last GOOD value;
-5. **stuck**: a bit-identical value for ``stuck_ticks`` ticks while that channel's command moved by at
-   least ``stuck_min_cmd_change_v`` in total over the same ticks (a live plant answers a moving input; a
-   frozen transmitter does not). A plant at rest with a constant command is not flagged. Once flagged,
+5. **stuck**: a bit-identical value for ``stuck_ticks`` ticks while that channel's command had moved by
+   at least ``stuck_min_cmd_change_v`` in total over ``stuck_ticks`` ticks that lie ``*_dead_ticks`` earlier
+   (a live plant answers a moving input after its dead time; a frozen transmitter never does). The dead
+   time matters: without it a plant started from rest (fuel reads exactly 0 L/min for the flowmeter's
+   3 s) was flagged stuck in the first seconds of ``run --emulator``. A plant at rest with a constant
+   command is not flagged. Once flagged,
    the channel stays BAD until the reading moves (else holding the command would "clear" it).
 
 A BAD reading is never used as a measurement: the loop then does not call ``controller.step`` (adaptation
@@ -37,6 +40,7 @@ class ChannelQuality:
     max_rate: float
     stuck_ticks: int
     stuck_min_cmd_change_v: float
+    dead_ticks: int = 0  # ticks before a command change can show in this reading (dead time + lag)
     last_good: float | None = None
     ticks_since_good: int = 0
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
@@ -45,7 +49,7 @@ class ChannelQuality:
     def check(self, y: float, cmd_v: float | None, period_s: float) -> str | None:
         """Return None if GOOD, else the reason (one short phrase)."""
         self.history.append((y, math.nan if cmd_v is None else cmd_v))
-        while len(self.history) > self.stuck_ticks:
+        while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
         reason = self._reason(y, period_s)
         if reason is None:
@@ -69,9 +73,11 @@ class ChannelQuality:
             if y == self.stuck_at:
                 return f"{self.name} reading stuck at {y:g} {self.unit} (latched until it moves)"
             self.stuck_at = None
-        if len(self.history) >= self.stuck_ticks:
-            values = [v for v, _ in self.history]
-            cmds = [c for _, c in self.history]
+        if len(self.history) >= self.stuck_ticks + self.dead_ticks:
+            # the commands old enough that their effect must show in the latest stuck_ticks readings
+            hist = list(self.history)
+            values = [v for v, _ in hist[self.dead_ticks :]]
+            cmds = [c for _, c in hist[: self.stuck_ticks]]
             if all(v == values[0] for v in values) and all(math.isfinite(c) for c in cmds):
                 moved = sum(abs(b - a) for a, b in zip(cmds, cmds[1:], strict=False))
                 if moved >= self.stuck_min_cmd_change_v:
@@ -102,6 +108,7 @@ class InputQuality:
             cfg.fuel_max_rate_lpm_s,
             cfg.stuck_ticks,
             cfg.stuck_min_cmd_change_v,
+            dead_ticks=cfg.fuel_dead_ticks,
         )
         self.air = ChannelQuality(
             "air_flow",
@@ -110,6 +117,7 @@ class InputQuality:
             cfg.air_max_rate_kg_s_s,
             cfg.stuck_ticks,
             cfg.stuck_min_cmd_change_v,
+            dead_ticks=cfg.air_dead_ticks,
         )
         self._last_cycle: float | None = None
         self.cycle_unchanged = 0

@@ -65,10 +65,12 @@ async def lockstep_rig(
     transport: Literal["tcp", "inprocess"] = "tcp",
     historian: bool = True,
     plant_seed: int = 0,
+    plant_cfg: Any = None,
     **loop_kw: Any,
 ) -> AsyncIterator[Rig]:
     """Build the rig; ``settle=(fuel_lpm, air_kg_s)`` starts the plant at that operating point with the PLC's
-    holding registers preset to the commands that hold it (a running plant)."""
+    holding registers preset to the commands that hold it (a running plant). ``plant_cfg``: a PlantConfig
+    (default ``config/plant.yaml``, with flowmeter noise)."""
     from ..emulator.plc import PlcCore
     from ..plant import Plant, load_plant_config
 
@@ -77,7 +79,7 @@ async def lockstep_rig(
     state.mkdir(parents=True, exist_ok=True)
     cfg = dataclasses.replace(cfg, state_dir=str(state))
     regmap = RegisterMap.from_file(cfg.plc_map_path())
-    plant = Plant(load_plant_config(), seed=plant_seed)
+    plant = Plant(plant_cfg if plant_cfg is not None else load_plant_config(), seed=plant_seed)
     core = PlcCore(plant, regmap, mode="lockstep", period_s=cfg.loop.period_s)
     if settle is not None:
         fuel_v, air_v = plant.settle(*settle)
@@ -119,3 +121,51 @@ async def lockstep_rig(
             **loop_kw,
         )
         yield Rig(cfg, core, emu, port, loop, clock, store, hist, records)
+
+
+async def measure_throughput(
+    ticks: int = 1000, transport: Literal["tcp", "inprocess"] = "tcp", synchronous: str = "NORMAL"
+) -> dict[str, float]:
+    """Lockstep ticks per second of wall time at the 0.068 kg/s / 1.0 kg/s point (real NSMPC, historian)."""
+    import tempfile
+    import time
+
+    cfg = load_daemon_config()
+    cfg = dataclasses.replace(cfg, historian=dataclasses.replace(cfg.historian, synchronous=synchronous))  # type: ignore[arg-type]
+    with tempfile.TemporaryDirectory() as d:
+        async with lockstep_rig(d, settle=(0.068 * 60 / 0.78, 1.0), transport=transport, cfg=cfg) as rig:
+            t = time.perf_counter()
+            await rig.run(ticks)
+            wall = time.perf_counter() - t
+            states = {r["state"] for r in rig.records}
+    return {
+        "ticks": ticks,
+        "wall_s": wall,
+        "ticks_per_s": ticks / wall,
+        "ms_per_tick": 1e3 * wall / ticks,
+        "all_normal": float(states == {"normal"}),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m shsts_rt.daemon.testing [TICKS]``: the lockstep throughput figures of docs/daemon.md."""
+    import asyncio
+    import sys
+
+    from .logsetup import configure
+
+    configure(level="warning")
+    args = sys.argv[1:] if argv is None else argv
+    ticks = int(args[0]) if args else 1000
+    for transport in ("tcp", "inprocess"):
+        for sync in ("NORMAL", "FULL"):
+            r = asyncio.run(measure_throughput(ticks, transport, sync))  # type: ignore[arg-type]
+            print(
+                f"{transport:9s} historian {sync:6s}: {r['ticks_per_s']:6.0f} ticks/s "
+                f"({r['ms_per_tick']:.2f} ms per tick, {ticks} ticks, all normal: {bool(r['all_normal'])})"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

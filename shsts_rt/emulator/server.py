@@ -75,7 +75,9 @@ class Emulator:
 
     async def start(self) -> None:
         """Listen on (host, port); port 0 binds an ephemeral port, then ``self.port`` is the real one."""
-        logging.getLogger("pymodbus.logging").setLevel(logging.CRITICAL)  # pymodbus-3.16.md §3.7
+        pm_log = logging.getLogger("pymodbus.logging")  # pymodbus-3.16.md §3.7: no WARNING noise
+        if pm_log.getEffectiveLevel() < logging.ERROR:
+            pm_log.setLevel(logging.ERROR)
         server = ModbusTcpServer(self._device(), address=(self.host, self.port))
         await server.serve_forever(background=True)
         self._server = server

@@ -1,7 +1,8 @@
 """``shsts-rt hil bench --out DIR``: every scenario with every controller, over loopback Modbus.
 
 Writes ``DIR/bench.json`` (a list of the ``metrics.json`` objects, one per scenario × controller),
-``DIR/bench_meta.json`` (machine, total wall time, the speed measurement), ``DIR/bench.md`` (the same as tables, generated: no figure is typed by hand) and, per
+``DIR/bench_meta.json`` (machine, total wall time, the speed measurement), ``DIR/bench.md`` (the same
+as tables, generated: no figure is typed by hand) and, per
 scenario × controller, ``DIR/<scenario>/<controller>/`` with that run's metrics.json, trend.csv and
 plot, and ``DIR/<scenario>/compare.png`` overlaying the controllers (the first run of each).
 
@@ -94,14 +95,19 @@ def run_bench(
             failed = [c["name"] for c in res.checks if not c["passed"]]
             say(
                 f"{sc.name:<32} {name:<13} {'passed' if res.passed else 'FAILED'}"
-                f"{'' if not failed else ' (' + '; '.join(failed) + ')'}  {res.ticks} ticks {res.wall_s:.2f} s"
+                + (f" ({'; '.join(failed)})" if failed else "")
+                + f"  {res.ticks} ticks {res.wall_s:.2f} s"
             )
         if draw:
             traces = {n: r.runs[0].rows for n, r in per_controller.items()}
             first = sc.runs[0]
             plots.plot_scenario(
-                sc, traces, out / sc.name / "compare.png", runs=[first],
-                labels={n: n for n in traces}, title_suffix=f" ({first.legend}: all controllers)",
+                sc,
+                traces,
+                out / sc.name / "compare.png",
+                runs=[first],
+                labels={n: n for n in traces},
+                title_suffix=f' | all controllers, run "{first.legend}"',
             )
     speed_info = measure_speed(scenarios) if speed else None
     doc = {
@@ -187,8 +193,13 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
         lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(cells) + " |")
     wins: list[str] = []
     for sc in scenarios:
-        lines += ["", f"## {sc.figure}: {sc.title}", "", f"`hil/scenarios/{sc.name}.yaml`, first run: "
-                  f"{sc.runs[0].legend}.", ""]
+        lines += [
+            "",
+            f"## {sc.figure}: {sc.title}",
+            "",
+            f"`hil/scenarios/{sc.name}.yaml`, first run: {sc.runs[0].legend}.",
+            "",
+        ]
         cols: list[tuple[str, str, str, str]] = []
         for ch in channels_of(sc):
             for key, label, kind in CHANNEL_FIGURES:
@@ -215,13 +226,22 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
                     wins.append(f"{sc.name}: {label} — {c} {_fmt(v)} vs nsmpc {_fmt(_get(ref, sec, key))}")
                 cells.append(cell)
             lines.append(f"| {c} | {n_ok}/{len(m['checks'])} | " + " | ".join(cells) + " |")
-        failed = [(c, x) for c in controllers for x in (by.get((sc.name, c)) or {"checks": []})["checks"]
-                  if not x["passed"]]
+        failed = [
+            (c, x)
+            for c in controllers
+            for x in (by.get((sc.name, c)) or {"checks": []})["checks"]
+            if not x["passed"]
+        ]
         if failed:
-            lines += ["", "Failed checks: " + "; ".join(
-                f"{c} {x['name']} = {_fmt(x['value'])} (limit "
-                f"{_fmt(x.get('limit')) if x.get('limit') is not None else '>= ' + _fmt(x.get('min_limit'))})"
-                for c, x in failed)]
+            lines += [
+                "",
+                "Failed checks: "
+                + "; ".join(
+                    f"{c} {x['name']} = {_fmt(x['value']) if x['value'] is not None else 'n/a'} "
+                    f"(limit {_limit_text(x)})"
+                    for c, x in failed
+                ),
+            ]
     lines += ["", "## Where a baseline beats NSMPC (bold above)", ""]
     lines += [f"- {w}" for w in wins] if wins else ["- nowhere in these figures"]
     sp = doc.get("speed")
@@ -229,7 +249,8 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
     if sp:
         lines.append(
             f"A {sp['duration_s']:.0f} s run of `{sp['scenario']}` with {sp['controller']}: "
-            f"over loopback Modbus/TCP {sp['modbus']['wall_s']:.2f} s ({sp['modbus']['ticks_per_s']:.0f} ticks/s), "
+            f"over loopback Modbus/TCP {sp['modbus']['wall_s']:.2f} s "
+            f"({sp['modbus']['ticks_per_s']:.0f} ticks/s), "
             f"in-process {sp['inprocess']['wall_s']:.2f} s ({sp['inprocess']['ticks_per_s']:.0f} ticks/s)."
         )
     lines += ["", "| scenario | controller | runs | ticks | wall s | ticks/s |", "|---|---|---|---|---|---|"]
@@ -240,6 +261,10 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
         )
     lines.append(f"\nWhole bench: {doc['total_wall_s']:.1f} s wall.")
     return "\n".join(lines) + "\n"
+
+
+def _limit_text(x: dict[str, Any]) -> str:
+    return runner.limit_text(x)
 
 
 def _get(m: dict[str, Any] | None, section: str, key: str) -> float | None:

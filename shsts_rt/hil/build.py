@@ -94,7 +94,13 @@ def override_problems(sc: Scenario) -> list[Problem]:
             problems += p
         if control_base is not None:
             cfg, p = _apply(control_base, _prefixed(dict(sc.control)), "daemon")
-            problems += [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p] if i == 0 else []
+            problems += (
+                [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p]
+                if i == 0
+                else []
+            )
             _, p = _apply(cfg, _prefixed(dict(run.control)), "daemon")
-            problems += [Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p]
+            problems += [
+                Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p
+            ]
     return problems

@@ -10,18 +10,21 @@ module only decides the windows and signals (plant-and-control-notes.md §6):
 * **The step** of a channel is the largest setpoint change in its schedule (the first entry counts as
   a step from the initial state). Overshoot and 2 % settling time are measured on the window from that
   step to the next event (a setpoint change or a disturbance) or the end, against the new setpoint:
-  overshoot = (max y − r)/Δr · 100 % (in the direction of the step), settling = last time
-  |y − r| > 2 % |Δr|, from the step.
+  overshoot = (max y − r)/Δr · 100 % (in the direction of the step), settling = the first sample back
+  inside |y − r| ≤ 2 % |Δr| after the last one outside, from the step. With ``metrics.step_signal:
+  noise_free_reading`` (the noisy experiment figures) these step-shape figures use the actual flow
+  delayed by the measurement dead time, i.e. the reading without its noise (see scenario.MetricOptions).
 * **IAE beside its bound**: no causal controller moves a measurement before its dead time has passed,
   so a step Δr costs at least (θ + T)·|Δr| of IAE (θ: the channel's measurement delay from the plant
   configuration). ``iae_step`` is the IAE over the step window, ``iae_over_bound`` their ratio.
 * **Steady state**: mean error and the band max|e| over the final ``steady_window_s`` of the run.
-* **Disturbance** (the first one of the run, at t_d): peak |e| after t_d, and the recovery time: the
-  last time |e| > band_pct % of the setpoint after t_d, minus t_d (0 when it never left the band).
+* **Disturbance** (the first one of the run, at t_d): peak |e| after t_d, and the recovery time from t_d
+  to the first sample back inside band_pct % of the setpoint after the last one outside (0 when it never
+  left the band; inf, written null, when it is still outside at the end).
 * **Coordination** from the *actual* flows entering the combustor (the plant state; that is what sets
   the gas temperature), and the same from the readings under ``ratio_error_measured_*``:
-  ratio error = (air / fuel mass flow − AFR)/AFR; ``rich_time_s`` counts the time with the actual AFR
-  below the configured minimum (daemon ``limits.afr_min`` unless the scenario gives one).
+  ratio error = (air / fuel mass flow − AFR)/AFR (peak in %, integral in % · s); ``rich_time_s`` counts
+  the time with the actual AFR below the envelope's ``afr_min`` (control configuration, 14.0).
   ``follow_gain_air`` = Σ a·f / Σ f² over the disturbance window, with a and f the air and fuel actual
   deviations from their setpoints, each normalised by its setpoint: 0 when air ignores a fuel upset, 1
   when it follows it exactly in proportion; ``follow_gain_fuel`` the same the other way round.
@@ -90,6 +93,18 @@ def _window(t: np.ndarray, start: float, end: float) -> np.ndarray:
     return (t >= start - 1e-9) & (t < end - 1e-9)  # the same half-open window as control.metrics
 
 
+def noise_free_reading(
+    sc: Scenario, rows: Sequence[Mapping[str, Any]], channel: str, dead_time_s: float
+) -> np.ndarray:
+    """The reading without noise: the actual flow delayed by the measurement dead time (lockstep rows are
+    one period apart; before the first delayed sample the plant sat at its settled initial flow)."""
+    act = column(rows, f"actual_{channel}_{UNIT[channel]}")
+    d = int(round(dead_time_s / sc.period_s))
+    if d <= 0 or act.size == 0:
+        return act
+    return np.concatenate([np.full(min(d, act.size), act[0]), act[:-d]])[: act.size]
+
+
 def channel_metrics(
     sc: Scenario, run: RunSpec, rows: Sequence[Mapping[str, Any]], channel: str, dead_time_s: float
 ) -> dict[str, float | None]:
@@ -99,6 +114,7 @@ def channel_metrics(
     y = column(rows, f"{channel}_{UNIT[channel]}")
     r = column(rows, f"sp_{channel}_{UNIT[channel]}")
     u = column(rows, f"{channel}_cmd_v")
+    y_step = y if sc.metrics.step_signal == "reading" else noise_free_reading(sc, rows, channel, dead_time_s)
     out: dict[str, float | None] = {}
     step = main_step(sc, channel)
     t0 = step.t_s if step is not None else 0.0
@@ -109,12 +125,14 @@ def channel_metrics(
     if step is not None:
         later = [x for x in event_times(sc, run) if x > step.t_s + 1e-9]
         end = later[0] if later else None
-        out["iae_step"] = cm.iae(t, r, y, t0=step.t_s, t1=end, T=T)
-        out["iae_bound"] = cm.dead_time_iae_bound(step.delta, dead_time_s, T)
-        out["iae_over_bound"] = out["iae_step"] / out["iae_bound"] if out["iae_bound"] else None
-        out["overshoot_pct"] = cm.overshoot_pct(t, y, step.r_before, step.r_after, t0=step.t_s, t1=end)
+        iae_step = cm.iae(t, r, y_step, t0=step.t_s, t1=end, T=T)
+        bound = cm.dead_time_iae_bound(step.delta, dead_time_s, T)
+        out["iae_step"] = iae_step
+        out["iae_bound"] = bound
+        out["iae_over_bound"] = iae_step / bound if bound else None
+        out["overshoot_pct"] = cm.overshoot_pct(t, y_step, step.r_before, step.r_after, t0=step.t_s, t1=end)
         band = sc.metrics.band_pct / 100.0 * abs(step.delta)
-        out["settling_time_s"] = cm.settling_time(t, y, step.r_after, band, t0=step.t_s, t1=end)
+        out["settling_time_s"] = cm.settling_time(t, y_step, step.r_after, band, t0=step.t_s, t1=end)
     else:
         for k in ("iae_step", "iae_bound", "iae_over_bound", "overshoot_pct", "settling_time_s"):
             out[k] = None
@@ -206,7 +224,10 @@ def evaluate_checks(sc: Scenario, per_run: Mapping[str, Mapping[str, Any]]) -> l
         lo, hi = c.min, c.max
         hi = _min_opt(hi, _relative(c, c.max_factor_of, per_run))
         lo = _max_opt(lo, _relative(c, c.min_factor_of, per_run))
-        ok = value is not None and (hi is None or value <= hi) and (lo is None or value >= lo)
+        if c.strict:
+            ok = value is not None and (hi is None or value < hi) and (lo is None or value > lo)
+        else:
+            ok = value is not None and (hi is None or value <= hi) and (lo is None or value >= lo)
         if (c.max_factor_of is not None and hi is None) or (c.min_factor_of is not None and lo is None):
             ok = False  # the reference figure is missing: the check cannot pass
         entry: dict[str, Any] = {"name": c.label, "metric": c.metric, "run": run, "value": value}
@@ -214,6 +235,8 @@ def evaluate_checks(sc: Scenario, per_run: Mapping[str, Mapping[str, Any]]) -> l
             entry["limit"] = hi
         if lo is not None or c.min_factor_of is not None:
             entry["min_limit"] = lo
+        if c.strict:
+            entry["strict"] = True
         entry["passed"] = bool(ok)
         results.append(entry)
     return results

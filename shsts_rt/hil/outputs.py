@@ -68,7 +68,9 @@ def _cell(v: Any) -> str:
     return repr(f) if math.isfinite(f) else ""
 
 
-def write_trend_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], columns: Iterable[str] | None = None) -> Path:
+def write_trend_csv(
+    path: str | Path, rows: Sequence[Mapping[str, Any]], columns: Iterable[str] | None = None
+) -> Path:
     """One row per tick; columns in first-seen order unless given."""
     if columns is None:
         cols: list[str] = []
@@ -92,10 +94,16 @@ def write_trend_csv(path: str | Path, rows: Sequence[Mapping[str, Any]], columns
     return p
 
 
-def read_trend_csv(path: str | Path) -> list[dict[str, float | None]]:
-    """Read a trend.csv back (numbers as float, empty cells as None)."""
-    out: list[dict[str, float | None]] = []
+def read_trend_csv(path: str | Path) -> list[dict[str, float | str | None]]:
+    """Read a trend.csv back: numbers as float, empty cells as None, text (state, quality) as str."""
+
+    def value(v: str | None) -> float | str | None:
+        if v in ("", None):
+            return None
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
     with open(path, encoding="utf-8", newline="") as fh:
-        for row in csv.DictReader(fh):
-            out.append({k: (float(v) if v not in ("", None) else None) for k, v in row.items()})
-    return out
+        return [{k: value(v) for k, v in row.items()} for row in csv.DictReader(fh)]

@@ -51,22 +51,22 @@ def _pyplot() -> Any:
 
 
 def _mark_disturbances(axes: Sequence[Any], sc: Scenario, runs: Sequence[RunSpec]) -> None:
-    seen: set[tuple[float, str, float]] = set()
+    """A dotted line at each disturbance start (and a light band while a timed one lasts), labelled."""
+    seen: set[tuple[float, float | None, str, float]] = set()
     for run in runs:
         for d in sc.disturbances if run.disturbances is None else run.disturbances:
-            seen.add((d.t_s, d.channel, d.offset_v))
-    for i, (t, ch, off) in enumerate(sorted(seen)):
+            seen.add((d.t_s, d.until_s, d.channel, d.offset_v))
+    for t, until, ch, off in sorted(seen, key=lambda x: (x[0], x[3])):
         for ax in axes:
             ax.axvline(t, color="0.4", linestyle=":", linewidth=1.0)
-        top = axes[0]
-        top.annotate(
-            f"{off:+g} V on {ch} at {t:g} s",
-            xy=(t, 1.0),
-            xycoords=("data", "axes fraction"),
-            xytext=(3, -12 - 11 * i),
-            textcoords="offset points",
-            fontsize=8,
-            color="0.3",
+            if until is not None:
+                ax.axvspan(t, until, color="0.5", alpha=0.08, linewidth=0)
+        when = f"{t:g}-{until:g} s" if until is not None else f"from {t:g} s"
+        # a legend entry (not a text label that could sit on a trace)
+        axes[0].plot([], [], color="0.4", linestyle=":", label=f"disturbance {off:+g} V on {ch} {when}")
+    if seen:
+        axes[0].legend(
+            loc=getattr(axes[0], "_shsts_loc", "best"), fontsize=8, ncol=getattr(axes[0], "_shsts_ncol", 1)
         )
 
 
@@ -98,13 +98,18 @@ def plot_scenario(
     return p
 
 
-def _flows(plt: Any, sc: Scenario, traces: Mapping[str, Sequence[Mapping[str, Any]]], labels: Mapping[str, str]) -> Any:
+def _flows(
+    plt: Any, sc: Scenario, traces: Mapping[str, Sequence[Mapping[str, Any]]], labels: Mapping[str, str]
+) -> Any:
     chans = list(sc.plot.channels)
     ratios = []
     for _ in chans:
         ratios += [3, 1]
     fig, axes = plt.subplots(
-        len(ratios), 1, figsize=(8, 2.3 * len(chans) + 1.4 * len(chans)), sharex=True,
+        len(ratios),
+        1,
+        figsize=(8, 2.3 * len(chans) + 1.4 * len(chans)),
+        sharex=True,
         gridspec_kw={"height_ratios": ratios},
     )
     axes = list(axes) if len(ratios) > 1 else [axes]
@@ -126,7 +131,7 @@ def _flows(plt: Any, sc: Scenario, traces: Mapping[str, Sequence[Mapping[str, An
         axu.set_ylabel(f"{ch} cmd, V")
         ax.grid(True, alpha=0.3)
         axu.grid(True, alpha=0.3)
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     axes[-1].set_xlabel("time, s")
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     return fig
@@ -140,16 +145,24 @@ def _coordination(
     )
     for a in (ax, axr, axu):
         a._shsts_main = True
+    ax.margins(y=0.2)
+    ax._shsts_ncol = 2 if sc.plot.fuel_times_afr else 1
+    ax._shsts_loc = "best" if sc.plot.fuel_times_afr else "upper left"
     axf = None if sc.plot.fuel_times_afr else ax.twinx()
     for j, (run, rows) in enumerate(traces.items()):
         t = column(rows, "t_s")
+        if j == 0:
+            sp_label = "air setpoint" + (" (= fuel setpoint x AFR)" if axf is None else "")
+            ax.plot(t, column(rows, "sp_air_kg_s"), color="k", linestyle="--", linewidth=0.8, label=sp_label)
         color = COLORS[j % len(COLORS)]
         lab = labels.get(run, run)
         fuel_kg_s = column(rows, "actual_fuel_kg_s")
         afr = column(rows, "sp_afr")
         ax.plot(t, column(rows, "actual_air_kg_s"), color=color, linewidth=1.4, label=f"air, {lab}")
         if axf is None:
-            ax.plot(t, fuel_kg_s * afr, color=color, linewidth=1.2, linestyle="--", label=f"fuel x AFR, {lab}")
+            ax.plot(
+                t, fuel_kg_s * afr, color=color, linewidth=1.2, linestyle="--", label=f"fuel x AFR, {lab}"
+            )
         else:
             axf.plot(t, fuel_kg_s * 1000.0, color=color, linewidth=1.2, linestyle="--", label=f"fuel, {lab}")
         axr.plot(t, 100.0 * column(rows, "ratio_error_actual"), color=color, linewidth=1.2, label=lab)
@@ -158,8 +171,8 @@ def _coordination(
     ax.set_ylabel("air (and fuel x AFR), kg/s" if axf is None else "air flow, kg/s")
     if axf is not None:
         axf.set_ylabel("fuel flow, g/s (dashed)")
-        axf.legend(loc="lower right", fontsize=8)
-    ax.legend(loc="lower left", fontsize=8)
+        axf.legend(loc="upper right", fontsize=8)
+    ax.legend(loc=ax._shsts_loc, fontsize=8, ncol=ax._shsts_ncol)
     axr.set_ylabel("AFR error, %")
     axr.axhline(0.0, color="k", linewidth=0.6)
     axu.set_ylabel("cmd, V\n(fuel --, air -)")

@@ -38,6 +38,7 @@ from . import build, evaluate, outputs, plots
 from .scenario import RunSpec, Scenario, load_scenario
 
 Progress = Callable[[str, int, int], None]
+HIL_TIMEOUT_S = 0.25  # Modbus request timeout in lockstep HIL runs (3 x 0.25 s fits the 0.8 s tick budget)
 
 
 @dataclass
@@ -119,7 +120,9 @@ class _EventLog:
 
     def _add(self, level: str, event: str, **kw: Any) -> None:
         entry = {"tick": kw.pop("tick", self._k()), "level": level, "event": event}
-        entry.update({k: v if isinstance(v, int | float | str | bool) or v is None else str(v) for k, v in kw.items()})
+        entry.update(
+            {k: v if isinstance(v, int | float | str | bool) or v is None else str(v) for k, v in kw.items()}
+        )
         self.events.append(entry)
 
     def debug(self, event: str, **kw: Any) -> None:
@@ -182,7 +185,9 @@ async def run_once(
     first = SetpointsFile(fuel_lpm=sp0.fuel_lpm, air_kg_s=sp0.air_kg_s, afr=sp0.afr or 14.7)
     refused = validate_setpoints(dcfg, first.fuel_lpm, first.air_kg_s, first.afr)
     if refused:
-        raise ScenarioRunError(f"{sc.name}: the daemon refuses the setpoints at t = 0 s: {'; '.join(refused)}")
+        raise ScenarioRunError(
+            f"{sc.name}: the daemon refuses the setpoints at t = 0 s: {'; '.join(refused)}"
+        )
     if inprocess and sc.faults:
         raise ScenarioRunError(f"{sc.name}: faults need the Modbus path (run without --inprocess)")
     clock = FakeClock()
@@ -202,7 +207,9 @@ async def run_once(
     log = _EventLog(lambda: loop_ref[0].k if loop_ref else 0)
 
     async def drive(port: Any, emu: Any | None) -> None:
-        loop = ControlLoop(dcfg, port, controller, clock, historian=None, setpoints=first, regmap=regmap, log=log)
+        loop = ControlLoop(
+            dcfg, port, controller, clock, historian=None, setpoints=first, regmap=regmap, log=log
+        )
         loop_ref.append(loop)
         for k in range(ticks):
             for f in ends.get(k, []):
@@ -211,12 +218,13 @@ async def run_once(
                 await _start_fault(emu, f)
             change = schedule.get(k)
             if change is not None:
-                reply = loop.set_setpoints(
-                    change.fuel_lpm, change.air_kg_s, change.afr, check_steps=False, source="scenario"
-                )
+                # through the operator API, with the operator's bounds, AFR and step limits
+                reply = loop.set_setpoints(change.fuel_lpm, change.air_kg_s, change.afr, source="scenario")
                 if not reply.ok:
-                    raise ScenarioRunError(f"{sc.name}: the daemon refused the setpoint change at t = {change.t_s:g} s: "
-                                           f"{reply.message}")
+                    raise ScenarioRunError(
+                        f"{sc.name}: the daemon refused the setpoint change at t = {change.t_s:g} s: "
+                        f"{reply.message}"
+                    )
             t_plant = plant.t
             act_f, act_a = plant.actual()
             rec = await loop.tick()
@@ -235,7 +243,11 @@ async def run_once(
         from ..io.modbus import ModbusPort
 
         async with Emulator(core, host="127.0.0.1", port=0) as emu:
-            port = ModbusPort(regmap, "127.0.0.1", emu.port, timeout_s=dcfg.plc.timeout_s)
+            # Lockstep has no real-time constraint: a generous request timeout keeps a scheduling hiccup
+            # on a loaded CI machine from becoming a lost link and a different trajectory. Any tick that
+            # still loses the link without a scheduled fault fails the run ("unscheduled link faults").
+            timeout = max(dcfg.plc.timeout_s, HIL_TIMEOUT_S)
+            port = ModbusPort(regmap, "127.0.0.1", emu.port, timeout_s=timeout)
             try:
                 await drive(port, emu)
             finally:
@@ -249,7 +261,9 @@ async def run_once(
         density_kg_l=density,
         afr_min=_afr_min(dcfg),
     )
-    return RunResult(run=run, controller=controller_name, rows=rows, wall_s=wall, figures=figures, events=log.events)
+    return RunResult(
+        run=run, controller=controller_name, rows=rows, wall_s=wall, figures=figures, events=log.events
+    )
 
 
 def _afr_min(dcfg: Any) -> float:
@@ -287,7 +301,9 @@ async def _maybe_await(x: Any) -> None:
         await x
 
 
-def _row(t_s: float, t_plant: float, act_f: float, act_a: float, density: float, rec: dict[str, Any]) -> dict[str, Any]:
+def _row(
+    t_s: float, t_plant: float, act_f: float, act_a: float, density: float, rec: dict[str, Any]
+) -> dict[str, Any]:
     """One trend.csv row: time, setpoints, readings, actual flows, AFR errors, commands, then every
     other field of the daemon's tick record (controller internals ``c_*``, quality, state, timing)."""
     afr = float(rec["sp_afr"])
@@ -330,6 +346,20 @@ async def arun_scenario(
         results.append(await run_once(sc, run, name, inprocess=inprocess, progress=progress))
     per_run = {r.run.name: r.figures for r in results}
     checks = evaluate.evaluate_checks(sc, per_run)
+    if not sc.faults:
+        for r in results:
+            lost = sum(1 for row in r.rows if not row.get("link", True))
+            if lost:  # the trajectory is not the scenario's: say so instead of reporting its figures
+                checks.append(
+                    {
+                        "name": f"{r.run.name}: unscheduled link faults",
+                        "metric": "link_faults",
+                        "run": r.run.name,
+                        "value": float(lost),
+                        "limit": 0.0,
+                        "passed": False,
+                    }
+                )
     return ScenarioResult(
         scenario=sc,
         controller=controller or sc.controller,
@@ -363,11 +393,27 @@ def write_outputs(result: ScenarioResult, out_dir: str | Path, *, plots_on: bool
         written.append(outputs.write_trend_csv(out / name, r.rows))
     if plots_on and plots.available():
         traces = {r.run.name: r.rows for r in result.runs}
-        labels = {r.run.name: f"{r.run.legend} ({r.controller})" for r in result.runs}
+        labels = {
+            r.run.name: r.controller
+            if len(result.runs) == 1 and not r.run.label
+            else f"{r.run.legend} ({r.controller})"
+            for r in result.runs
+        }
         written.append(
             plots.plot_scenario(result.scenario, traces, out / f"{result.scenario.name}.png", labels=labels)
         )
     return written
+
+
+def limit_text(c: dict[str, Any]) -> str:
+    """``>= 0.1 and <= 2`` (``>``/``<`` for strict checks); ``n/a`` when a relative limit was missing."""
+    lt, gt = ("<", ">") if c.get("strict") else ("<=", ">=")
+    parts = []
+    if c.get("min_limit") is not None:
+        parts.append(f"{gt} {c['min_limit']:.4g}")
+    if c.get("limit") is not None:
+        parts.append(f"{lt} {c['limit']:.4g}")
+    return " and ".join(parts) or "n/a"
 
 
 def summary_lines(result: ScenarioResult) -> list[str]:
@@ -377,13 +423,8 @@ def summary_lines(result: ScenarioResult) -> list[str]:
         f"{'PASSED' if result.passed else 'FAILED'}, {result.ticks} ticks in {result.wall_s:.2f} s"
     ]
     for c in result.checks:
-        lim = []
-        if c.get("min_limit") is not None:
-            lim.append(f">= {c['min_limit']:.4g}")
-        if c.get("limit") is not None:
-            lim.append(f"<= {c['limit']:.4g}")
         v = "n/a" if c["value"] is None else f"{c['value']:.4g}"
-        lines.append(f"  {'ok  ' if c['passed'] else 'FAIL'} {c['name']}: {v} (limit {' and '.join(lim) or 'n/a'})")
+        lines.append(f"  {'ok  ' if c['passed'] else 'FAIL'} {c['name']}: {v} (limit {limit_text(c)})")
     return lines
 
 

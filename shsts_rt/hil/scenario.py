@@ -148,7 +148,8 @@ class RelativeLimit:
 
 @dataclass(frozen=True)
 class CheckSpec:
-    """One acceptance check: ``value(metric) <= max`` and/or ``>= min`` (or relative to another run)."""
+    """One acceptance check: ``value(metric) <= max`` and/or ``>= min`` (or relative to another run);
+    ``strict: true`` makes both comparisons strict."""
 
     metric: str
     max: float | None = None
@@ -157,6 +158,7 @@ class CheckSpec:
     min_factor_of: RelativeLimit | None = None
     run: str | None = None  # default: the first run
     name: str | None = None  # default: derived from the metric and the run
+    strict: bool = False  # True: value < max and value > min ("smaller than", "in the same direction")
 
     def check(self) -> list[tuple[str, str]]:
         out = []
@@ -168,7 +170,12 @@ class CheckSpec:
             ref = getattr(self, key)
             if ref is not None and ref.metric is not None and ref.metric not in METRIC_KEYS:
                 out.append((f"{key}.metric", f"unknown metric {ref.metric!r}"))
-        if self.max is None and self.min is None and self.max_factor_of is None and self.min_factor_of is None:
+        if (
+            self.max is None
+            and self.min is None
+            and self.max_factor_of is None
+            and self.min_factor_of is None
+        ):
             out.append(("", "has no limit: give max, min, max_factor_of or min_factor_of"))
         return out
 
@@ -204,6 +211,12 @@ class MetricOptions:
     coordination: bool = False  # compute the AFR (coordination) figures
     coordination_from_s: float = field(default=0.0, metadata=rng(ge=0))  # skip the start-up transient
     disturbance_window_s: float = field(default=40.0, metadata=rng(gt=0))  # follow-gain window
+    # Signal for the step *shape* (overshoot, 2 % settling, IAE/bound): the flowmeter ``reading``, or
+    # ``noise_free_reading`` = the actual flow delayed by the channel's measurement dead time, i.e. the
+    # reading without its noise and quantisation. With sensor noise on (the experiment figures), max(y) - r
+    # on the raw reading is a noise statistic (3 sigma of 0.003 L/min is 0.9 % of a 1 L/min step), not an
+    # overshoot; the accuracy band and the steady-state error stay on the raw reading.
+    step_signal: Literal["reading", "noise_free_reading"] = "reading"
 
 
 @dataclass(frozen=True)
@@ -262,10 +275,14 @@ class Scenario:
             out.append(("setpoints", "entries must be in time order"))
         for i, s in enumerate(self.setpoints):
             if s.t_s >= self.duration_s:
-                out.append((f"setpoints[{i}].t_s", f"is at or after the end of the run ({self.duration_s} s)"))
+                out.append(
+                    (f"setpoints[{i}].t_s", f"is at or after the end of the run ({self.duration_s} s)")
+                )
         for i, d in enumerate(self.disturbances):
             if d.t_s >= self.duration_s:
-                out.append((f"disturbances[{i}].t_s", f"is at or after the end of the run ({self.duration_s} s)"))
+                out.append(
+                    (f"disturbances[{i}].t_s", f"is at or after the end of the run ({self.duration_s} s)")
+                )
         for i, f in enumerate(self.faults):
             if f.t_s >= self.duration_s:
                 out.append((f"faults[{i}].t_s", f"is at or after the end of the run ({self.duration_s} s)"))
@@ -280,12 +297,17 @@ class Scenario:
             if not n or not n.replace("_", "").replace("-", "").isalnum():
                 out.append((f"runs[{i}].name", f"must be a simple identifier, got {n!r}"))
         for i, c in enumerate(self.checks):
-            for key, run in (("run", c.run), ("max_factor_of.run", _ref_run(c.max_factor_of)),
-                             ("min_factor_of.run", _ref_run(c.min_factor_of))):
+            for key, run in (
+                ("run", c.run),
+                ("max_factor_of.run", _ref_run(c.max_factor_of)),
+                ("min_factor_of.run", _ref_run(c.min_factor_of)),
+            ):
                 if run is not None and run not in names:
                     out.append((f"checks[{i}].{key}", f"unknown run {run!r} (runs: {', '.join(names)})"))
             if c.metric.startswith("coordination.") and not self.metrics.coordination:
-                out.append((f"checks[{i}].metric", "is a coordination metric: set metrics.coordination: true"))
+                out.append(
+                    (f"checks[{i}].metric", "is a coordination metric: set metrics.coordination: true")
+                )
         if self.metrics.coordination:
             afr = [s.afr for s in self.setpoints if s.afr is not None]
             if not afr:
@@ -328,7 +350,9 @@ def load_scenario(
             ctl = r.get("controller") if isinstance(r, dict) else None
             if isinstance(ctl, str) and ctl not in names:
                 problems.append(
-                    Problem(f"runs[{i}].controller", f"unknown controller {ctl!r} (known: {', '.join(names)})")
+                    Problem(
+                        f"runs[{i}].controller", f"unknown controller {ctl!r} (known: {', '.join(names)})"
+                    )
                 )
     try:
         sc = configutil.build(Scenario, data, source=str(p))

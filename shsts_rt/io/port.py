@@ -54,7 +54,10 @@ class PlcRefused(PortError):
 class PlcPort(Protocol):
     """What the loop talks to. All values are engineering units decoded through the register map."""
 
-    connected: bool
+    @property
+    def connected(self) -> bool:
+        """True while the link is up (as far as the port knows)."""
+        ...
 
     async def connect(self) -> bool:
         """One bounded connection attempt; True when connected afterwards. Never raises."""

@@ -21,7 +21,7 @@ from .config import (
     load_plant_config,
 )
 from .fuel import FuelCoefficients, fuel_coefficients
-from .model import Plant, PlantSnapshot
+from .model import Plant, PlantSnapshot, plant_summary
 
 __all__ = [
     "DEFAULT_PLANT_CONFIG",
@@ -40,4 +40,5 @@ __all__ = [
     "integrator_gain",
     "k_s3",
     "load_plant_config",
+    "plant_summary",
 ]

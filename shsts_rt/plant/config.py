@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from .. import configutil
 from ..configutil import rng
+from ..registers import DEFAULT_PLC_MAP
 
-DEFAULT_PLANT_CONFIG = Path(__file__).resolve().parent.parent.parent / "config" / "plant.yaml"
+# config/plant.yaml sits beside config/plc.yaml (taken from registers so that plant/ needs no pathlib:
+# tests/test_architecture.py keeps plant/ to numpy, scipy and a few stdlib modules)
+DEFAULT_PLANT_CONFIG = DEFAULT_PLC_MAP.with_name("plant.yaml")
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,7 @@ class PlantConfig:
         return dataclasses.replace(self, sensors=sensors)
 
 
-def load_plant_config(path: str | Path | None = None) -> PlantConfig:
-    """Load ``config/plant.yaml`` (or ``path``); raises ConfigError listing every problem with its key."""
+def load_plant_config(path: Any = None) -> PlantConfig:
+    """Load ``config/plant.yaml`` (or ``path``: a str or path-like); raises ConfigError listing every
+    problem with its key path."""
     return configutil.load(PlantConfig, DEFAULT_PLANT_CONFIG if path is None else path)

@@ -279,3 +279,48 @@ class Plant:
         self._rng.bit_generator.state = copy.deepcopy(snap.rng_state)
         self._meas = snap.meas
         self._applied = snap.applied
+
+
+def plant_summary(cfg: PlantConfig) -> dict[str, Any]:
+    """The derived numbers the README quotes (coefficients, poles, gains, operating points), computed
+    from ``cfg``; printed by ``python -m shsts_rt.emulator.bench --summary``."""
+    import dataclasses
+
+    co = fuelmod.fuel_coefficients(cfg.fuel)
+    b0n, a2n, a1n, a0n = co.normalised()
+    g = co.static_gain_lpm_per_v
+    varied = {}
+    for s in (0.8, 1.2):
+        cv = fuelmod.fuel_coefficients(dataclasses.replace(cfg.fuel, a1_scale=cfg.fuel.a1_scale * s))
+        varied[f"a1_x{s}"] = {"a1_normalised": cv.normalised()[2], "poles_rad_s": list(cv.poles())}
+    h = airmod.hydraulic_params(cfg.air)
+    valve = airmod.ValveFlow(dataclasses.replace(cfg.air, valve_model="nonlinear"))
+    printed = dataclasses.replace(cfg.air, eq10_gain="printed")
+    choked = dataclasses.replace(cfg.air, eq10_gain="choked")
+    r_crit = airmod.critical_ratio(cfg.air.k)
+    q_sub = r_crit * cfg.air.p_s_pa / cfg.air.combustor_pa_per_kg_s if cfg.air.combustor_pa_per_kg_s else None
+    rho_kg_l = cfg.fuel.rho_kg_m3 / 1000.0
+    return {
+        "fuel": {
+            "b0_a2_a1_a0_normalised": [b0n, a2n, a1n, a0n],
+            "poles_rad_s": list(co.poles()),
+            "static_gain_lpm_per_v": g,
+            "R_L_R_N_pa_s_per_m3": [co.R_L, co.R_N],
+            "volts_for_lpm": {str(q): q / g for q in (1.0, 1.5, round(0.068 / rho_kg_l * 60, 3))},
+            "full_scale_lpm": g * cfg.fuel.u_max_v,
+            "delay_s": cfg.fuel.delay_s,
+            **varied,
+        },
+        "air": {
+            "omega_h_rad_s": h.omega_h,
+            "zeta_h": h.zeta_h,
+            "K_s3_choked_printed": [airmod.k_s3(choked), airmod.k_s3(printed)],
+            "k_prime_choked_printed": [airmod.integrator_gain(choked), airmod.integrator_gain(printed)],
+            "stroke_mm_for_kg_s": {str(q): 1e3 * valve.inverse(q) for q in (0.8, 1.0)},
+            "q_max_kg_s": valve.q_max,
+            "critical_ratio": r_crit,
+            "subsonic_above_kg_s": q_sub,
+            "eq9_over_eq10_at_full_stroke": valve.q_max / (airmod.k_s3(choked) * cfg.air.x_max_m),
+            "delay_s": cfg.air.delay_s,
+        },
+    }

@@ -1,0 +1,836 @@
+"""``shsts-rt hil soak --ticks N [--seed S] --out DIR``: a long lockstep run of the shipping daemon loop
+against the emulator over loopback Modbus/TCP, with a random fault schedule drawn from the seed.
+
+What runs (the same code as on the rig, only time is driven):
+
+* the lockstep emulator (:class:`~shsts_rt.emulator.server.Emulator` + ``PlcCore`` + the plant) on
+  127.0.0.1, an ephemeral port;
+* in front of it a :class:`FaultProxy` (a small asyncio TCP proxy, loopback only) that injects the network
+  faults the emulator cannot: RST in the middle of a request, truncated frames, wrong reply types and
+  lengths, and *late answers re-stamped with the next request's transaction id* (pymodbus-3.16.md P8,
+  the worst case: a stale reply that the client's TID check cannot tell from the real one);
+* the daemon's :class:`~shsts_rt.daemon.loop.ControlLoop` with the real NSMPC, a
+  :class:`~shsts_rt.clock.FakeClock`, the real :class:`~shsts_rt.io.modbus.ModbusPort` (to the proxy) and
+  the real SQLite historian. Ticks are driven one by one with ``ControlLoop.tick()`` so the fault schedule
+  is applied between ticks.
+
+Fault classes (``FAULT_CLASSES``; each injection picks its duration and parameters from the seeded RNG;
+classes are drawn as shuffled rounds, so every class occurs once every ``len(FAULT_CLASSES)``
+injections):
+
+========================  =====================================================================
+class                     injection
+========================  =====================================================================
+conn_refused              the proxy's listener goes away: every connect is refused
+conn_reset                the proxy answers the next request(s) with a TCP RST (SO_LINGER 0)
+silent_peer               the emulator accepts and swallows every request, answers nothing
+delay_timeout             the emulator answers only after 2 x the client timeout
+late_answer               the proxy holds a reply past the timeout and delivers it, re-stamped with
+                          the transaction id of the next request on that connection (P8)
+truncated_frame           the proxy forwards half a reply frame, then closes
+wrong_reply               the proxy rewrites a reply's function code or drops a register
+exception_read            Modbus exception 4 / 6 / 11 on FC4
+exception_write           Modbus exception 4 / 6 on FC16
+plc_reboot                the emulator restarts with its registers lost (holding image zero)
+watchdog_trip             plant time passes without a heartbeat: the PLC watchdog trips; after the
+                          fault the soak sends the operator reset (the daemon never resets by itself)
+stuck                     fuel or air reading frozen while the operator moves the setpoint
+drift                     a ramp added to a reading (L/min or kg/s per tick)
+offset                    a constant added to a reading
+spike                     a one-scan jump faster than the configured plausible rate
+nan                       NaN or +inf reading
+out_of_range              a reading beyond the flowmeter span
+noise_burst               large Gaussian noise on a reading for a few ticks
+bad_operator_command      malformed / out-of-range operator requests to the operator handler
+========================  =====================================================================
+
+``DIR/soak.json`` keys (issue 6): ``ticks``, ``faults_injected`` (by class), ``crashes``,
+``rss_growth_mb`` (VmRSS at the end minus after warm-up), ``historian_rows``, ``missing_records`` (ticks
+with no historian row), ``worst_tick_ms`` (wall time of the slowest tick, including ticks that wait out a
+request timeout). Extra keys: ``by_class`` (per class: injected, detected, worst/mean ticks to detect and
+to recover), ``stale_replies_accepted`` (ticks whose recorded measurement is not what the PLC served for
+that tick's read; must be 0), ``write_violations`` (FC16 writes outside the mapped holding block or out of
+range; must be 0), ``function_codes`` (every function code the daemon sent), ``operator_violations``
+(malformed operator requests that changed something; must be 0), ``rich_ticks`` (ticks with the *actual*
+AFR below the envelope minimum), ``ticks_per_s``, ``worst_fault_free_tick_ms``.
+
+Decisions:
+
+* The soak uses ``plc.timeout_s = 0.05`` (loopback answers in < 1 ms, so 50x margin): every silent or late
+  tick costs one timeout of wall time, and 0.15 s would triple the soak's wall time for nothing.
+* Ticks to detect count from the first tick after the injection (a sensor fault changes the PLC's input
+  image at the next PLC scan, i.e. during that tick's write, so it is read one tick later: sensor classes
+  include that one scan). A fault counts as detected when a tick shows it: link down, a BAD quality flag,
+  the loop not in ``normal``, or any alarm. Ticks to recover count from the tick the fault was removed to
+  the first tick back in ``normal`` with GOOD inputs and the link up.
+* ``drift`` and ``offset`` within the flowmeter span are not detectable by the daemon's checks (no model
+  residual check exists yet); the soak reports their detection rate honestly instead of hiding them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import csv
+import dataclasses
+import gc
+import json
+import math
+import random
+import socket
+import sqlite3
+import struct
+import sys
+import time
+import traceback
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# ============================================================================ the fault proxy
+MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
+
+PROXY_MODES = (
+    "pass",
+    "reset",
+    "hold",
+    "delay_request",
+    "delay_reply",
+    "truncate",
+    "stale",
+    "wrong_fc",
+    "short_reply",
+)
+
+
+def frame_fc(frame: bytes) -> int:
+    """Function code of a Modbus/TCP frame (exception bit cleared); -1 if the frame is too short."""
+    return frame[7] & 0x7F if len(frame) > 7 else -1
+
+
+def restamp(frame: bytes, tid: int) -> bytes:
+    """The frame with its transaction id replaced by ``tid``."""
+    return struct.pack(">H", tid & 0xFFFF) + frame[2:]
+
+
+def rewrite_fc(frame: bytes) -> bytes:
+    """A reply with a *wrong* function code but a body that still parses: FC3 <-> FC4 (same layout),
+    FC16 -> FC6 (address + value, the same 4 bytes). Exception replies are left alone."""
+    fc = frame[7]
+    new = {3: 4, 4: 3, 16: 6}.get(fc)
+    if new is None:
+        return frame
+    return frame[:7] + bytes([new]) + frame[8:]
+
+
+def drop_register(frame: bytes) -> bytes:
+    """A read reply (FC3/FC4) with its last register removed (byte count and MBAP length fixed up)."""
+    if frame[7] not in (3, 4) or len(frame) < 11 or frame[8] < 2:
+        return frame
+    body = frame[9:-2]
+    length = 3 + len(body)
+    return frame[:4] + struct.pack(">H", length) + frame[6:8] + bytes([frame[8] - 2]) + body
+
+
+@dataclass(eq=False)  # hashed by identity: kept in a set of live connections
+class _Conn:
+    client_w: asyncio.StreamWriter
+    upstream_w: asyncio.StreamWriter | None = None
+    held: bytes | None = None  # stale mode: a reply held back, delivered on the next request
+    last_tid: int = 0
+    tasks: list[asyncio.Task[None]] = field(default_factory=list)
+
+
+class FaultProxy:
+    """Loopback TCP proxy (Modbus/TCP framing) between a client and a server, injecting network faults
+    frame by frame. Only ever binds ``127.0.0.1``.
+
+    ``arm(mode, fcs=None, count=None, delay_s=0.0)``: apply ``mode`` to frames whose function code is in
+    ``fcs`` (None: every one), for the next ``count`` matching frames (None: until ``arm("pass")``).
+    Request-side modes: ``reset`` (TCP RST instead of forwarding), ``hold`` (swallow), ``delay_request``
+    (forward after ``delay_s``: the server executes it after the client gave up). Reply-side modes:
+    ``delay_reply``, ``truncate`` (half the frame, then close), ``stale`` (hold the reply; deliver it,
+    re-stamped with the next request's transaction id, before that request's real reply), ``wrong_fc``,
+    ``short_reply``. ``set_listening(False)`` closes the listener (clients get ECONNREFUSED).
+    """
+
+    def __init__(self, upstream_port: int, upstream_host: str = "127.0.0.1", port: int = 0) -> None:
+        self.upstream = (upstream_host, upstream_port)
+        self.host = "127.0.0.1"
+        self.port = port
+        self.mode = "pass"
+        self.fcs: set[int] | None = None
+        self.count: int | None = None
+        self.delay_s = 0.0
+        self._server: asyncio.AbstractServer | None = None
+        self._conns: set[_Conn] = set()
+        self._timers: set[asyncio.TimerHandle] = set()
+        self.function_codes: Counter[int] = Counter()  # every request's function code
+        self.requests: deque[bytes] = deque(maxlen=256)  # the last requests, raw
+        self.injected = 0  # frames a fault was applied to
+        self.accepted = 0  # client connections accepted
+
+    # -- lifecycle ---------------------------------------------------------------------------------------
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(self._handle, self.host, self.port)
+        self.port = self._server.sockets[0].getsockname()[1]
+
+    async def stop(self) -> None:
+        await self.set_listening(False)
+
+    async def set_listening(self, on: bool) -> None:
+        if on and self._server is None:
+            await self.start()
+        elif not on and self._server is not None:
+            self._server.close()
+            self._server = None
+            self.drop_all()
+            with contextlib.suppress(Exception):
+                await asyncio.sleep(0)
+
+    def drop_all(self) -> None:
+        for c in list(self._conns):
+            self._close(c)
+        for h in self._timers:
+            h.cancel()
+        self._timers.clear()
+
+    async def __aenter__(self) -> FaultProxy:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    # -- configuration -------------------------------------------------------------------------------------
+    def arm(
+        self, mode: str, fcs: set[int] | None = None, count: int | None = None, delay_s: float = 0.0
+    ) -> None:
+        if mode not in PROXY_MODES:
+            raise ValueError(f"unknown proxy mode {mode!r} (one of {', '.join(PROXY_MODES)})")
+        self.mode, self.fcs, self.count, self.delay_s = mode, fcs, count, delay_s
+
+    def _applies(self, fc: int, modes: tuple[str, ...]) -> bool:
+        if self.mode not in modes or (self.fcs is not None and fc not in self.fcs):
+            return False
+        if self.count is not None:
+            if self.count <= 0:
+                return False
+            self.count -= 1
+            if self.count == 0:
+                self.mode = "pass"
+        self.injected += 1
+        return True
+
+    # -- plumbing ------------------------------------------------------------------------------------------
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        conn = _Conn(writer)
+        self._conns.add(conn)
+        self.accepted += 1
+        try:
+            up_r, up_w = await asyncio.open_connection(*self.upstream)
+        except OSError:
+            self._close(conn)
+            return
+        conn.upstream_w = up_w
+        loop = asyncio.get_running_loop()
+        conn.tasks = [loop.create_task(self._c2s(conn, reader)), loop.create_task(self._s2c(conn, up_r))]
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.wait(conn.tasks, return_when=asyncio.FIRST_COMPLETED)
+        self._close(conn)
+
+    @staticmethod
+    async def _frame(reader: asyncio.StreamReader) -> bytes | None:
+        try:
+            head = await reader.readexactly(MBAP_LEN)
+            (length,) = struct.unpack(">H", head[4:6])
+            return head + await reader.readexactly(length)
+        except (asyncio.IncompleteReadError, ConnectionError, OSError):
+            return None
+
+    def _close(self, conn: _Conn, rst: bool = False) -> None:
+        self._conns.discard(conn)
+        if rst:
+            sock = conn.client_w.get_extra_info("socket")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+            conn.client_w.transport.abort()
+        else:
+            conn.client_w.close()
+        if conn.upstream_w is not None:
+            conn.upstream_w.close()
+        for t in conn.tasks:
+            if t is not asyncio.current_task():
+                t.cancel()
+
+    def _later(self, delay: float, fn: Any, *args: Any) -> None:
+        loop = asyncio.get_running_loop()
+        handle: asyncio.TimerHandle
+
+        def run() -> None:
+            self._timers.discard(handle)
+            fn(*args)
+
+        handle = loop.call_later(delay, run)
+        self._timers.add(handle)
+
+    @staticmethod
+    def _send(w: asyncio.StreamWriter | None, data: bytes) -> None:
+        if w is not None and not w.is_closing():
+            w.write(data)
+
+    async def _c2s(self, conn: _Conn, reader: asyncio.StreamReader) -> None:
+        while True:
+            frame = await self._frame(reader)
+            if frame is None:
+                return
+            fc = frame_fc(frame)
+            self.function_codes[fc] += 1
+            self.requests.append(frame)
+            (conn.last_tid,) = struct.unpack(">H", frame[:2])
+            if conn.held is not None:  # stale: the held reply answers this request first
+                self._send(conn.client_w, restamp(conn.held, conn.last_tid))
+                conn.held = None
+            if self._applies(fc, ("reset",)):
+                self._close(conn, rst=True)
+                return
+            if self._applies(fc, ("hold",)):
+                continue
+            if self._applies(fc, ("delay_request",)):
+                self._later(self.delay_s, self._send, conn.upstream_w, frame)
+                continue
+            self._send(conn.upstream_w, frame)
+
+    async def _s2c(self, conn: _Conn, reader: asyncio.StreamReader) -> None:
+        while True:
+            frame = await self._frame(reader)
+            if frame is None:
+                return
+            fc = frame_fc(frame)
+            if self._applies(fc, ("delay_reply",)):
+                self._later(self.delay_s, self._send, conn.client_w, frame)
+            elif self._applies(fc, ("truncate",)):
+                self._send(conn.client_w, frame[: max(1, len(frame) // 2)])
+                with contextlib.suppress(ConnectionError, OSError):
+                    await conn.client_w.drain()
+                self._close(conn)
+                return
+            elif self._applies(fc, ("stale",)):
+                conn.held = frame
+            elif self._applies(fc, ("wrong_fc",)):
+                self._send(conn.client_w, rewrite_fc(frame))
+            elif self._applies(fc, ("short_reply",)):
+                self._send(conn.client_w, drop_register(frame))
+            else:
+                self._send(conn.client_w, frame)
+
+
+# ============================================================================ the soak
+FAULT_CLASSES = (
+    "conn_refused",
+    "conn_reset",
+    "silent_peer",
+    "delay_timeout",
+    "late_answer",
+    "truncated_frame",
+    "wrong_reply",
+    "exception_read",
+    "exception_write",
+    "plc_reboot",
+    "watchdog_trip",
+    "stuck",
+    "drift",
+    "offset",
+    "spike",
+    "nan",
+    "out_of_range",
+    "noise_burst",
+    "bad_operator_command",
+)
+SOAK_TIMEOUT_S = 0.05
+FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
+
+BAD_OPERATOR_REQUESTS: tuple[bytes, ...] = (
+    b"garbage\n",
+    b"\xff\xfe\x00\x01binary\n",
+    b"[1, 2, 3]\n",
+    b"42\n",
+    b'{"cmd": "shutdown"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": "1e309", "unit": "L/min"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": "nan", "unit": "L/min"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": "-3", "unit": "L/min"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": "500", "unit": "L/min"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": "5.3", "unit": "furlongs/fortnight"}\n',
+    b'{"cmd": "set", "what": "air", "value": "1.0", "unit": "L/min"}\n',
+    b'{"cmd": "set", "what": "afr", "value": "3"}\n',
+    b'{"cmd": "set", "what": "afr", "value": "14.7", "unit": "kg/s"}\n',
+    b'{"cmd": "set", "what": "oxygen", "value": "1"}\n',
+    b'{"cmd": "set", "what": "fuel", "value": [1, 2]}\n',
+    b'{"cmd": "set", "what": "mode", "value": "manual", "unit": "fuel", "voltage": "high"}\n',
+    b'{"cmd": "set", "what": "mode", "value": "manual", "unit": "fuel", "voltage": 99}\n',
+    b'{"cmd": "set", "what": "mode", "value": "turbo", "unit": "fuel"}\n',
+    b"{" + b'"a": ' * 200 + b"1" + b"}" * 200 + b"\n",
+)
+
+
+@dataclass
+class Injection:
+    cls: str
+    start: int  # first tick after the injection
+    end: int = -1  # tick at which the fault was removed (-1: still active)
+    params: dict[str, Any] = field(default_factory=dict)
+    detect_tick: int | None = None
+    recover_tick: int | None = None
+
+
+class SoakLog:
+    """A duck-typed logger for the ControlLoop (info/warning/error/debug(event, **kw)): JSON lines to a file,
+    events counted by name."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = open(path, "w", encoding="utf-8")  # noqa: SIM115 - closed by close()
+        self.counts: Counter[str] = Counter()
+
+    def _emit(self, level: str, event: str, **kw: Any) -> None:
+        self.counts[event] += 1
+        self._f.write(json.dumps({"level": level, "event": event, **kw}, default=str) + "\n")
+
+    def debug(self, event: str, **kw: Any) -> None:
+        self._emit("debug", event, **kw)
+
+    def info(self, event: str, **kw: Any) -> None:
+        self._emit("info", event, **kw)
+
+    def warning(self, event: str, **kw: Any) -> None:
+        self._emit("warning", event, **kw)
+
+    def error(self, event: str, **kw: Any) -> None:
+        self._emit("error", event, **kw)
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def rss_mb() -> float:
+    """Resident set size of this process in MB (VmRSS from /proc/self/status; ru_maxrss elsewhere)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _marked(rec: dict[str, Any]) -> bool:
+    """The tick shows something wrong: link down, BAD input, not in normal, or an alarm."""
+    return (
+        not rec["link"]
+        or rec["q_fuel"] != "GOOD"
+        or rec["q_air"] != "GOOD"
+        or rec["state"] != "normal"
+        or bool(rec["alarms"])
+    )
+
+
+def _healthy(rec: dict[str, Any]) -> bool:
+    return rec["link"] and rec["state"] == "normal" and rec["q_fuel"] == "GOOD" and rec["q_air"] == "GOOD"
+
+
+class Soak:
+    """One soak run; ``await Soak(...).run()`` returns the soak.json dictionary."""
+
+    def __init__(
+        self, ticks: int, seed: int, out: Path, *, gap: tuple[int, int] = (25, 70), progress: bool = False
+    ) -> None:
+        self.ticks = ticks
+        self.seed = seed
+        self.out = out
+        self.rng = random.Random(seed)
+        self.gap = gap
+        self.progress = progress
+        self.injections: list[Injection] = []
+        self.active: Injection | None = None
+        self._round: list[str] = []
+        self.crashes = 0
+        self.stale_accepted = 0
+        self.write_violations = 0
+        self.operator_violations = 0
+        self.rich_ticks = 0
+        self.rich_by_class: Counter[str] = Counter()  # rich ticks by the fault active (or <= 30 ticks ago)
+        self.worst_tick_s = 0.0
+        self.worst_clean_tick_s = 0.0
+        self.k = 0
+        self._reconnects = 0
+
+    # -- wiring ------------------------------------------------------------------------------------------
+    def _instrument(self, core: Any) -> None:
+        """Watch every FC16 that reaches the PLC (test instrumentation, not a mock: the real PlcCore runs)."""
+        regmap = core.regmap
+        write_holding = core.write_holding
+
+        def written(address: int, values: list[int]) -> int | None:
+            wrong_block = address != regmap.holding_start or len(values) != regmap.holding_count
+            if wrong_block or regmap.holding_violations(regmap.decode_holding(list(values))):
+                self.write_violations += 1
+            return write_holding(address, values)
+
+        core.write_holding = written
+
+    def _mark_historian(self, rig: Any) -> None:
+        """Every historian row also carries the injected fault active at that tick (``soak_fault``, empty
+        when none) and the plant's actual flows after the tick's write (``plant_fuel_lpm``,
+        ``plant_air_kg_s``): the soak's record says what was done to the daemon, beside what it saw."""
+        hist = rig.historian
+        if hist is None:
+            return
+        record = hist.record
+        plant = rig.core.plant
+
+        def marked(row: dict[str, Any]) -> None:
+            fuel, air = plant.actual()
+            fault = self.active.cls if self.active is not None else ""
+            record({**row, "soak_fault": fault, "plant_fuel_lpm": fuel, "plant_air_kg_s": air})
+
+        hist.record = marked
+
+    def _next_class(self) -> str:
+        if not self._round:
+            self._round = list(FAULT_CLASSES)
+            self.rng.shuffle(self._round)
+        return self._round.pop()
+
+    # -- injection -------------------------------------------------------------------------------------------
+    async def _inject(self, cls: str, rig: Any, proxy: FaultProxy) -> Injection:
+        r = self.rng
+        core, emu, loop = rig.core, rig.emu, rig.loop
+        inj = Injection(cls, self.k)
+        ch = r.choice(("fuel", "air"))
+        p = inj.params
+        dur = r.randint(1, 6)
+        if cls == "conn_refused":
+            await proxy.set_listening(False)
+        elif cls == "conn_reset":
+            p["fc"] = r.choice((4, 16, None))
+            proxy.arm("reset", fcs=None if p["fc"] is None else {p["fc"]})
+        elif cls == "silent_peer":
+            emu.set_silent(True)
+        elif cls == "delay_timeout":
+            emu.set_delay(2 * SOAK_TIMEOUT_S)
+        elif cls == "late_answer":
+            p["fc"] = r.choice((4, 16))
+            proxy.arm("stale", fcs={p["fc"]})
+        elif cls == "truncated_frame":
+            p["fc"] = r.choice((4, 16))
+            proxy.arm("truncate", fcs={p["fc"]})
+        elif cls == "wrong_reply":
+            p["mode"] = r.choice(("wrong_fc", "short_reply"))
+            proxy.arm(p["mode"], fcs={4})
+        elif cls == "exception_read":
+            p["code"] = r.choice((4, 6, 11))
+            emu.set_exception(4, p["code"])
+        elif cls == "exception_write":
+            p["code"] = r.choice((4, 6))
+            emu.set_exception(16, p["code"])
+        elif cls == "plc_reboot":
+            await emu.restart(keep_state=False)
+            dur = 0
+        elif cls == "watchdog_trip":
+            core.advance(core.watchdog_s + 0.5)
+            core.refresh_inputs()
+        elif cls == "stuck":
+            setattr(core.faults, ch, "freeze")
+            dur = r.randint(8, 14)
+            self._move_setpoint(loop, ch, big=True)
+        elif cls == "drift":
+            p["rate"] = r.choice((-1, 1)) * (0.05 if ch == "fuel" else 0.005)
+            dur = r.randint(10, 30)
+        elif cls == "offset":
+            p["value"] = r.choice((-1, 1)) * (0.5 if ch == "fuel" else 0.05)
+            setattr(core.faults, f"{ch}_offset", p["value"])
+            dur = r.randint(5, 15)
+        elif cls == "spike":
+            p["value"] = r.uniform(16.0, 19.0) if ch == "fuel" else r.uniform(1.6, 1.9)
+            setattr(core.faults, f"{ch}_spike", p["value"])
+            dur = 1
+        elif cls == "nan":
+            setattr(core.faults, ch, r.choice(("nan", "inf")))
+        elif cls == "out_of_range":
+            p["value"] = 40.0 if ch == "fuel" else 5.0
+            setattr(core.faults, f"{ch}_offset", p["value"])
+        elif cls == "noise_burst":
+            p["sigma"] = 8.0 if ch == "fuel" else 0.8
+            dur = r.randint(3, 8)
+        elif cls == "bad_operator_command":
+            if self._bad_operator(rig):  # every request refused, nothing changed: detected at once
+                inj.detect_tick = self.k
+            dur = 0
+        p["channel"] = ch
+        p["ticks"] = dur
+        return inj
+
+    async def _clear(self, inj: Injection, rig: Any, proxy: FaultProxy) -> None:
+        core, emu, loop = rig.core, rig.emu, rig.loop
+        ch = inj.params["channel"]
+        cls = inj.cls
+        if cls == "conn_refused":
+            await proxy.set_listening(True)
+        elif cls in ("conn_reset", "late_answer", "truncated_frame", "wrong_reply"):
+            proxy.arm("pass")
+        elif cls == "silent_peer":
+            emu.set_silent(False)
+        elif cls == "delay_timeout":
+            emu.set_delay(0.0)
+        elif cls == "exception_read":
+            emu.set_exception(4, None)
+        elif cls == "exception_write":
+            emu.set_exception(16, None)
+        elif cls == "watchdog_trip":
+            loop.request_reset()  # the operator's reset: the daemon never resets a trip by itself
+        elif cls in ("stuck", "nan"):
+            setattr(core.faults, ch, None)
+        elif cls in ("drift", "offset", "out_of_range", "noise_burst", "spike"):
+            setattr(core.faults, f"{ch}_offset", 0.0)
+            setattr(core.faults, f"{ch}_spike", 0.0)
+        inj.end = self.k
+
+    def _per_tick(self, inj: Injection, rig: Any) -> None:
+        """Faults that change every tick (drift ramp, noise burst)."""
+        ch = inj.params["channel"]
+        if inj.cls == "drift":
+            n = self.k - inj.start + 1
+            setattr(rig.core.faults, f"{ch}_offset", inj.params["rate"] * n)
+        elif inj.cls == "noise_burst":
+            setattr(rig.core.faults, f"{ch}_offset", self.rng.gauss(0.0, inj.params["sigma"]))
+
+    def _move_setpoint(self, loop: Any, ch: str, big: bool = False) -> None:
+        """A valid operator setpoint change on the ratio line (AFR 14.7), so commands move."""
+        sp = loop.setpoints
+        fuel = min(max(sp.fuel_lpm + self.rng.choice((-1, 1)) * (0.8 if big else 0.4), 4.0), 6.0)
+        air = fuel * 0.78 / 60.0 * 14.7
+        loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air, source="soak")
+
+    def _bad_operator(self, rig: Any) -> bool:
+        from ..daemon.operator import OperatorServer
+
+        server = OperatorServer(rig.loop, self.out / "unused.sock")
+        loop = rig.loop
+        before = (loop.setpoints, dict(loop.modes), dict(loop.manual_v), rig.store.path.read_bytes())
+        ok = True
+        for line in self.rng.sample(BAD_OPERATOR_REQUESTS, 4):
+            reply = server.handle_line(line)
+            after = (loop.setpoints, dict(loop.modes), dict(loop.manual_v), rig.store.path.read_bytes())
+            if reply.get("ok") or after != before:
+                self.operator_violations += 1
+                ok = False
+        return ok
+
+    # -- bookkeeping ---------------------------------------------------------------------------------------
+    def _observe(
+        self, rec: dict[str, Any], before: dict[str, float], rig: Any, afr_min: float, density: float
+    ) -> None:
+        """Per-tick checks. ``before``: the PLC's input image just before the tick. Nothing changes that
+        image between the start of a tick and its read (only a write that moves the heartbeat steps the
+        plant), so a tick with the link up must have recorded exactly that image: anything else is a
+        stale or foreign reply taken as current."""
+        if rec["link"]:
+            same = all(
+                (math.isnan(a) and math.isnan(b)) or a == b
+                for a, b in (
+                    (rec["fuel_lpm"], before["fuel_flow"]),
+                    (rec["air_kg_s"], before["air_flow"]),
+                    (rec["plc_cycle"], before["plc_cycle"]),
+                )
+            )
+            if not same:
+                self.stale_accepted += 1
+        fuel, air = rig.core.plant.actual()
+        fuel_kg_s = fuel * density / 60.0
+        if fuel_kg_s > 0.002 and air / fuel_kg_s < afr_min:
+            self.rich_ticks += 1
+            last = self.injections[-1] if self.injections else None
+            near = last is not None and (last.end < 0 or self.k <= last.end + 30)
+            self.rich_by_class[last.cls if near and last is not None else "no fault"] += 1
+        reconnected = rec["reconnects"] != self._reconnects
+        self._reconnects = rec["reconnects"]
+        for inj in self.injections[-3:]:
+            if (
+                inj.detect_tick is None
+                and self.k >= inj.start
+                and (_marked(rec) or reconnected)
+                and (inj.end < 0 or self.k <= inj.end + 3)
+            ):
+                inj.detect_tick = self.k
+            if inj.end >= 0 and inj.recover_tick is None and self.k >= inj.end and _healthy(rec):
+                inj.recover_tick = self.k
+
+    # -- the run -------------------------------------------------------------------------------------------
+    async def run(self) -> dict[str, Any]:
+        from ..daemon.config import envelope, load_daemon_config
+        from ..daemon.testing import lockstep_rig
+        from ..io.modbus import ModbusPort
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        cfg = load_daemon_config()
+        cfg = dataclasses.replace(cfg, plc=dataclasses.replace(cfg.plc, timeout_s=SOAK_TIMEOUT_S))
+        afr_min, density = envelope(cfg)
+        state = self.out / "state"
+        for old in state.glob("historian.sqlite*") if state.exists() else ():
+            old.unlink()
+        log = SoakLog(self.out / "soak.log")
+        t_wall0 = time.perf_counter()
+        warm = min(1000, max(self.ticks // 10, 1))
+        rss_warm = rss_end = 0.0
+        try:
+            async with lockstep_rig(
+                state, settle=(FUEL_068, 1.0), cfg=cfg, log=log, plant_seed=self.seed
+            ) as rig:
+                rig.loop.on_tick = None  # keep nothing in memory: the historian is the record
+                self._instrument(rig.core)
+                self._mark_historian(rig)
+                async with FaultProxy(rig.emu.port) as proxy:
+                    rig.port.close()
+                    rig.loop.port = ModbusPort(
+                        rig.core.regmap, "127.0.0.1", proxy.port, timeout_s=SOAK_TIMEOUT_S
+                    )
+                    rig.port = rig.loop.port
+                    T = rig.loop.wall_period_s
+                    next_fault = self.rng.randint(*self.gap)
+                    next_setpoint = next_fault // 2
+                    for k in range(self.ticks):
+                        self.k = k
+                        inj = self.active
+                        if inj is not None and self.k >= inj.start + inj.params["ticks"]:
+                            await self._clear(inj, rig, proxy)
+                            self.active = None
+                            next_fault = self.k + self.rng.randint(*self.gap)
+                            next_setpoint = self.k + (next_fault - self.k) // 2
+                        if self.active is None and self.k == next_fault:
+                            self.active = await self._inject(self._next_class(), rig, proxy)
+                            self.injections.append(self.active)
+                        if self.active is None and self.k == next_setpoint and self.rng.random() < 0.5:
+                            self._move_setpoint(rig.loop, "fuel")
+                        if self.active is not None:
+                            self._per_tick(self.active, rig)
+                        rig.clock.advance(T)
+                        before = rig.core.input_values
+                        t = time.perf_counter()
+                        try:
+                            rec = await rig.loop.tick()
+                        except Exception:  # counted, logged, and the soak goes on with the next tick
+                            self.crashes += 1
+                            log.error("tick crashed", tick=self.k, traceback=traceback.format_exc())
+                            continue
+                        dt = time.perf_counter() - t
+                        self.worst_tick_s = max(self.worst_tick_s, dt)
+                        if self.active is None and rec["link"]:
+                            self.worst_clean_tick_s = max(self.worst_clean_tick_s, dt)
+                        self._observe(rec, before, rig, afr_min, density)
+                        if self.k + 1 == warm:
+                            gc.collect()
+                            rss_warm = rss_mb()
+                        if self.progress and (self.k + 1) % 10000 == 0:
+                            print(
+                                f"soak: {self.k + 1}/{self.ticks} ticks, {len(self.injections)} faults, "
+                                f"{time.perf_counter() - t_wall0:.0f} s",
+                                file=sys.stderr,
+                                flush=True,
+                            )
+                    if self.active is not None:
+                        await self._clear(self.active, rig, proxy)
+                    gc.collect()
+                    rss_end = rss_mb()
+                    function_codes = dict(proxy.function_codes)
+                    hist_path = rig.historian.path if rig.historian is not None else None
+                    rig.loop.port.close()
+        finally:
+            log.close()
+        wall = time.perf_counter() - t_wall0
+        with open(self.out / "soak_events.csv", "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(["class", "start_tick", "end_tick", "detect_tick", "recover_tick", "params"])
+            for inj in self.injections:
+                w.writerow(
+                    [inj.cls, inj.start, inj.end, inj.detect_tick, inj.recover_tick, json.dumps(inj.params)]
+                )
+        rows, ks = 0, set()
+        if hist_path is not None:
+            db = sqlite3.connect(f"file:{hist_path}?mode=ro", uri=True)
+            rows = db.execute("SELECT COUNT(*) FROM ticks").fetchone()[0]
+            ks = {int(r[0]) for r in db.execute("SELECT k FROM ticks")}
+            db.close()
+        missing = sum(1 for k in range(self.ticks) if k not in ks)
+        return {
+            "ticks": self.ticks,
+            "seed": self.seed,
+            "faults_injected": dict(sorted(Counter(i.cls for i in self.injections).items())),
+            "crashes": self.crashes,
+            "rss_growth_mb": round(rss_end - rss_warm, 3),
+            "historian_rows": rows,
+            "missing_records": missing,
+            "worst_tick_ms": round(1e3 * self.worst_tick_s, 3),
+            "worst_fault_free_tick_ms": round(1e3 * self.worst_clean_tick_s, 3),
+            "ticks_per_s": round(self.ticks / wall, 1),
+            "wall_s": round(wall, 1),
+            "rss_after_warmup_mb": round(rss_warm, 1),
+            "stale_replies_accepted": self.stale_accepted,
+            "write_violations": self.write_violations,
+            "function_codes": {str(k): v for k, v in sorted(function_codes.items())},
+            "operator_violations": self.operator_violations,
+            "rich_ticks": self.rich_ticks,
+            "rich_ticks_by_class": dict(sorted(self.rich_by_class.items())),
+            "log_events": dict(sorted(log.counts.items())),
+            "by_class": self._by_class(),
+        }
+
+    def _by_class(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for cls in FAULT_CLASSES:
+            injs = [i for i in self.injections if i.cls == cls]
+            det = [i.detect_tick - i.start for i in injs if i.detect_tick is not None]
+            rec = [i.recover_tick - i.end for i in injs if i.recover_tick is not None and i.end >= 0]
+            out[cls] = {
+                "injected": len(injs),
+                "detected": len(det),
+                "detect_ticks_max": max(det) if det else None,
+                "detect_ticks_mean": round(sum(det) / len(det), 2) if det else None,
+                "recovered": len(rec),
+                "recover_ticks_max": max(rec) if rec else None,
+                "recover_ticks_mean": round(sum(rec) / len(rec), 2) if rec else None,
+            }
+        return out
+
+
+def soak_cli(ns: argparse.Namespace) -> int:
+    """``shsts-rt hil soak --ticks N --seed S --out DIR``: 0 when crashes, missing records, stale replies,
+    write and operator violations are all zero and RSS grew < 10 MB after warm-up; 1 otherwise."""
+    out = Path(ns.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"shsts-rt hil soak: cannot create {out}: {exc.strerror}", file=sys.stderr)
+        return 2
+    soak = Soak(int(ns.ticks), int(ns.seed), out, progress=sys.stderr.isatty())
+    result = asyncio.run(soak.run())
+    (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    ok = (
+        result["crashes"] == 0
+        and result["missing_records"] == 0
+        and result["stale_replies_accepted"] == 0
+        and result["write_violations"] == 0
+        and result["operator_violations"] == 0
+        and result["rss_growth_mb"] < 10.0
+    )
+    print(
+        f"soak: {result['ticks']} ticks, {sum(result['faults_injected'].values())} faults, "
+        f"crashes {result['crashes']}, missing {result['missing_records']}, "
+        f"RSS growth {result['rss_growth_mb']} MB, worst tick {result['worst_tick_ms']} ms, "
+        f"{result['ticks_per_s']} ticks/s -> {out / 'soak.json'}"
+    )
+    return 0 if ok else 1

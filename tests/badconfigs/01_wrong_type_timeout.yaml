@@ -1,0 +1,3 @@
+# expect: plc.timeout_s
+plc:
+  timeout_s: fast

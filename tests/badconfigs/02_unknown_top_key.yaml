@@ -1,0 +1,3 @@
+# expect: plcc
+plcc:
+  host: 127.0.0.1

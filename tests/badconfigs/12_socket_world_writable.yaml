@@ -1,0 +1,3 @@
+# expect: operator.socket_mode
+operator:
+  socket_mode: 0666

@@ -1,0 +1,5 @@
+# expect: YAML syntax error
+plc:
+  host: [127.0.0.1
+loop:
+  period_s: 1.0

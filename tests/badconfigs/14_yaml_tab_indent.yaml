@@ -1,0 +1,3 @@
+# expect: YAML syntax error
+plc:
+	host: 127.0.0.1

@@ -1,0 +1,3 @@
+# expect: loop.period_s
+loop:
+  period_s: .nan

@@ -1,0 +1,3 @@
+# expect: plc.port
+plc:
+  port: true

@@ -1,0 +1,3 @@
+# expect: fallback.safe_fuel_cmd_v
+fallback:
+  safe_fuel_cmd_v: 12.0

@@ -1,0 +1,3 @@
+# expect: historian.synchronous
+historian:
+  synchronous: OFF_PLEASE

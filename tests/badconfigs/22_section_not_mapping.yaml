@@ -1,0 +1,2 @@
+# expect: quality
+quality: 5

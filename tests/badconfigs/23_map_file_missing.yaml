@@ -1,0 +1,3 @@
+# expect: plc.map
+plc:
+  map: does-not-exist/plc.yaml

@@ -1,0 +1,3 @@
+# expect: control.controller
+control:
+  controller: magic

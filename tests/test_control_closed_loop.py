@@ -1,0 +1,188 @@
+"""Closed loop in-process against the plant model (no socket), default ControlConfig, no retuning.
+
+The issue-3 acceptance numbers; see shsts_rt/control/report.py for the metric conventions."""
+
+import numpy as np
+import pytest
+
+from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
+from shsts_rt.control import metrics as M
+from shsts_rt.control import report as R
+
+CFG = ControlConfig()
+
+
+@pytest.fixture(scope="module")
+def fuel_step():
+    return R.fuel_step(CFG, "nsmpc")
+
+
+def test_fuel_step(fuel_step):
+    r = fuel_step
+    assert r["overshoot_pct"] <= 1.0
+    assert r["settling_s"] <= 20.0
+    assert abs(r["sse"]) <= 0.01
+    assert r["iae"] <= 1.5 * r["iae_bound"]  # the aim; the hard limit is 2x
+
+
+@pytest.mark.parametrize("a1_scale", [0.8, 1.2])
+def test_fuel_step_with_a1_drift(a1_scale):
+    r = R.fuel_step(CFG, "nsmpc", a1_scale)
+    assert r["overshoot_pct"] <= 2.0 and r["settling_s"] <= 30.0 and abs(r["sse"]) <= 0.01
+
+
+@pytest.mark.parametrize("offset_v", [0.1, -0.1])
+def test_fuel_input_disturbance(offset_v):
+    r = R.fuel_disturbance(CFG, "nsmpc", offset_v)
+    assert r["peak_dev"] > 0.1  # the upset is real (0.155 L/min at 1.553 L/min per V)
+    assert r["recovery_s"] <= 20.0 and abs(r["sse"]) <= 0.01
+
+
+def test_air_step():
+    r = R.air_step(CFG, "nsmpc")
+    assert r["overshoot_pct"] <= 1.0 and r["settling_s"] <= 30.0
+
+
+def test_air_step_with_sensor_noise():
+    r = R.air_step(CFG, "nsmpc", noise=True)
+    assert r["band_act_g_s"] <= 2.5  # actual air flow inside +-2.5 g/s once settled
+    assert r["settling_s"] <= 30.0
+
+
+def test_air_input_disturbance():
+    r = R.air_disturbance(CFG, "nsmpc", 0.1)
+    assert r["peak_dev"] > 0.02 and r["recovery_s"] <= 30.0
+
+
+@pytest.fixture(scope="module")
+def fig7():
+    return (
+        R.coordinated(CFG, "nsmpc", "air"),
+        R.coordinated(CFG, "nsmpc", "air", coordinated=False),
+        R.coordinated(CFG, "pi", "air"),
+    )
+
+
+def test_fig7_air_upset_fuel_follows(fig7):
+    co, unc, pi = fig7
+    assert co["fuel_peak_dev_pct"] > 3.0 and co["air_peak_dev_pct"] > 3.0  # the fuel follows the air up
+    assert co["ratio_iae"] < 0.5 * unc["ratio_iae"]
+    assert co["rich_time_s"] == 0.0
+    # Peak: halving our own uncoordinated NSMPC is physically impossible here. The air flow at t = 52 s
+    # is fixed before any controller can know of the upset (readings are 1 s late, the upset starts at
+    # 50 s), so its ratio error is a floor for every causal controller; the coordinated peak sits on it.
+    t = unc["record"]["t"]
+    err = M.ratio_error(unc["record"]["fuel_act"], unc["record"]["air_act"], 14.7) * 100
+    floor = abs(err[np.searchsorted(t, 52.0)])
+    assert floor > 0.5 * unc["ratio_peak_pct"]
+    assert co["ratio_peak_pct"] <= floor + 0.01
+    assert co["ratio_peak_pct"] <= 0.5 * pi["ratio_peak_pct"]  # and at most half of PI loops' peak
+
+
+def test_fig8_fuel_upset_air_follows():
+    co = R.coordinated(CFG, "nsmpc", "fuel")
+    unc = R.coordinated(CFG, "nsmpc", "fuel", coordinated=False)
+    assert (
+        np.sign(co["air_peak_dev_pct"]) == np.sign(co["fuel_peak_dev_pct"])
+        and abs(co["air_peak_dev_pct"]) > 0.1
+    )
+    assert unc["air_peak_dev_pct"] == pytest.approx(0.0, abs=0.01)
+    assert co["ratio_iae"] < unc["ratio_iae"]
+    assert co["rich_time_s"] == 0.0
+
+
+def test_without_predictor_the_fuel_step_overshoots():
+    assert R.fuel_step(CFG, "nsmpc_nopred")["overshoot_pct"] > 5.0  # Fig. 3: the predictor matters
+
+
+def test_baselines_run_and_settle_the_fuel_step():
+    for name in ("pi", "smith_pi", "ratio"):
+        r = R.fuel_step(CFG, name)
+        assert abs(r["sse"]) <= 0.01 and r["settling_s"] < 40.0, name
+    assert R.fuel_step(CFG, "pi")["iae"] > R.fuel_step(CFG, "smith_pi")["iae"]  # dead-time compensation pays
+
+
+def test_ratio_mode_slaves_the_air_to_the_fuel():
+    plant = R._plant()
+    sp = Setpoints(R.PAPER_FUEL_LPM, 0.3, 14.7)  # the operator's air setpoint is ignored in ratio mode
+    r = R._run(CFG, "ratio", plant, (R.PAPER_FUEL_LPM, 0.9), sp, 120.0)
+    assert r["air_act"][-1] == pytest.approx(R.PAPER_FUEL_LPM * 0.78 / 60 * 14.7, rel=0.005)
+
+
+def test_envelope_caps_a_rich_fuel_demand_and_flags_it():
+    plant = R._plant()
+    r = R._run(CFG, "nsmpc", plant, (5.0, 1.0), Setpoints(9.0, 1.0), 60.0)
+    cap = 1.0 / 14.0 * 60 / 0.78
+    assert np.all(r["components"]["env.fuel_sp"] <= r["air_meas"] / 14.0 * 60 / 0.78 + 1e-12)
+    assert any("env.fuel_rich" in lim for lim in r["limited"])
+    assert M.rich_time_s(r["fuel_act"], r["air_act"], 14.0 * 0.999) == 0.0
+    assert r["fuel_act"][-1] == pytest.approx(cap, rel=0.01)
+
+
+def test_air_leads_on_increase():
+    """Ratio-consistent setpoint increase: the fuel waits for the measured air (never rich)."""
+    plant = R._plant()
+    sched = [(0.0, Setpoints(4.0, 4.0 * 0.78 / 60 * 14.7)), (5.0, Setpoints(5.2308, 1.0))]
+    r = R._run(CFG, "nsmpc", plant, (4.0, 4.0 * 0.78 / 60 * 14.7), sched, 80.0)
+    assert M.rich_time_s(r["fuel_act"], r["air_act"], 14.0) == 0.0
+    assert r["fuel_act"][-1] == pytest.approx(5.2308, rel=0.01) and r["air_act"][-1] == pytest.approx(
+        1.0, rel=0.01
+    )
+
+
+@pytest.mark.parametrize("name", ["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio"])
+def test_bumpless_start_and_stable_component_keys(name):
+    ctl = build_controller(CFG, name)
+    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    ctl.initialise(sp, m, 3.368, 0.0)
+    out = ctl.step(sp, m, 1.0)
+    assert out.fuel_cmd_v == pytest.approx(3.368, abs=1e-3) and out.air_cmd_v == pytest.approx(0.0, abs=1e-3)
+    keys = set(out.components)
+    out2 = ctl.step(Setpoints(1.0, 0.5), Measurements(0.9, 0.4), 1.0)
+    assert set(out2.components) == keys
+
+
+def test_manual_is_exact_and_leaving_it_is_bumpless():
+    ctl = build_controller(CFG)
+    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    ctl.initialise(sp, m, 3.368, 0.0)
+    for _ in range(5):
+        out = ctl.step(sp, Measurements(R.PAPER_FUEL_LPM * 0.9, 1.0), 1.0, manual={"fuel": 2.0})
+        assert out.fuel_cmd_v == 2.0 and "fuel.manual" in out.limited
+    back = ctl.step(sp, Measurements(R.PAPER_FUEL_LPM * 0.9, 1.0), 1.0)
+    assert abs(back.fuel_cmd_v - 2.0) < 0.3  # continues from the manual value, no jump to the old 3.37 V
+
+
+def test_track_makes_the_loop_continue_from_the_applied_command():
+    ctl = build_controller(CFG)
+    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    ctl.initialise(sp, m, 3.368, 0.0)
+    ctl.step(sp, m, 1.0)
+    ctl.track(1.0, 0.0)  # the loop's own fallback wrote 1.0 V instead
+    out = ctl.step(sp, m, 1.0)
+    assert 1.0 < out.fuel_cmd_v < 2.0  # continues from the applied 1.0 V (raising it), not from 3.37 V
+
+
+def test_metrics_known_answers():
+    t = np.arange(10.0)
+    r = np.ones(10)
+    y = np.array([0, 0, 0.5, 1.1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    assert M.iae(t, r, y) == pytest.approx(1 + 1 + 0.5 + 0.1)
+    assert M.ise(t, r, y) == pytest.approx(1 + 1 + 0.25 + 0.01)
+    assert M.itae(t, r, y) == pytest.approx(0 + 1 + 1.0 + 0.3)
+    assert M.overshoot_pct(t, y, 0.0, 1.0) == pytest.approx(10.0)
+    assert M.settling_time(t, y, 1.0, 0.02) == 4.0
+    assert M.total_variation(np.array([0, 1, 0.5])) == 1.5
+    assert M.ratio_error(np.array([60 / 0.78]), np.array([14.7]), 14.7)[0] == pytest.approx(0.0)
+    assert M.rich_time_s(np.array([60 / 0.78, 60 / 0.78]), np.array([14.7, 13.0]), 14.0) == 1.0
+    assert M.dead_time_iae_bound(1.0, 3.0) == 4.0
+
+
+def test_hil_metric_additions():
+    t = np.arange(20.0)
+    f = np.where(t >= 5, 0.03, 0.0)
+    assert M.follow_gain(t, 0.5 * f, f, t0=0.0) == pytest.approx(0.5)
+    assert np.isnan(M.follow_gain(t, f, np.zeros(20)))
+    y = np.ones(20)
+    y[-3] = 1.002
+    assert M.steady_state_band(t, np.ones(20), y, window_s=5.0) == pytest.approx(0.002)

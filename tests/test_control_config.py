@@ -1,0 +1,75 @@
+"""ControlConfig: defaults, key-path errors, build_controller names, envelope selects."""
+
+import pytest
+
+from shsts_rt.configutil import ConfigError
+from shsts_rt.control import CONTROLLER_NAMES, ControlConfig, build_control_config, build_controller
+from shsts_rt.control.config import PAPER_CENTRES, load_control_config
+from shsts_rt.control.limits import cross_limit, fuel_cmd_cap, kg_s_to_lpm
+
+
+def test_paper_defaults():
+    c = ControlConfig()
+    assert c.fuel.rbf.centres == PAPER_CENTRES and c.fuel.rbf.b == 2.0
+    assert c.fuel.predictor.ar_horizon == 5 and len(c.fuel.predictor.ar_coeffs) == 6
+    assert (c.coordinator.dkp_fuel, c.coordinator.dki_fuel, c.coordinator.dkp_air, c.coordinator.dki_air) == (
+        0.02,
+        0.05,
+        0.05,
+        0.01,
+    )
+    assert c.envelope.fuel_density_kg_per_l == 0.78 and c.envelope.afr_min == 14.0
+    assert (c.fuel.u_min_v, c.fuel.u_max_v, c.air.u_min_v, c.air.u_max_v) == (0.0, 10.0, -10.0, 10.0)
+
+
+def test_partial_section_keeps_channel_defaults():
+    c = build_control_config({"air": {"rbf": {"eta": 0.2}}})
+    assert c.air.rbf.eta == 0.2
+    assert c.air.rbf.e_scale == ControlConfig().air.rbf.e_scale  # not the generic RbfConfig default
+    assert c.air.model.kind == "integrating" and c.fuel.model.kind == "lag"
+
+
+def test_errors_name_the_key_path():
+    with pytest.raises(ConfigError) as ei:
+        build_control_config(
+            {"fuel": {"rbf": {"eta": -1, "bogus": 1}}, "envelope": {"afr_min": 15.0, "afr_max": 14.0}}
+        )
+    text = str(ei.value)
+    assert "control.fuel.rbf.eta: must be > 0" in text
+    assert "control.fuel.rbf.bogus: unknown key" in text
+    assert "control.envelope.afr_max" in text
+
+
+def test_load_from_daemon_style_file(tmp_path):
+    p = tmp_path / "x.yaml"
+    p.write_text("plc: {}\ncontrol:\n  default: pi\n")
+    assert load_control_config(p).default == "pi"
+
+
+def test_build_controller_names():
+    for n in CONTROLLER_NAMES:
+        assert build_controller(ControlConfig(), n).name == n
+    assert build_controller(ControlConfig()).name == "nsmpc"
+    with pytest.raises(
+        ValueError, match="unknown controller 'mpc'.*nsmpc, nsmpc_nopred, pi, smith_pi, ratio"
+    ):
+        build_controller(ControlConfig(), "mpc")
+
+
+def test_cross_limit_selects():
+    env = ControlConfig().envelope
+    rho = env.fuel_density_kg_per_l
+    # fuel demand above what 1 kg/s of air burns at AFR 14: capped, flagged
+    f, a, acted = cross_limit(env, 10.0, 1.0, 5.0, 1.0)
+    assert f == pytest.approx(kg_s_to_lpm(1.0 / 14.0, rho)) and "env.fuel_rich" in acted
+    # air demand below what the measured fuel needs: raised, flagged
+    f, a, acted = cross_limit(env, 5.0, 0.5, 5.2308, 1.0)
+    assert a == pytest.approx(5.2308 * rho / 60 * 14.0) and "env.air_rich" in acted
+    # inside the envelope: untouched, no flag
+    assert cross_limit(env, 5.2308, 1.0, 5.2308, 1.0) == (5.2308, 1.0, [])
+
+
+def test_fuel_command_cap():
+    env = ControlConfig().envelope
+    cap = fuel_cmd_cap(env, 3.0, 5.0, 1.0, 1.553)
+    assert cap == pytest.approx(3.0 + (kg_s_to_lpm(1.0 / 14.0, 0.78) - 5.0) / 1.553)

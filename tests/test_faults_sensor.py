@@ -1,0 +1,291 @@
+"""Sensor faults on the PLC side (issue 6, part 2): stuck, drift, offset, spike, NaN/inf, out of range,
+noise burst. For each: detection within a bounded number of ticks, the configured reaction (hold the last
+commands for ``fallback.hold_ticks``, then the safe state), no poisoning of the controller (the RBF weights
+and the predictor history do not move while an input is BAD, and no BAD value ever reaches
+``controller.step``), and a bumpless recovery.
+
+Ticks to detect are counted from the tick *after* the injection: a fault written into the PLC's faults
+changes its input image at the next PLC scan, which in lockstep is the write of the following tick, so
+the first faulted value is read one tick after the injection (that PLC scan is part of the figure).
+
+Faults the daemon cannot see with its present checks (an in-range offset or drift, moderate noise) are
+written as strict xfail tests with the reason: they are the open gaps, measured, not hidden.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from conftest import REL_FUEL_068
+
+from shsts_rt.control import build_controller
+from shsts_rt.daemon.config import load_daemon_config
+
+RATIO_AIR = 0.78 / 60 * 14.7  # kg/s of air per L/min of fuel at AFR 14.7
+
+
+class Spy:
+    """The real controller, with a record of every measurement it was given (initialise and step)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.name = inner.name
+        self.steps: list[tuple[float, float]] = []
+        self.inits = 0
+
+    def initialise(self, sp, meas, fuel_cmd_v, air_cmd_v):
+        self.inits += 1
+        self.inner.initialise(sp, meas, fuel_cmd_v, air_cmd_v)
+
+    def step(self, sp, meas, dt, manual=None):
+        self.steps.append((meas.fuel_lpm, meas.air_kg_s))
+        return self.inner.step(sp, meas, dt, manual=manual)
+
+    def track(self, fuel_cmd_v, air_cmd_v):
+        self.inner.track(fuel_cmd_v, air_cmd_v)
+
+
+def fingerprint(obj, depth=0, seen=None) -> str:
+    """A hash of every number and array inside the controller (weights, predictor history, references)."""
+    seen = set() if seen is None else seen
+    h = hashlib.sha256()
+
+    def walk(o, d):
+        if id(o) in seen or d > 8:
+            return
+        if isinstance(o, bool | int | float | str) or o is None:
+            h.update(repr(o).encode())
+            return
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            h.update(o.tobytes())
+        elif isinstance(o, dict):
+            for k in sorted(o, key=str):
+                h.update(str(k).encode())
+                walk(o[k], d + 1)
+        elif isinstance(o, list | tuple) or type(o).__name__ == "deque":
+            for v in o:
+                walk(v, d + 1)
+        elif hasattr(o, "__dict__"):
+            for k in sorted(vars(o)):
+                h.update(k.encode())
+                walk(vars(o)[k], d + 1)
+
+    walk(obj, depth)
+    return h.hexdigest()
+
+
+def _spy():
+    cfg = load_daemon_config()
+    return Spy(build_controller(cfg.control, "nsmpc"))
+
+
+async def _drive(rig, spy, n, before_tick: Callable[[int], None] | None = None, fp: bool = True):
+    """n ticks; per tick: (record, controller stepped?, fingerprint after the tick or None)."""
+    out = []
+    for i in range(n):
+        if before_tick is not None:
+            before_tick(i)
+        steps = len(spy.steps)
+        (rec,) = await rig.run(1)
+        out.append((rec, len(spy.steps) > steps, fingerprint(spy.inner) if fp else None))
+    return out
+
+
+def _bad(rec, ch):
+    return rec[f"q_{ch}"] == "BAD"
+
+
+def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
+    """While BAD: never stepped, the state fingerprint frozen, the commands held exactly for hold_ticks and
+    then the safe commands written."""
+    fb = rig.cfg.fallback
+    bad_idx = [i for i, (r, _, _) in enumerate(ticks) if r["q_fuel"] == "BAD" or r["q_air"] == "BAD"]
+    assert bad_idx
+    for i in bad_idx:
+        rec, stepped, fp = ticks[i]
+        assert not stepped, f"controller stepped with a BAD input at tick {rec['k']}"
+        assert rec["state"] in ("hold", "safe")
+    first = bad_idx[0]
+    fp0 = ticks[first - 1][2] if first > 0 else None
+    run = []  # the first run of consecutive BAD ticks
+    for i in bad_idx:
+        if run and i != run[-1] + 1:
+            break
+        run.append(i)
+    if fp0 is not None:
+        assert all(ticks[i][2] == fp0 for i in run), "controller state changed while an input was BAD"
+    held = [ticks[i][0] for i in run[: fb.hold_ticks]]
+    assert all(
+        (r["fuel_cmd_v"], r["air_cmd_v"]) == (last_good["fuel_cmd_v"], last_good["air_cmd_v"]) for r in held
+    )
+    assert all(r["written"] for r in held)  # held, and the heartbeat still moves
+    for i in run[fb.hold_ticks :]:
+        r = ticks[i][0]
+        assert r["state"] == "safe"
+        assert (r["fuel_cmd_v"], r["air_cmd_v"]) == (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
+
+
+async def _case(rel_rig, ch, inject, clear, n_fault, detect_within, per_tick=None, setpoint_step=0.0):
+    spy = _spy()
+    sp_fuel = REL_FUEL_068
+    async with rel_rig(controller=spy) as (rig, _, log):
+        warm = await _drive(rig, spy, 10, fp=False)
+        last_good = warm[-1][0]
+        if setpoint_step:
+            sp_fuel = REL_FUEL_068 + setpoint_step
+            assert rig.loop.set_setpoints(fuel_lpm=sp_fuel, air_kg_s=sp_fuel * RATIO_AIR).ok
+        inject(rig.core.faults, ch)
+        ticks = await _drive(
+            rig, spy, n_fault, (lambda i: per_tick(rig.core.faults, ch, i)) if per_tick else None
+        )
+        detect = next((i for i, (r, _, _) in enumerate(ticks) if _bad(r, ch)), None)
+        assert detect is not None, f"{ch} fault never detected in {n_fault} ticks"
+        assert detect <= detect_within, f"detected after {detect} ticks (bound {detect_within})"
+        last_good = ticks[detect - 1][0] if detect > 0 else last_good
+        _check_reaction_and_no_poisoning(rig, ticks, ch, last_good)
+        assert log.named("alarm raised") and any(
+            kw.get("alarm") == f"{ch}_bad" for kw in log.named("alarm raised")
+        )
+        clear(rig.core.faults, ch)
+        rec2 = await _drive(rig, spy, 60, fp=False)
+        states = [r["state"] for r, _, _ in rec2]
+        first_normal = states.index("normal")
+        assert first_normal <= rig.cfg.fallback.recover_ticks + 2, states[:10]
+        assert all(s == "normal" for s in states[first_normal:])
+        assert all(math.isfinite(r["fuel_cmd_v"]) and math.isfinite(r["air_cmd_v"]) for r, _, _ in rec2)
+        # nothing NaN leaked into the weights, predictor history or references
+        assert not any(math.isnan(v) for v in _numbers(spy.inner)), "NaN inside the controller state"
+        tail = rec2[-5:]
+        assert all(abs(r["fuel_lpm"] - sp_fuel) < 0.05 * sp_fuel for r, _, _ in tail), [
+            r["fuel_lpm"] for r, *_ in tail
+        ]
+        return detect, first_normal
+
+
+def _numbers(obj, depth=0, seen=None):
+    seen = set() if seen is None else seen
+    if id(obj) in seen or depth > 8:
+        return
+    seen.add(id(obj))
+    if isinstance(obj, float):
+        yield obj
+    elif isinstance(obj, np.ndarray) and obj.dtype.kind == "f":
+        yield from (float(v) for v in obj.ravel())
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _numbers(v, depth + 1, seen)
+    elif isinstance(obj, list | tuple):
+        for v in obj:
+            yield from _numbers(v, depth + 1, seen)
+    elif hasattr(obj, "__dict__") and not isinstance(obj, type):
+        for v in vars(obj).values():
+            yield from _numbers(v, depth + 1, seen)
+
+
+def _set(attr_fmt: str, value):
+    def f(faults, ch, *_):
+        setattr(faults, attr_fmt.format(ch=ch), value(ch) if callable(value) else value)
+
+    return f
+
+
+CASES = {
+    # name: (inject, clear, fault ticks, detect within, per-tick, setpoint step)
+    "nan": (_set("{ch}", "nan"), _set("{ch}", None), 8, 1, None, 0.0),
+    "inf": (_set("{ch}", "inf"), _set("{ch}", None), 8, 1, None, 0.0),
+    "out_of_range_high": (
+        _set("{ch}_offset", lambda ch: 40.0 if ch == "fuel" else 5.0),
+        _set("{ch}_offset", 0.0),
+        8,
+        1,
+        None,
+        0.0,
+    ),
+    "spike": (
+        _set("{ch}_spike", lambda ch: 18.0 if ch == "fuel" else 1.8),
+        _set("{ch}_spike", 0.0),
+        4,
+        1,
+        None,
+        0.0,
+    ),
+    "stuck_while_command_moves": (_set("{ch}", "freeze"), _set("{ch}", None), 14, 7, None, 1.0),
+    "noise_burst_large": (
+        lambda f, ch: None,
+        _set("{ch}_offset", 0.0),
+        6,
+        2,
+        lambda f, ch, i: setattr(f, f"{ch}_offset", (9.0 if ch == "fuel" else 0.9) * (1 if i % 2 else -1)),
+        0.0,
+    ),
+    "drift_out_of_span": (
+        lambda f, ch: None,
+        _set("{ch}_offset", 0.0),
+        14,
+        10,
+        lambda f, ch, i: setattr(f, f"{ch}_offset", (i + 1) * (3.0 if ch == "fuel" else 0.35)),
+        0.0,
+    ),
+}
+
+
+@pytest.mark.parametrize("ch", ["fuel", "air"])
+@pytest.mark.parametrize("case", sorted(CASES))
+async def test_sensor_fault_detected_handled_not_poisoning(rel_rig, case, ch):
+    inject, clear, n, within, per_tick, step = CASES[case]
+    await _case(rel_rig, ch, inject, clear, n, within, per_tick, step)
+
+
+# ------------------------------------------------------------------------------------------ the open gaps
+@pytest.mark.xfail(
+    strict=True,
+    reason="no model-residual check in daemon/quality.py: a fuel flowmeter reading 1 L/min low stays GOOD, "
+    "the loop adds fuel to match and the actual mixture goes rich (AFR ~12.3 against afr_min 14.0)",
+)
+async def test_fuel_meter_offset_reading_low_is_detected(rel_rig):
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10)
+        rig.core.faults.fuel_offset = -1.0
+        ticks = await _drive(rig, spy, 40)
+        assert any(_bad(r, "fuel") for r, _, _ in ticks[:20]), "offset never flagged"
+
+
+async def test_fuel_meter_offset_reading_low_makes_the_mixture_rich_measured(rel_rig):
+    """The measured consequence of the gap above (kept as a passing test so the figure stays honest): with
+    a -1 L/min offset, the actual AFR falls below afr_min while every reading is GOOD."""
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10)
+        rig.core.faults.fuel_offset = -1.0
+        ticks = await _drive(rig, spy, 40)
+        assert all(r["q_fuel"] == "GOOD" for r, _, _ in ticks[2:])
+        fuel, air = rig.core.plant.actual()
+        afr = air / (fuel * 0.78 / 60)
+        assert afr < 14.0, afr  # rich: what a residual check would have to prevent
+
+
+@pytest.mark.xfail(strict=True, reason="no slow-drift (residual / AFR balance) check in daemon/quality.py")
+async def test_in_span_drift_is_detected(rel_rig):
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10)
+        ticks = await _drive(rig, spy, 40, lambda i: setattr(rig.core.faults, "fuel_offset", -0.05 * (i + 1)))
+        assert any(_bad(r, "fuel") for r, _, _ in ticks), "drift of -2 L/min over 40 ticks never flagged"
+
+
+@pytest.mark.xfail(strict=True, reason="no variance (noise) alarm in daemon/quality.py; only the rate check")
+async def test_moderate_noise_burst_raises_a_variance_alarm(rel_rig):
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10)
+        rng = np.random.default_rng(1)
+        ticks = await _drive(
+            rig, spy, 20, lambda i: setattr(rig.core.faults, "fuel_offset", rng.normal(0, 1.0))
+        )
+        assert any(r["alarms"] for r, _, _ in ticks), "sigma 1 L/min noise (20 % of the flow) never alarmed"

@@ -1,0 +1,81 @@
+"""HIL bench: every scenario x every controller into bench.json / bench.md, tables generated, and a
+baseline that beats NSMPC on a figure is shown as such."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from shsts_rt.control.config import CONTROLLER_NAMES
+from shsts_rt.hil import bench
+from shsts_rt.hil.scenario import load_scenario
+
+SHORT = """
+figure: "Fig. T"
+title: "short fuel step"
+duration_s: 25
+initial: {fuel_lpm: 0.0, air_kg_s: 1.0}
+setpoints: [{t_s: 0, fuel_lpm: 1.0, air_kg_s: 1.0, afr: 14.7}]
+plot: {layout: flows, channels: [fuel]}
+checks: [{metric: fuel.overshoot_pct, max: 1.0}]
+"""
+
+
+def test_bench_runs_every_scenario_with_every_controller(tmp_path, capsys):
+    sdir = tmp_path / "scenarios"
+    sdir.mkdir()
+    (sdir / "figt_short.yaml").write_text(SHORT)
+    out = tmp_path / "bench"
+    code = bench.bench_cli(argparse.Namespace(out=str(out), scenarios=str(sdir), no_plots=True))
+    results = json.loads((out / "bench.json").read_text())
+    assert isinstance(results, list)
+    assert sorted(m["controller"] for m in results) == sorted(CONTROLLER_NAMES)
+    assert {m["scenario"] for m in results} == {"figt_short"}
+    nsmpc = next(m for m in results if m["controller"] == "nsmpc")
+    assert code == (0 if nsmpc["passed"] else 1)
+    for m in results:
+        assert (out / "figt_short" / m["controller"] / "metrics.json").exists()
+        assert m["ticks"] == 25 and m["wall_s"] > 0
+    md = (out / "bench.md").read_text()
+    assert "| figt_short (Fig. T) |" in md
+    for name in CONTROLLER_NAMES:
+        assert f"| {name} |" in md
+    meta = json.loads((out / "bench_meta.json").read_text())
+    speed = meta["speed"]
+    assert (
+        speed["duration_s"] == 300 and speed["modbus"]["ticks"] == 300 and speed["inprocess"]["ticks"] == 300
+    )
+    assert "300 s run of `figt_short`" in md
+
+
+def test_markdown_marks_where_a_baseline_beats_nsmpc(tmp_path):
+    p = tmp_path / "figt_short.yaml"
+    p.write_text(SHORT)
+    sc = load_scenario(p)
+
+    def m(controller, iae, overshoot, passed):
+        fuel = {"iae": iae, "overshoot_pct": overshoot}
+        return {
+            "scenario": sc.name,
+            "controller": controller,
+            "passed": passed,
+            "channels": {"fuel": fuel, "air": {}},
+            "coordination": None,
+            "checks": [{"name": "fuel.overshoot_pct", "value": overshoot, "limit": 1.0, "passed": passed}],
+            "runs": {"main": {}},
+            "total_ticks": 25,
+            "total_wall_s": 0.1,
+            "ticks_per_s": 250.0,
+        }
+
+    doc = {
+        "python": "3",
+        "machine": "x",
+        "total_wall_s": 1.0,
+        "speed": None,
+        "results": [m("nsmpc", 5.0, 0.0, True), m("pi", 4.0, 3.0, False)],
+    }
+    md = bench.bench_markdown(doc, [sc], ["nsmpc", "pi"])
+    assert "| pi | 0/1 | **4.00** | 3.00 |" in md  # lower IAE: bold; higher overshoot: not
+    assert "- figt_short: fuel IAE — pi 4.00 vs nsmpc 5.00" in md
+    assert "pi fuel.overshoot_pct = 3.00 (limit <= 1)" in md
