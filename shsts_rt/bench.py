@@ -87,6 +87,7 @@ OPERATING_POINTS: tuple[tuple[float, float], ...] = (
     (4.7077, 0.9),
 )
 SCHEDULE_EVERY = 250  # ticks between setpoint changes
+LATENESS_WARMUP = 5  # start-up ticks left out of the lateness statistics (measure_lateness)
 
 REQUIRED_KEYS = (
     "compute_p50_ms",
@@ -460,8 +461,30 @@ def cpu_burners(n: int, max_s: float) -> Iterator[list[subprocess.Popen[str]]]:
                 p.stdout.close()
 
 
-async def measure_lateness(plan: BenchPlan, burners: int) -> tuple[list[float], int, int]:
-    """Lateness of every tick of the real loop on the monotonic clock (seconds), overruns, skipped slots."""
+@contextlib.contextmanager
+def realtime_policy(priority: int = 10) -> Iterator[int]:
+    """This process in SCHED_FIFO at ``priority`` for the block (yields the priority), then back to
+    SCHED_OTHER; yields 0 (and changes nothing) where that is not permitted (no CAP_SYS_NICE, not Linux)."""
+    try:
+        before = os.sched_getscheduler(0)
+        old = os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        yield 0
+        return
+    try:
+        yield priority
+    finally:
+        os.sched_setscheduler(0, before, old)
+
+
+async def measure_lateness(
+    plan: BenchPlan, burners: int, fifo: bool = False
+) -> tuple[list[float], int, int] | None:
+    """Lateness of every tick of the real loop on the monotonic clock (seconds), overruns, skipped slots.
+
+    ``fifo``: the loop runs in SCHED_FIFO, switched on only after the burners run (so they never start
+    with the inherited policy); None where that policy may not be set."""
     from .clock import MonotonicClock
     from .control import build_controller
     from .daemon.config import SetpointsFile
@@ -485,10 +508,22 @@ async def measure_lateness(plan: BenchPlan, burners: int) -> tuple[list[float], 
         log=_QuietLog(),
     )
     bound = 30.0 + 3 * plan.lateness_ticks * plan.lateness_period_s
-    with cpu_burners(burners, bound) if burners else contextlib.nullcontext():
-        await loop.run(ticks=plan.lateness_ticks)
+    with (
+        cpu_burners(burners, bound) if burners else contextlib.nullcontext(),
+        realtime_policy() if fifo else contextlib.nullcontext(-1) as prio,
+    ):
+        if prio == 0:
+            return None
+        await loop.run(ticks=plan.lateness_ticks + LATENESS_WARMUP)
     loop.port.close()
-    return [float(r["lateness_s"]) for r in records], loop.overruns, loop.skipped
+    # The first ticks are start-up, not the steady state: the in-process plant computes its ZOH matrices
+    # (scipy expm, ~20 ms) on its first step, an emulator-side cost that a field PLC does not put on the
+    # daemon. Statistics start after LATENESS_WARMUP ticks; overruns/skips are counted from there too.
+    w = min(LATENESS_WARMUP, len(records) - 1)
+    steady = records[w:]
+    overruns = int(records[-1]["overruns"]) - int(records[w - 1]["overruns"]) if w else loop.overruns
+    skipped = int(records[-1]["skipped"]) - int(records[w - 1]["skipped"]) if w else loop.skipped
+    return [float(r["lateness_s"]) for r in steady], overruns, skipped
 
 
 # ================================================================================================ emulator
@@ -747,13 +782,25 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
         res["other_load_cores_compute"] = fl.cores
         gc.collect()
 
-        for label, n in (("idle", 0), ("loaded", 1), ("loaded_all", os.cpu_count() or 1)):
+        cores = os.cpu_count() or 1
+        # "loaded_all_fifo" measures the remedy for the loaded case: the same loop in SCHED_FIFO (what
+        # systemd's CPUSchedulingPolicy=fifo gives), burners at normal priority; skipped where not allowed.
+        for label, n, fifo in (
+            ("idle", 0, False),
+            ("loaded", 1, False),
+            ("loaded_all", cores, False),
+            ("loaded_all_fifo", cores, True),
+        ):
             progress(
                 f"lateness {label}: {plan.lateness_ticks} ticks at {plan.lateness_period_s * 1e3:g} ms, "
-                f"{n} CPU burner(s)"
+                f"{n} CPU burner(s){', loop in SCHED_FIFO' if fifo else ''}"
             )
             with ForeignLoad() as fl:
-                late, overruns, skipped = await measure_lateness(plan, n)
+                got = await measure_lateness(plan, n, fifo=fifo)
+            if got is None:
+                progress(f"lateness {label}: skipped (SCHED_FIFO not permitted)")
+                continue
+            late, overruns, skipped = got
             res[f"other_load_cores_{label}"] = fl.cores
             s = stats_ms(late, "lateness")
             res.update({k.replace("_ms", "_ms_" + label): v for k, v in s.items()})
@@ -819,7 +866,11 @@ def run_bench(out_dir: str | Path, *, quick: bool = False, progress: Any = None)
         res = asyncio.run(_run_async(plan, Path(tmp), say))
     rss_samples = res.pop("_rss_samples")
     states = res.pop("_daemon_states")
-    doc: dict[str, Any] = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()}
+    # strict JSON: a figure that could not be taken (e.g. no /proc/stat) is null, never NaN
+    doc: dict[str, Any] = {
+        k: ((round(v, 4) if math.isfinite(v) else None) if isinstance(v, float) else v)
+        for k, v in res.items()
+    }
     doc["quick"] = quick
     doc["bench_wall_s"] = round(time.perf_counter() - t0, 2)
     with contextlib.suppress(OSError):
@@ -841,6 +892,7 @@ _ROWS: tuple[tuple[str, str], ...] = (
     ("compute_cpu_p99_ms", "CPU time of that computation, p99 (ms; preemption excluded)"),
     ("compute_cpu_max_ms", "CPU time of that computation, max (ms)"),
     ("historian_p99_ms", "historian row (SQLite) per tick, p99 (ms)"),
+    ("historian_max_ms", "historian row (SQLite) per tick, max (ms)"),
     ("lateness_p50_ms_idle", "tick lateness, idle, median (ms)"),
     ("lateness_p99_ms_idle", "tick lateness, idle, p99 (ms)"),
     ("lateness_max_ms_idle", "tick lateness, idle, max (ms)"),
@@ -849,6 +901,8 @@ _ROWS: tuple[tuple[str, str], ...] = (
     ("lateness_max_ms_loaded", "tick lateness, 1 CPU burner, max (ms)"),
     ("lateness_p99_ms_loaded_all", "tick lateness, 1 burner per core, p99 (ms)"),
     ("lateness_max_ms_loaded_all", "tick lateness, 1 burner per core, max (ms)"),
+    ("lateness_p99_ms_loaded_all_fifo", "tick lateness, 1 burner per core, loop in SCHED_FIFO, p99 (ms)"),
+    ("lateness_max_ms_loaded_all_fifo", "tick lateness, 1 burner per core, loop in SCHED_FIFO, max (ms)"),
     ("modbus_cycle_p50_ms", "Modbus read+write, realtime emulator process, median (ms)"),
     ("modbus_cycle_p99_ms", "Modbus read+write, realtime emulator process, p99 (ms)"),
     ("modbus_cycle_p99_ms_lockstep", "Modbus read+write, lockstep emulator process (plant step), p99 (ms)"),
@@ -866,7 +920,7 @@ def _section_of(key: str) -> str:
     if key.startswith(("compute", "historian")):
         return "compute"
     if key.startswith("lateness"):
-        return next(c for c in ("loaded_all", "loaded", "idle") if key.endswith(c))
+        return next(c for c in ("loaded_all_fifo", "loaded_all", "loaded", "idle") if key.endswith(c))
     if key.startswith("modbus_cycle"):
         return "modbus_lockstep" if key.endswith("_lockstep") else "modbus"
     if key.startswith("hil"):
@@ -923,7 +977,8 @@ def timing_markdown(
         "Lateness overruns / skipped slots, as the loop counts them: "
         + ", ".join(
             f"{c} {int(doc[f'lateness_overruns_{c}'])}/{int(doc[f'lateness_skipped_{c}'])}"
-            for c in ("idle", "loaded", "loaded_all")
+            for c in ("idle", "loaded", "loaded_all", "loaded_all_fifo")
+            if f"lateness_overruns_{c}" in doc
         )
         + ".",
     ]

@@ -16,6 +16,7 @@ Cross-field rules go in a ``check(self) -> list[tuple[str, str]]`` method on the
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import types
 import typing
@@ -207,7 +208,7 @@ def _convert_dataclass(cls: Any, value: Any, path: str, problems: list[Problem])
     start = len(problems)
     for key in value:
         if key not in fields:
-            close = [n for n in fields if n.replace("_", "") == str(key).replace("_", "").lower()]
+            close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.75)
             hint = f" (did you mean {close[0]!r}?)" if close else f" (known keys: {', '.join(fields)})"
             problems.append(Problem(_join(path, str(key)), f"unknown key{hint}"))
     kwargs: dict[str, Any] = {}

@@ -85,7 +85,7 @@ def test_stats_ms_on_known_samples():
 
 
 def test_markdown_marks_a_missed_target():
-    doc = {k: 1.0 for k in bench.REQUIRED_KEYS}
+    doc: dict[str, object] = {k: 1.0 for k in bench.REQUIRED_KEYS}
     doc.update(
         compute_p99_ms=3.0,
         hil_ticks_per_s_modbus=299.0,
@@ -118,3 +118,15 @@ def test_cpu_burners_run_and_are_stopped():
         assert len(procs) == 1 and procs[0].poll() is None  # it said "burning" and is still running
         assert procs[0].pid in bench._children_cpu_s()  # its CPU counts as the benchmark's, not foreign
     assert procs[0].poll() is not None  # killed on leaving, long before its own 60 s bound
+
+
+def test_realtime_policy_is_restored():
+    import os
+
+    before = os.sched_getscheduler(0)
+    with bench.realtime_policy(5) as prio:
+        if prio:  # permitted here (root / CAP_SYS_NICE): really in SCHED_FIFO at that priority
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 5
+        else:  # not permitted: nothing changed
+            assert os.sched_getscheduler(0) == before
+    assert os.sched_getscheduler(0) == before

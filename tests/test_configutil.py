@@ -42,11 +42,11 @@ def test_every_problem_listed_with_path():
             source="f.yaml",
         )
     lines = ei.value.lines()
-    assert "f.yaml: period: unknown key (known keys: period_s, inner, centres, name, lo, hi)" in lines
+    assert "f.yaml: period: unknown key (did you mean 'period_s'?)" in lines
     assert "f.yaml: period_s: missing required key" in lines
     assert "f.yaml: inner.gain: must be > 0, got -1.0" in lines
     assert "f.yaml: inner.mode: must be one of 'a', 'b', got 'c'" in lines
-    assert any(line.startswith("f.yaml: inner.extra: unknown key") for line in lines)
+    assert "f.yaml: inner.extra: unknown key (known keys: gain, mode)" in lines
     assert "f.yaml: centres[1]: must be a number, got 'x'" in lines
     assert "f.yaml: name: must be a string, got 3" in lines
 

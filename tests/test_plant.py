@@ -286,7 +286,7 @@ def test_config_file_errors_name_the_key(tmp_path):
         load_plant_config(f)
     text = str(ei.value)
     assert "fuel.p2_pa: must be a number, got '1e6'" in text  # PyYAML: no dot -> string
-    assert "fuel.a1_scal: unknown key (known keys: R_re_ohm" in text
+    assert "fuel.a1_scal: unknown key (did you mean 'a1_scale'?)" in text
     assert "air.valve_model: must be one of 'nonlinear', 'linear'" in text
 
 

@@ -319,3 +319,23 @@ def test_bad_config_exits_2_with_the_key_path(tmp_path):
     )
     assert res.returncode == 2
     assert "loop.period_s" in res.stderr
+
+
+def test_logs_are_json_lines_under_systemd_and_console_otherwise(monkeypatch, capsys):
+    import json
+
+    from shsts_rt.daemon import logsetup
+
+    monkeypatch.setenv("INVOCATION_ID", "0123456789abcdef")
+    logsetup.configure()
+    logsetup.get_logger().warning("alarm raised", alarm="fuel_bad", reason="fuel_flow reading is nan")
+    out, err = capsys.readouterr()
+    assert out == ""  # never on stdout (tick lines, status --json)
+    rec = json.loads(err.strip().splitlines()[-1])
+    assert rec["event"] == "alarm raised" and rec["alarm"] == "fuel_bad" and rec["level"] == "warning"
+    monkeypatch.delenv("INVOCATION_ID")
+    monkeypatch.delenv("JOURNAL_STREAM", raising=False)
+    logsetup.configure()
+    logsetup.get_logger().info("state change", new="hold")
+    err = capsys.readouterr().err
+    assert "state change" in err and not err.lstrip().startswith("{")

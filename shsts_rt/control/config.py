@@ -219,6 +219,8 @@ class CoordinatorConfig:
     dki_air: float = field(default=0.01, metadata=rng(ge=0))  # paper: air Delta-K_I on (-0.01, 0.01)
     e_range: float = field(default=0.1, metadata=rng(gt=0))  # e_sync that maps to E = 1
     ec_range: float = field(default=0.05, metadata=rng(gt=0))  # per second, maps to EC = 1
+    deadband: float = field(default=0.0, metadata=rng(ge=0, le=0.5))  # relative deviation not followed
+    follow_filter: float = field(default=0.0, metadata=rng(ge=0, lt=1))  # EWMA factor on the followed air dev
     hold_after_change_s: float = field(
         default=20.0, metadata=rng(ge=0, le=3600)
     )  # off after a setpoint change

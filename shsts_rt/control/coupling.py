@@ -34,6 +34,8 @@ Law (decisions; the paper gives neither the allocation nor Fig. 2's text):
 
 from __future__ import annotations
 
+import math
+
 from .config import CoordinatorConfig
 from .fuzzy import mamdani
 
@@ -46,6 +48,7 @@ class FuzzyPiCoordinator:
     def reset(self) -> None:
         self._gains = (self.cfg.kp0_fuel, self.cfg.ki0_fuel, self.cfg.kp0_air, self.cfg.ki0_air)
         self.integral = 0.0
+        self._dev_a_f: float | None = None
         self.e_prev: float | None = None
         self.last: dict[str, float] = dict.fromkeys(
             ("e_sync", "ec", "kp_f", "ki_f", "kp_a", "ki_a", "fuel_corr", "air_corr"), 0.0
@@ -84,12 +87,23 @@ class FuzzyPiCoordinator:
         kp_f, ki_f, kp_a, ki_a = self._gains
         self.last.update({"e_sync": e, "ec": ec, "kp_f": kp_f, "ki_f": ki_f, "kp_a": kp_a, "ki_a": ki_a})
 
+    def _db(self, x: float) -> float:
+        """Soft dead band on the followed air deviation: within +-deadband (reading noise) the fuel does
+        not follow (default 0; see docs/control.md for the noise trade-off)."""
+        d = self.cfg.deadband
+        return 0.0 if abs(x) <= d else x - math.copysign(d, x)
+
     def fuel_correction(self, dev_a: float, own_f: float) -> float:
+        if self.cfg.follow_filter > 0:  # EWMA against the air reading's noise (the fuel would follow it)
+            a = self.cfg.follow_filter
+            self._dev_a_f = dev_a if self._dev_a_f is None else a * self._dev_a_f + (1 - a) * dev_a
+            dev_a = self._dev_a_f
         """corr_f = K_p,f (dev_a - w own_f) + K_I,f I: the fuel follows the air's (led) deviation."""
         kp_f, ki_f, _, _ = self._gains
         c = self.cfg
         corr = max(
-            -c.max_corr, min(c.max_corr, kp_f * (dev_a - c.self_weight * own_f) + ki_f * self.integral)
+            -c.max_corr,
+            min(c.max_corr, kp_f * (self._db(dev_a) - c.self_weight * own_f) + ki_f * self.integral),
         )
         self.last["fuel_corr"] = corr
         return corr

@@ -142,11 +142,16 @@ def air_disturbance(cfg: ControlConfig, name: str, offset_v: float = 0.1) -> dic
 
 
 def coordinated(
-    cfg: ControlConfig, name: str, channel: str, offset_v: float = 0.1, coordinated: bool = True
+    cfg: ControlConfig,
+    name: str,
+    channel: str,
+    offset_v: float = 0.1,
+    coordinated: bool = True,
+    noise: bool = False,
 ) -> dict[str, Any]:
     """Figs. 7/8: 0.068 kg/s fuel, 1 kg/s air, AFR 14.7; offset_v on ``channel`` at t = 50 s; 150 s.
     Ratio error from the actual flows entering the combustor."""
-    plant = _plant(disturbances=_dist(channel, offset_v))
+    plant = _plant(noise=noise, disturbances=_dist(channel, offset_v))
     sp = Setpoints(PAPER_FUEL_LPM, PAPER_AIR_KG_S, 14.7)
     r = _run(cfg, name, plant, (PAPER_FUEL_LPM, PAPER_AIR_KG_S), sp, 150.0, coordinated)
     t = r["t"]
@@ -218,8 +223,8 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
         ("fuel -0.1 V: back in +-2 % after s", "fuel_dist-0.1V", "recovery_s", "<= 20"),
         ("air step: overshoot %", "air_step", "overshoot_pct", "<= 1"),
         ("air step: 2 % settling s", "air_step", "settling_s", "<= 30"),
-        ("air step, noise: max |actual - sp| g/s", "air_step_noise", "band_act_g_s", "<= 2.5"),
-        ("air step, noise: max |reading - sp| g/s", "air_step_noise", "band_meas_g_s", "(info)"),
+        ("air step, noise: max abs(actual - sp) g/s", "air_step_noise", "band_act_g_s", "<= 2.5"),
+        ("air step, noise: max abs(reading - sp) g/s", "air_step_noise", "band_meas_g_s", "(info)"),
         ("air +0.1 V: back in +-2 % after s", "air_dist+0.1V", "recovery_s", "<= 30"),
         ("Fig 7 air upset: peak ratio error %", "coord_air_dist", "ratio_peak_pct", "<= 1/2 uncoord."),
         ("Fig 7 uncoordinated: peak %", "coord_air_dist_uncoord", "ratio_peak_pct", ""),
@@ -232,7 +237,9 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
     out = ["| case | limit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for label, case, key, lim in rows:
         # ratio control slaves the air to fuel x AFR: the air-only cases (no fuel) do not apply to it
-        cells = ["n/a" if n == "ratio" and case.startswith("air_") else _fmt(table[n][case][key]) for n in names]
+        cells = [
+            "n/a" if n == "ratio" and case.startswith("air_") else _fmt(table[n][case][key]) for n in names
+        ]
         out.append(f"| {label} | {lim} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
@@ -294,6 +301,22 @@ def ablation(cfg: ControlConfig | None = None) -> str:
         ("lead 1 s on the air deviation", _with(cfg, "coordinator.lead_s", 1.0)),
     ]:
         a, f = coordinated(c, "nsmpc", "air"), coordinated(c, "nsmpc", "fuel")
+        lines.append(
+            f"| {label} | {_fmt(a['ratio_peak_pct'])} | {_fmt(a['ratio_iae'])} | "
+            f"{_fmt(f['ratio_iae'])} | {_fmt(f['air_peak_dev_pct'])} |"
+        )
+    lines += [
+        "",
+        "| with the plant's sensor noise on | Fig 7 peak % | Fig 7 ratio IAE % s | Fig 8 ratio IAE % s | "
+        "Fig 8 air dev % |",
+        "|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("off (coordinator.enabled false)", _with(cfg, "coordinator.enabled", False)),
+        ("default", cfg),
+        ("dead band 0.003 on the followed air deviation", _with(cfg, "coordinator.deadband", 0.003)),
+    ]:
+        a, f = coordinated(c, "nsmpc", "air", noise=True), coordinated(c, "nsmpc", "fuel", noise=True)
         lines.append(
             f"| {label} | {_fmt(a['ratio_peak_pct'])} | {_fmt(a['ratio_iae'])} | "
             f"{_fmt(f['ratio_iae'])} | {_fmt(f['air_peak_dev_pct'])} |"

@@ -226,6 +226,16 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
                     wins.append(f"{sc.name}: {label} — {c} {_fmt(v)} vs nsmpc {_fmt(_get(ref, sec, key))}")
                 cells.append(cell)
             lines.append(f"| {c} | {n_ok}/{len(m['checks'])} | " + " | ".join(cells) + " |")
+        if len(sc.runs) > 1 and ref is not None:
+            lines += ["", "Every run with nsmpc (reference runs with their own controller):", ""]
+            lines.append("| run | controller | " + " | ".join(c[2] for c in cols) + " |")
+            lines.append("|---|---|" + "---|" * len(cols))
+            for run in sc.runs:
+                rm = ref["runs"].get(run.name)
+                if rm is None:
+                    continue
+                cells = [_fmt(_get(rm, sec, key)) for sec, key, _, _ in cols]
+                lines.append(f"| {run.legend} | {rm['controller']} | " + " | ".join(cells) + " |")
         failed = [
             (c, x)
             for c in controllers

@@ -1,3 +1,3 @@
-# expect: control.controller
+# expect: control.default
 control:
-  controller: magic
+  default: magic
