@@ -16,9 +16,11 @@ Sections, and how each is measured:
   (``time.thread_time``) is reported too: it tells a slow computation from a preempted one.
 * **lateness**: the real :class:`ControlLoop` on :class:`~shsts_rt.clock.MonotonicClock` at a shortened
   wall period (20 ms; the algorithms keep their 1 s ``dt``) against the lockstep PLC program in-process;
-  lateness = tick start - its absolute deadline ``t0 + k*T`` (the loop's own ``lateness_s``). Idle; with
-  one CPU-burning subprocess; with one burner per core. The benchmark starts and kills the burners, and
-  each also stops itself after a bound, so a killed benchmark cannot leave them running.
+  lateness = tick start - its absolute deadline ``t0 + k*T`` (the loop's own ``lateness_s``), after
+  ``LATENESS_WARMUP`` start-up ticks. Idle; with one CPU-burning subprocess; with one burner per core; and
+  that again with the loop in SCHED_FIFO (the measured remedy; only where the policy may be set). The
+  benchmark starts and kills the burners, and each also stops itself after a bound, so a killed benchmark
+  cannot leave them running.
 * **Modbus cycle**: :class:`shsts_rt.io.modbus.ModbusPort` (the daemon's client code: FC4 read + FC16 write
   of the whole holding image, reply checks, register encoding) against ``shsts-rt emulator`` started as a
   separate process on 127.0.0.1 port 0. Realtime emulator: the field-PLC case (a write only stores);
@@ -29,8 +31,10 @@ Sections, and how each is measured:
   notifier) in a fresh Python process on a FakeClock, against a separate ``shsts-rt emulator --mode
   lockstep`` process; VmRSS of that process after its first tick and every 10 % of the run (10,000 ticks).
   Its ticks/s are reported as ``daemon_ticks_per_s_modbus_separate``.
-* **other load**: how many cores other processes kept busy during the compute and idle-lateness runs
-  (``/proc/stat`` minus this process), because a shared machine cannot be made quiet, only described.
+* **other load**: for every section, how many cores processes outside the benchmark kept busy
+  (``/proc/stat`` minus this process and its children), because a shared machine cannot be made quiet,
+  only described. The emulator processes start only after the in-process sections, so their start-up
+  does not compete with compute and lateness.
 
 Decisions (the issue leaves them open):
 
@@ -43,8 +47,8 @@ Decisions (the issue leaves them open):
 * "loaded" is one burner (the issue's wording: *a* CPU-burning process); ``*_loaded_all`` adds one burner
   per core, the worst case for a 2-core rig PC.
 * memory growth is judged on the second half of the run (``rss_growth_mb`` = RSS at the end - RSS at 50 %):
-  the first ticks fill caches (SQLite page cache, numpy/scipy lazily loaded code, pymodbus buffers), which is
-  a one-off rise, not a leak.
+  the first few thousand ticks fill the historian's bounded SQLite page cache (with the historian off, RSS
+  is flat from tick ~2,000; docs/timing.md), which is a one-off rise, not a leak.
 
 ``--quick`` runs every section with small counts (seconds; CI), so the command cannot rot. Its figures are
 not the ones to quote: ``docs/timing.md`` quotes a full run.
@@ -105,7 +109,8 @@ REQUIRED_KEYS = (
     "rss_mb_end",
 )
 
-# (key, comparison, limit, what the target is): issue 7 "Must show", on the 2-core machine
+# (key, comparison, limit): issue 7 "Must show" on the 2-core machine; rss_growth_mb <= 1 MB is this
+# benchmark's reading of "no growth over the run" (the issue gives no number)
 TARGETS: tuple[tuple[str, str, float], ...] = (
     ("compute_p99_ms", "<=", 1.0),
     ("lateness_p99_ms_idle", "<=", 5.0),
@@ -196,14 +201,17 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def _cpu_busy_s() -> float:
-    """Non-idle CPU seconds of the whole machine since boot (all cores; /proc/stat), NaN if unknown."""
+def _cpu_busy_s() -> tuple[float, float]:
+    """(non-idle, steal) CPU seconds of the whole machine since boot (all cores; /proc/stat); NaN if unknown.
+
+    Steal is time the hypervisor ran something else while a virtual CPU wanted to run."""
     try:
         f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
     except (OSError, ValueError):
-        return math.nan
+        return math.nan, math.nan
+    tick = os.sysconf("SC_CLK_TCK")
     busy = f[0] + f[1] + f[2] + sum(f[5:8])  # user nice system (idle iowait) irq softirq steal
-    return busy / os.sysconf("SC_CLK_TCK")
+    return busy / tick, (f[7] if len(f) > 7 else math.nan) / tick
 
 
 def _children_cpu_s() -> dict[int, float]:
@@ -235,18 +243,22 @@ class ForeignLoad:
     child) / wall time. The benchmark cannot make a shared machine quiet; it says how quiet it was."""
 
     cores = math.nan
+    steal_ms = math.nan  # hypervisor steal over the section, summed over the cores
 
     def __enter__(self) -> ForeignLoad:
-        self._t, self._busy, self._own = time.perf_counter(), _cpu_busy_s(), _own_cpu_s()
+        (self._busy, self._steal), self._own = _cpu_busy_s(), _own_cpu_s()
         self._kids = _children_cpu_s()
+        self._t = time.perf_counter()
         return self
 
     def __exit__(self, *exc: object) -> None:
         wall = time.perf_counter() - self._t
         kids = _children_cpu_s()
         live = sum(v - self._kids.get(pid, 0.0) for pid, v in kids.items())
-        other = (_cpu_busy_s() - self._busy) - (_own_cpu_s() - self._own) - live
+        busy, steal = _cpu_busy_s()
+        other = (busy - self._busy) - (_own_cpu_s() - self._own) - live
         self.cores = max(0.0, other / wall) if wall > 0 and math.isfinite(other) else math.nan
+        self.steal_ms = (steal - self._steal) * 1e3
 
 
 def _daemon_config() -> Any:
@@ -349,7 +361,7 @@ class _QuietLog:
 
 
 # ================================================================================================ compute
-async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, float]:
+async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, Any]:
     """The daemon tick's computation: ``ControlLoop.tick`` minus port and historian time (module doc)."""
     from .clock import FakeClock
     from .control import build_controller
@@ -402,7 +414,9 @@ async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, float]:
     finally:
         hist.close()
         port.close()
-    out = stats_ms(compute, "compute")
+    out: dict[str, Any] = stats_ms(compute, "compute")
+    coordinated = getattr(getattr(cfg.control, "coordinator", None), "enabled", None)
+    out["controller"] = f"{getattr(controller, 'name', '?')} (coordinator {'on' if coordinated else 'off'})"
     out.update(stats_ms(compute_cpu, "compute_cpu"))
     out.update(stats_ms(historian, "historian"))
     out["compute_ticks"] = float(len(compute))
@@ -780,6 +794,7 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
         with ForeignLoad() as fl:
             res.update(await measure_compute(plan, work))
         res["other_load_cores_compute"] = fl.cores
+        res["steal_ms_compute"] = fl.steal_ms
         gc.collect()
 
         cores = os.cpu_count() or 1
@@ -802,6 +817,7 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
                 continue
             late, overruns, skipped = got
             res[f"other_load_cores_{label}"] = fl.cores
+            res[f"steal_ms_{label}"] = fl.steal_ms
             s = stats_ms(late, "lateness")
             res.update({k.replace("_ms", "_ms_" + label): v for k, v in s.items()})
             res[f"lateness_overruns_{label}"] = float(overruns)
@@ -818,12 +834,14 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
             cycles = await measure_modbus_cycle(rt.host, rt.port, plan.modbus_cycles, plan.modbus_warmup)
         res.update(stats_ms(cycles, "modbus_cycle"))
         res["other_load_cores_modbus"] = fl.cores
+        res["steal_ms_modbus"] = fl.steal_ms
         res["modbus_cycles"] = float(plan.modbus_cycles)
 
         progress(f"HIL: {plan.hil_ticks} lockstep ticks over Modbus and in-process")
         with ForeignLoad() as fl:
             res.update(await measure_hil(plan.hil_ticks))
         res["other_load_cores_hil"] = fl.cores
+        res["steal_ms_hil"] = fl.steal_ms
 
         ls = emus["lockstep"]
         progress(
@@ -832,6 +850,7 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
         with ForeignLoad() as fl:
             child = await asyncio.to_thread(run_daemon_child, ls, plan.daemon_ticks, work)
         res["other_load_cores_daemon"] = fl.cores
+        res["steal_ms_daemon"] = fl.steal_ms
         res["rss_mb_start"] = child["rss_mb_start"]
         res["rss_mb_end"] = child["rss_mb_end"]
         res["rss_mb_peak"] = child["rss_mb_peak"]
@@ -846,6 +865,7 @@ async def _run_async(plan: BenchPlan, work: Path, progress: Any) -> dict[str, An
             cycles = await measure_modbus_cycle(ls.host, ls.port, plan.modbus_cycles, plan.modbus_warmup)
         res.update(stats_ms(cycles, "modbus_cycle", "_lockstep"))
         res["other_load_cores_modbus_lockstep"] = fl.cores
+        res["steal_ms_modbus_lockstep"] = fl.steal_ms
     finally:
         for e in emus.values():
             e.stop()
@@ -947,6 +967,7 @@ def timing_markdown(
         f"{m['implementation']} {m['python']}; load average at start {m['loadavg_at_start']}, at the end "
         f"{m.get('loadavg_at_end', '?')}.",
         "",
+        f"Controller: {doc.get('controller', '?')} (the daemon's default configuration). "
         f"Counts: compute {int(doc['compute_ticks'])} ticks; lateness {int(doc['lateness_ticks'])} ticks per "
         f"condition at a {doc['lateness_period_ms']:g} ms wall period; "
         f"Modbus {int(doc['modbus_cycles'])} cycles; "
@@ -973,6 +994,14 @@ def timing_markdown(
         "",
         "Other load: cores kept busy by processes outside the benchmark while that section ran "
         "(/proc/stat minus the benchmark's own processes).",
+        "",
+        "Hypervisor steal per section (ms, all cores): "
+        + ", ".join(
+            f"{k[len('steal_ms_') :]} {doc[k]:.0f}"
+            for k in sorted(doc)
+            if k.startswith("steal_ms_") and isinstance(doc[k], float)
+        )
+        + ".",
         "",
         "Lateness overruns / skipped slots, as the loop counts them: "
         + ", ".join(

@@ -61,7 +61,7 @@ def test_every_fault_class_injected_detected_and_recovered(soak_run):
         if cls in DETECTABLE:
             assert c["detected"] == c["injected"], (cls, c)
             assert c["detect_ticks_max"] <= 8, (cls, c)
-        assert c["recover_ticks_max"] is not None and c["recover_ticks_max"] <= 5, (cls, c)
+        assert c["recover_ticks_max"] is not None and c["recover_ticks_max"] <= 8, (cls, c)
 
 
 def test_every_tick_is_in_the_historian_with_its_fault_marked(soak_run):

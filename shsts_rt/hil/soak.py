@@ -48,11 +48,13 @@ bad_operator_command      malformed / out-of-range operator requests to the oper
 ``rss_growth_mb`` (VmRSS at the end minus after warm-up), ``historian_rows``, ``missing_records`` (ticks
 with no historian row), ``worst_tick_ms`` (wall time of the slowest tick, including ticks that wait out a
 request timeout). Extra keys: ``by_class`` (per class: injected, detected, worst/mean ticks to detect and
-to recover), ``stale_replies_accepted`` (ticks whose recorded measurement is not what the PLC served for
-that tick's read; must be 0), ``write_violations`` (FC16 writes outside the mapped holding block or out of
-range; must be 0), ``function_codes`` (every function code the daemon sent), ``operator_violations``
-(malformed operator requests that changed something; must be 0), ``rich_ticks`` (ticks with the *actual*
-AFR below the envelope minimum), ``ticks_per_s``, ``worst_fault_free_tick_ms``.
+to recover); ``stale_replies_accepted`` (ticks whose recorded measurement is neither the PLC's image at
+the start of the tick nor one it served during the tick; must be 0); ``late_writes_landed`` (ticks that
+read a fresh image because an FC16 the client had timed out on was executed by the PLC meanwhile);
+``write_violations`` (FC16 writes outside the mapped holding block or out of range; must be 0);
+``function_codes`` (every function code the daemon sent); ``operator_violations`` (malformed operator
+requests that changed something; must be 0); ``rich_ticks`` (ticks with the *actual* AFR below the
+envelope minimum) and ``rich_ticks_by_class``; ``ticks_per_s``; ``worst_fault_free_tick_ms``.
 
 Decisions:
 
@@ -76,7 +78,6 @@ import csv
 import dataclasses
 import gc
 import json
-import math
 import random
 import socket
 import sqlite3
@@ -428,6 +429,11 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _triple(fuel: float, air: float, cycle: float) -> tuple[str, str, str]:
+    """A reading as comparable text (NaN equals NaN)."""
+    return (repr(float(fuel)), repr(float(air)), repr(float(cycle)))
+
+
 def _marked(rec: dict[str, Any]) -> bool:
     """The tick shows something wrong: link down, BAD input, not in normal, or an alarm."""
     return (
@@ -468,12 +474,24 @@ class Soak:
         self.worst_clean_tick_s = 0.0
         self.k = 0
         self._reconnects = 0
+        self.stale_samples: list[dict[str, Any]] = []
+        self.late_writes_landed = 0
+        self._served: deque[tuple[int, tuple[str, str, str]]] = deque(maxlen=64)  # FC4 images served
+        self._seq = 0
+        self._seq0 = 0
 
     # -- wiring ------------------------------------------------------------------------------------------
     def _instrument(self, core: Any) -> None:
         """Watch every FC16 that reaches the PLC (test instrumentation, not a mock: the real PlcCore runs)."""
         regmap = core.regmap
-        write_holding = core.write_holding
+        write_holding, read_inputs = core.write_holding, core.read_inputs
+
+        def served() -> list[int]:
+            image = read_inputs()
+            v = regmap.decode_inputs(list(image))
+            self._seq += 1
+            self._served.append((self._seq, _triple(v["fuel_flow"], v["air_flow"], v["plc_cycle"])))
+            return image
 
         def written(address: int, values: list[int]) -> int | None:
             wrong_block = address != regmap.holding_start or len(values) != regmap.holding_count
@@ -482,6 +500,7 @@ class Soak:
             return write_holding(address, values)
 
         core.write_holding = written
+        core.read_inputs = served
 
     def _mark_historian(self, rig: Any) -> None:
         """Every historian row also carries the injected fault active at that tick (``soak_fault``, empty
@@ -635,21 +654,33 @@ class Soak:
     def _observe(
         self, rec: dict[str, Any], before: dict[str, float], rig: Any, afr_min: float, density: float
     ) -> None:
-        """Per-tick checks. ``before``: the PLC's input image just before the tick. Nothing changes that
-        image between the start of a tick and its read (only a write that moves the heartbeat steps the
-        plant), so a tick with the link up must have recorded exactly that image: anything else is a
-        stale or foreign reply taken as current."""
+        """Per-tick checks. ``before``: the PLC's input image at the start of the tick.
+
+        A tick with the link up must have recorded the image the PLC held when the tick started, or one
+        the PLC served later in that tick (a write that the PLC executed after the client had given up on
+        it - a timed-out FC16 still in the PLC's queue - steps the plant while the next tick reconnects:
+        that reading is fresh, counted in ``late_writes_landed``). A reading equal to neither is a stale or
+        foreign reply taken as current (``stale_replies_accepted``)."""
         if rec["link"]:
-            same = all(
-                (math.isnan(a) and math.isnan(b)) or a == b
-                for a, b in (
-                    (rec["fuel_lpm"], before["fuel_flow"]),
-                    (rec["air_kg_s"], before["air_flow"]),
-                    (rec["plc_cycle"], before["plc_cycle"]),
-                )
-            )
-            if not same:
-                self.stale_accepted += 1
+            got = _triple(rec["fuel_lpm"], rec["air_kg_s"], rec["plc_cycle"])
+            if got != _triple(before["fuel_flow"], before["air_flow"], before["plc_cycle"]):
+                later = {img for seq, img in self._served if seq > self._seq0}
+                if got in later:
+                    self.late_writes_landed += 1
+                else:
+                    self.stale_accepted += 1
+                    if len(self.stale_samples) < 20:
+                        last = self.injections[-1] if self.injections else None
+                        self.stale_samples.append(
+                            {
+                                "tick": self.k,
+                                "fault": None
+                                if last is None
+                                else [last.cls, last.start, last.end, last.params],
+                                "recorded": list(got),
+                                "plc_image": [before["fuel_flow"], before["air_flow"], before["plc_cycle"]],
+                            }
+                        )
         fuel, air = rig.core.plant.actual()
         fuel_kg_s = fuel * density / 60.0
         if fuel_kg_s > 0.002 and air / fuel_kg_s < afr_min:
@@ -681,8 +712,10 @@ class Soak:
         cfg = dataclasses.replace(cfg, plc=dataclasses.replace(cfg.plc, timeout_s=SOAK_TIMEOUT_S))
         afr_min, density = envelope(cfg)
         state = self.out / "state"
-        for old in state.glob("historian.sqlite*") if state.exists() else ():
-            old.unlink()
+        # a fresh start in a reused DIR: the old historian and setpoints would change the run
+        for pattern in ("historian.sqlite*", "setpoints.yaml*", "unused.sock"):
+            for old in state.glob(pattern) if state.exists() else ():
+                old.unlink()
         log = SoakLog(self.out / "soak.log")
         t_wall0 = time.perf_counter()
         warm = min(1000, max(self.ticks // 10, 1))
@@ -720,6 +753,7 @@ class Soak:
                             self._per_tick(self.active, rig)
                         rig.clock.advance(T)
                         before = rig.core.input_values
+                        self._seq0 = self._seq
                         t = time.perf_counter()
                         try:
                             rec = await rig.loop.tick()
@@ -780,6 +814,8 @@ class Soak:
             "wall_s": round(wall, 1),
             "rss_after_warmup_mb": round(rss_warm, 1),
             "stale_replies_accepted": self.stale_accepted,
+            "stale_samples": self.stale_samples,
+            "late_writes_landed": self.late_writes_landed,
             "write_violations": self.write_violations,
             "function_codes": {str(k): v for k, v in sorted(function_codes.items())},
             "operator_violations": self.operator_violations,
