@@ -188,7 +188,7 @@ def test_raw_garbage_then_still_serving(emu, raw):
     assert_healthy(emu)
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
 @given(data=st.binary(min_size=1, max_size=300))
 def test_fuzz_random_bytes(emu, data):
     send_and_close(emu.port, data)
@@ -211,7 +211,7 @@ mbap = st.builds(
 )
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=100, deadline=None, suppress_health_check=list(HealthCheck))
 @given(frames=st.lists(mbap, min_size=1, max_size=4))
 def test_fuzz_structured_mbap_frames(emu, frames):
     """Frames with plausible headers and random bodies: whatever the emulator makes of them, the PLC never

@@ -120,9 +120,10 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     if fp0 is not None:
         assert all(ticks[i][2] == fp0 for i in run), "controller state changed while an input was BAD"
     held = [ticks[i][0] for i in run[: fb.hold_ticks]]
-    assert all(
-        (r["fuel_cmd_v"], r["air_cmd_v"]) == (last_good["fuel_cmd_v"], last_good["air_cmd_v"]) for r in held
-    )
+    # fuel: the last command exactly; air (an integrating valve): the last command, or 0 V = "valve holds"
+    # (see test_hold_does_not_keep_the_integrating_air_valve_moving)
+    assert all(r["fuel_cmd_v"] == last_good["fuel_cmd_v"] for r in held)
+    assert all(r["air_cmd_v"] in (last_good["air_cmd_v"], 0.0) for r in held)
     assert all(r["written"] for r in held)  # held, and the heartbeat still moves
     for i in run[fb.hold_ticks :]:
         r = ticks[i][0]
@@ -289,3 +290,51 @@ async def test_moderate_noise_burst_raises_a_variance_alarm(rel_rig):
             rig, spy, 20, lambda i: setattr(rig.core.faults, "fuel_offset", rng.normal(0, 1.0))
         )
         assert any(r["alarms"] for r, _, _ in ticks), "sigma 1 L/min noise (20 % of the flow) never alarmed"
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="hold keeps the last *voltage*; the air servo valve is an integrator, so a held -0.4 V keeps "
+    "closing it: air 0.94 -> 0.63 kg/s in the 3 held ticks while fuel holds 5.23 L/min, actual AFR 9.3 "
+    "(daemon/loop.py: holding the integrating air channel means 0 V, the PLC's own 'valve holds')",
+)
+async def test_hold_does_not_keep_the_integrating_air_valve_moving(rel_rig):
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10, fp=False)
+        rig.core.faults.air_offset = (
+            0.25  # reads high for a tick: the air loop answers with a negative command
+        )
+        await _drive(rig, spy, 1, fp=False)
+        rig.core.faults.fuel = "nan"  # the next tick holds that command
+        start_air = rig.core.plant.actual()[1]
+        ticks = await _drive(rig, spy, rig.cfg.fallback.hold_ticks, fp=False)
+        assert all(r["state"] == "hold" for r, _, _ in ticks)
+        fuel, air = rig.core.plant.actual()
+        assert abs(air - start_air) < 0.05 * start_air, (start_air, air)
+        assert air / (fuel * 0.78 / 60) >= 14.0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the stuck check needs the command to move >= 0.2 V; on the integrating air channel a small "
+    "constant negative command keeps closing the valve, so an air reading frozen 4 ticks into a setpoint "
+    "decrease is never flagged while the valve closes completely with the fuel on (actual AFR 0)",
+)
+async def test_frozen_air_reading_is_caught_before_the_mixture_is_rich(rel_rig):
+    spy = _spy()
+    async with rel_rig(controller=spy) as (rig, _, log):
+        await _drive(rig, spy, 10, fp=False)
+        fuel_sp = REL_FUEL_068 - 0.8
+        assert rig.loop.set_setpoints(fuel_lpm=fuel_sp, air_kg_s=fuel_sp * RATIO_AIR).ok
+        await _drive(rig, spy, 4, fp=False)
+        rig.core.faults.air = "freeze"  # frozen above the new setpoint, while the air loop is still closing
+        for _ in range(30):
+            ((rec, _, _),) = await _drive(rig, spy, 1, fp=False)
+            fuel, air = rig.core.plant.actual()
+            if rec["q_air"] == "BAD":
+                return
+            assert fuel < 0.05 or air / (fuel * 0.78 / 60) >= 14.0, (
+                "rich before the frozen reading was flagged"
+            )
+        raise AssertionError("the frozen air reading was never flagged in 30 ticks")

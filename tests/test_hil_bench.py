@@ -53,8 +53,13 @@ def test_markdown_marks_where_a_baseline_beats_nsmpc(tmp_path):
     p.write_text(SHORT)
     sc = load_scenario(p)
 
-    def m(controller, iae, overshoot, passed):
-        fuel = {"iae": iae, "overshoot_pct": overshoot}
+    def m(controller, iae, overshoot, passed, settled=True):
+        fuel = {
+            "iae": iae,
+            "overshoot_pct": overshoot,
+            "iae_bound": 4.0,
+            "settling_time_s": 9.0 if settled else None,
+        }
         return {
             "scenario": sc.name,
             "controller": controller,
@@ -73,9 +78,11 @@ def test_markdown_marks_where_a_baseline_beats_nsmpc(tmp_path):
         "machine": "x",
         "total_wall_s": 1.0,
         "speed": None,
-        "results": [m("nsmpc", 5.0, 0.0, True), m("pi", 4.0, 3.0, False)],
+        "results": [m("nsmpc", 5.0, 0.0, True), m("pi", 4.0, 3.0, False), m("ratio", 3.0, 0.0, False, False)],
     }
-    md = bench.bench_markdown(doc, [sc], ["nsmpc", "pi"])
+    md = bench.bench_markdown(doc, [sc], ["nsmpc", "pi", "ratio"])
     assert "| pi | 0/1 | **4.00** | 3.00 |" in md  # lower IAE: bold; higher overshoot: not
     assert "- figt_short: fuel IAE — pi 4.00 vs nsmpc 5.00" in md
     assert "pi fuel.overshoot_pct = 3.00 (limit <= 1)" in md
+    # a controller that never reached the setpoint wins nothing, however small its IAE here
+    assert "ratio 3.00 vs nsmpc" not in md and "| ratio | 0/1 | 3.00 |" in md

@@ -180,3 +180,43 @@ def test_noise_free_reading_is_the_actual_flow_delayed_by_the_dead_time(tmp_path
     m = evaluate.channel_metrics(sc, sc.runs[0], rows, "fuel", dead_time_s=3.0)
     assert m["overshoot_pct"] == 0.0  # the noise is not an overshoot
     assert m["steady_state_band"] == pytest.approx(0.004)  # but it is in the accuracy band
+
+
+def test_ratio_error_floor_and_a_limit_that_may_not_go_below_it(tmp_path):
+    sc = _scenario(
+        tmp_path,
+        """
+duration_s: 30
+initial: {fuel_lpm: 5.0, air_kg_s: 1.0}
+setpoints: [{t_s: 0, fuel_lpm: 5.0, air_kg_s: 1.0, afr: 14.7}]
+disturbances: [{channel: air, t_s: 10, offset_v: 0.1}]
+runs: [{name: a}, {name: b}]
+metrics: {coordination: true}
+checks:
+  - {metric: coordination.ratio_error_peak_pct, run: a, max_factor_of: {run: b, factor: 0.5},
+     limit_floor: coordination.ratio_error_floor_pct}
+""",
+    )
+    t = np.arange(30.0)
+    fuel_sp = 1.0 / 14.7 * 60.0 / 0.78
+    air = np.ones(30)
+    air[11], air[12], air[13] = 1.01, 1.03, 1.05  # t = 13 is after 10 + theta (1 s) + T (1 s)
+    rows = _rows(t, np.full(30, fuel_sp), np.full(30, fuel_sp), air=air, sp_air=np.ones(30))
+    m = evaluate.coordination_metrics(sc, sc.runs[0], rows, 0.78, 14.0, {"fuel": 3.0, "air": 1.0})
+    assert m["ratio_error_floor_pct"] == pytest.approx(3.0)  # air +3 % at t = 12, fuel unchanged
+    assert m["ratio_error_peak_pct"] == pytest.approx(5.0)
+
+    def fig(peak, floor):
+        return {
+            "channels": {},
+            "coordination": {"ratio_error_peak_pct": peak, "ratio_error_floor_pct": floor},
+        }
+
+    # half of b (2.5) is below the floor (3.0): the floor is the limit
+    (res,) = evaluate.evaluate_checks(sc, {"a": fig(3.0, 3.0), "b": fig(5.0, 3.0)})
+    assert res["passed"] and res["limit"] == 3.0 and res["limit_asked"] == 2.5
+    (res,) = evaluate.evaluate_checks(sc, {"a": fig(3.2, 3.0), "b": fig(5.0, 3.0)})
+    assert not res["passed"]
+    # where half is above the floor, half is the limit
+    (res,) = evaluate.evaluate_checks(sc, {"a": fig(3.2, 1.0), "b": fig(8.0, 1.0)})
+    assert res["passed"] and res["limit"] == 4.0

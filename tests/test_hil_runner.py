@@ -185,6 +185,8 @@ checks: [{metric: fuel.iae, max: 100}]
     assert [e["tick"] for e in lost] == [10], run.events
     assert run.rows[10]["link"] is False and run.rows[10]["state"] == "hold"
     assert run.rows[-1]["state"] == "normal" and run.rows[-1]["link"] is True
+    restored = [e for e in run.events if e["event"] == "link restored"]
+    assert [e["tick"] for e in restored] == [11] and run.rows[-1]["reconnects"] == 1
     # the tick that lost the link wrote nothing, so in lockstep the plant did not step: one tick behind
     assert run.rows[9]["plant_t_s"] == 9.0 and run.rows[-1]["plant_t_s"] == run.rows[-1]["t_s"] - 1.0
     with pytest.raises(runner.ScenarioRunError, match="faults need the Modbus path"):

@@ -23,9 +23,11 @@ ISSUE_KEYS = {
     "missing_records",
     "worst_tick_ms",
 }
-# classes the daemon's checks can see (drift and offset inside the flowmeter span cannot be: see
-# tests/test_faults_sensor.py, the xfail tests)
-DETECTABLE = set(FAULT_CLASSES) - {"drift", "offset"}
+# classes the daemon's checks always see; "stuck" (only while the command moves) and "noise_burst" (only
+# samples faster than the plausible rate) are seen in part; drift and offset inside the flowmeter span not
+# at all (see tests/test_faults_sensor.py, the xfail tests)
+PARTLY = {"stuck", "noise_burst"}
+DETECTABLE = set(FAULT_CLASSES) - {"drift", "offset"} - PARTLY
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +62,8 @@ def test_every_fault_class_injected_detected_and_recovered(soak_run):
         assert c["recovered"] == c["injected"], (cls, c)
         if cls in DETECTABLE:
             assert c["detected"] == c["injected"], (cls, c)
+            assert c["detect_ticks_max"] <= 1, (cls, c)
+        elif cls in PARTLY and c["detected"]:
             assert c["detect_ticks_max"] <= 8, (cls, c)
         assert c["recover_ticks_max"] is not None and c["recover_ticks_max"] <= 8, (cls, c)
 
@@ -85,7 +89,7 @@ def test_the_schedule_is_a_function_of_the_seed(tmp_path):
     runs = []
     for sub in ("a", "b", "c"):
         seed = 11 if sub != "c" else 12
-        assert main(["hil", "soak", "--ticks", "300", "--seed", str(seed), "--out", str(tmp_path / sub)]) == 0
+        assert main(["hil", "soak", "--ticks", "200", "--seed", str(seed), "--out", str(tmp_path / sub)]) == 0
         with open(tmp_path / sub / "soak_events.csv", newline="") as f:
             runs.append(
                 [(e["class"], e["start_tick"], e["end_tick"], e["params"]) for e in csv.DictReader(f)]

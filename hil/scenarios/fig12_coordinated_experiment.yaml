@@ -8,9 +8,9 @@ figure: "Fig. 12"
 title: "experiment: coordinated control, upward air disturbance at 50 s, with sensor noise"
 duration_s: 150
 seed: 12
-initial: {fuel_lpm: 5.2308, air_kg_s: 1.0}
+initial: {fuel_lpm: 5.230769, air_kg_s: 1.0}
 setpoints:
-  - {t_s: 0, fuel_lpm: 5.2308, air_kg_s: 1.0, afr: 14.7}
+  - {t_s: 0, fuel_lpm: 5.230769, air_kg_s: 1.0, afr: 14.7}
 disturbances:
   - {channel: air, t_s: 50, offset_v: 0.1, until_s: 55}
 plant: {sensors.noise: true}

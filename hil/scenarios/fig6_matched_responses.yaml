@@ -1,5 +1,5 @@
 # Paper Fig. 6: fuel and air closed-loop responses tuned to match, drawn as fuel x 14.7 against air, at
-# the paper's operating point 0.068 kg/s fuel (5.2308 L/min at 0.78 kg/L) and 1 kg/s air. The rig
+# the paper's operating point 0.068 kg/s fuel (5.230769 L/min at 0.78 kg/L) and 1 kg/s air. The rig
 # starts settled at 65 % load (3.4 L/min, 0.65 kg/s, AFR 14.7) so the AFR is defined throughout, and
 # both setpoints step together at t = 10 s by as much as the daemon lets an operator change them at
 # once (fuel +1.83 of at most 2 L/min, air +0.35 of at most 0.5 kg/s). Issue 3 sets no limits for
@@ -15,7 +15,7 @@ plant: {sensors.noise: false, sensors.fuel_quantum_lpm: 0.0, sensors.air_quantum
 initial: {fuel_lpm: 3.4, air_kg_s: 0.65}
 setpoints:
   - {t_s: 0, fuel_lpm: 3.4, air_kg_s: 0.65, afr: 14.7}
-  - {t_s: 10, fuel_lpm: 5.2308, air_kg_s: 1.0}
+  - {t_s: 10, fuel_lpm: 5.230769, air_kg_s: 1.0}
 metrics: {coordination: true}
 plot: {layout: coordination}
 checks:

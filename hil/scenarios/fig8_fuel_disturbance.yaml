@@ -10,9 +10,9 @@ duration_s: 150
 seed: 8
 # The paper's Figs 3-8 are noise-free Matlab simulations: exact flowmeter readings (no noise, no quantisation).
 plant: {sensors.noise: false, sensors.fuel_quantum_lpm: 0.0, sensors.air_quantum_kg_s: 0.0}
-initial: {fuel_lpm: 5.2308, air_kg_s: 1.0}
+initial: {fuel_lpm: 5.230769, air_kg_s: 1.0}
 setpoints:
-  - {t_s: 0, fuel_lpm: 5.2308, air_kg_s: 1.0, afr: 14.7}
+  - {t_s: 0, fuel_lpm: 5.230769, air_kg_s: 1.0, afr: 14.7}
 disturbances:
   - {channel: fuel, t_s: 50, offset_v: 0.1}
 runs:

@@ -153,15 +153,56 @@ def _fmt(v: Any) -> str:
     return f"{v:.3g}"
 
 
-def _better(a: float | None, b: float | None, kind: str) -> bool:
-    """Is a strictly better than b (by more than a rounding hair)?"""
+#: Smallest difference that counts as "better" (absolute, in the figure's unit; fuel / air where the
+#: unit differs) and the relative share of the larger value: below these a difference is rounding or
+#: noise, not a result (a 3e-8 L/min steady-state error does not beat a 2e-5 one in any sense).
+RESOLUTION: dict[str, tuple[float, float, float]] = {  # key: (abs fuel, abs air, relative)
+    "iae": (0.01, 0.001, 0.02),
+    "iae_over_bound": (0.01, 0.01, 0.02),
+    "overshoot_pct": (0.1, 0.1, 0.0),
+    "settling_time_s": (0.5, 0.5, 0.0),
+    "steady_state_error": (0.001, 0.0001, 0.0),
+    "steady_state_band": (0.001, 0.0001, 0.0),
+    "disturbance_peak_dev": (0.001, 0.0001, 0.02),
+    "disturbance_recovery_s": (0.5, 0.5, 0.0),
+    "tv_input": (0.01, 0.01, 0.05),
+    "ratio_error_peak_pct": (0.1, 0.1, 0.02),
+    "ratio_error_iae": (0.5, 0.5, 0.02),
+    "rich_time_s": (0.5, 0.5, 0.0),
+    "follow_gain_fuel": (0.05, 0.05, 0.0),
+    "follow_gain_air": (0.05, 0.05, 0.0),
+}
+
+
+def _better(a: float | None, b: float | None, kind: str, key: str = "", channel: str = "fuel") -> bool:
+    """Is a better than b by more than the figure's resolution (RESOLUTION)?"""
     if a is None or b is None:
         return False
     if kind == "abs":
         a, b = abs(a), abs(b)
         kind = "low"
-    tol = 1e-9 + 1e-3 * max(abs(a), abs(b))
+    res_f, res_a, rel = RESOLUTION.get(key, (0.0, 0.0, 1e-3))
+    tol = max(res_a if channel == "air" else res_f, rel * max(abs(a), abs(b)), 1e-12)
     return a < b - tol if kind == "low" else a > b + tol
+
+
+def objective_keys(sc: Scenario) -> set[tuple[str, str]]:
+    """The figures a scenario is about: what its checks name, plus IAE, IAE/bound and input TV of the
+    channels it plots (flows layout) or the AFR error peak and integral (coordination layout). Only
+    these count when the tables say a baseline beats NSMPC: in a coordination figure NSMPC moves the
+    fuel on purpose, so a PI's smaller fuel IAE there is no win."""
+    keys = {tuple(c.metric.split(".", 1)) for c in sc.checks}
+    if sc.plot.layout == "flows":
+        for ch in sc.plot.channels:
+            keys |= {(ch, "iae"), (ch, "iae_over_bound"), (ch, "tv_input")}
+    else:
+        keys |= {("coordination", "ratio_error_peak_pct"), ("coordination", "ratio_error_iae")}
+    return keys  # type: ignore[return-value]
+
+
+def _disturbed_channel(sc: Scenario) -> str | None:
+    dist = sc.disturbances if sc.runs[0].disturbances is None else sc.runs[0].disturbances
+    return min(dist, key=lambda d: d.t_s).channel if dist else None
 
 
 def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controllers: Sequence[str]) -> str:
@@ -206,9 +247,14 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
                 if any(_get(by.get((sc.name, c)), ch, key) is not None for c in controllers):
                     cols.append((ch, key, f"{ch} {label}", kind))
         if sc.metrics.coordination:
+            disturbed = _disturbed_channel(sc)
             for key, label, kind in COORD_FIGURES:
+                # only the follower's gain means something: the flow that was not disturbed
+                if key.startswith("follow_gain_") and (disturbed is None or key.endswith(disturbed)):
+                    continue
                 if any(_get(by.get((sc.name, c)), "coordination", key) is not None for c in controllers):
                     cols.append(("coordination", key, label, kind))
+        objective = objective_keys(sc)
         lines.append("| controller | checks | " + " | ".join(c[2] for c in cols) + " |")
         lines.append("|---|---|" + "---|" * len(cols))
         ref = by.get((sc.name, "nsmpc"))
@@ -221,7 +267,19 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
             for sec, key, label, kind in cols:
                 v = _get(m, sec, key)
                 cell = _fmt(v)
-                if c != "nsmpc" and ref is not None and _better(v, _get(ref, sec, key), kind):
+                counts = (sec, key) in objective
+                if (
+                    sec != "coordination"
+                    and _get(m, sec, "iae_bound") is not None
+                    and _get(m, sec, "settling_time_s") is None
+                ):
+                    counts = False  # it never reached the step's setpoint: no figure of it is a win
+                if (
+                    counts
+                    and c != "nsmpc"
+                    and ref is not None
+                    and _better(v, _get(ref, sec, key), kind, key, sec)
+                ):
                     cell = f"**{cell}**"
                     wins.append(f"{sc.name}: {label} — {c} {_fmt(v)} vs nsmpc {_fmt(_get(ref, sec, key))}")
                 cells.append(cell)
@@ -252,7 +310,15 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
                     for c, x in failed
                 ),
             ]
-    lines += ["", "## Where a baseline beats NSMPC (bold above)", ""]
+    lines += [
+        "",
+        "## Where a baseline beats NSMPC (bold above)",
+        "",
+        "Counted on the figures each scenario is about (its checks; IAE, IAE/bound and input TV of the "
+        "plotted channels; the AFR error in the coordination figures), and only by more than the figure's "
+        "resolution (`RESOLUTION` in shsts_rt/hil/bench.py).",
+        "",
+    ]
     lines += [f"- {w}" for w in wins] if wins else ["- nowhere in these figures"]
     sp = doc.get("speed")
     lines += ["", "## Speed (lockstep; wall time on this machine, measured by the bench)", ""]

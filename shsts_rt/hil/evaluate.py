@@ -25,6 +25,8 @@ module only decides the windows and signals (plant-and-control-notes.md §6):
   the gas temperature), and the same from the readings under ``ratio_error_measured_*``:
   ratio error = (air / fuel mass flow − AFR)/AFR (peak in %, integral in % · s); ``rich_time_s`` counts
   the time with the actual AFR below the envelope's ``afr_min`` (control configuration, 14.0).
+  ``ratio_error_floor_pct``: the peak AFR error over [t_d, t_d + θ + T] (θ: the disturbed channel's
+  measurement delay), which no causal controller can avoid (see coordination_metrics).
   ``follow_gain_air`` = Σ a·f / Σ f² over the disturbance window, with a and f the air and fuel actual
   deviations from their setpoints, each normalised by its setpoint: 0 when air ignores a fuel upset, 1
   when it follows it exactly in proportion; ``follow_gain_fuel`` the same the other way round.
@@ -155,7 +157,12 @@ def channel_metrics(
 
 
 def coordination_metrics(
-    sc: Scenario, run: RunSpec, rows: Sequence[Mapping[str, Any]], density_kg_l: float, afr_min: float
+    sc: Scenario,
+    run: RunSpec,
+    rows: Sequence[Mapping[str, Any]],
+    density_kg_l: float,
+    afr_min: float,
+    dead_times_s: Mapping[str, float] | None = None,
 ) -> dict[str, float | None]:
     """AFR figures from the actual flows (and from the readings, ``*_measured_*``). The ratio-error
     integral is in % · s (``ratio_error_iae``), its peak in %."""
@@ -177,6 +184,19 @@ def coordination_metrics(
             m = t >= t0 - 1e-9
             out["rich_time_s"] = cm.rich_time_s(fuel[m], air[m], afr_min, density_kg_per_l=density_kg_l, T=T)
     td = first_disturbance_time(sc, run)
+    out["ratio_error_floor_pct"] = None
+    if td is not None and dead_times_s is not None:
+        # The AFR error no causal controller can avoid: tick k reads the disturbed flow as it was at
+        # k - theta, and its command acts from k on, so up to t_d + theta + T the flows are those of the
+        # undisturbed commands whatever the controller does (the same in every run of the scenario).
+        dist = sc.disturbances if run.disturbances is None else run.disturbances
+        first = min(dist, key=lambda d: d.t_s)
+        err = cm.ratio_error(
+            column(rows, "actual_fuel_lpm"), column(rows, "actual_air_kg_s"), afr, density_kg_l
+        )
+        out["ratio_error_floor_pct"] = cm.ratio_error_peak_pct(
+            t, err, t0=td, t1=td + dead_times_s[first.channel] + T + 1e-6
+        )
     out["follow_gain_air"] = None
     out["follow_gain_fuel"] = None
     if td is not None:
@@ -200,7 +220,9 @@ def run_metrics(
     out: dict[str, Any] = {
         "channels": {c: channel_metrics(sc, run, rows, c, dead_times_s[c]) for c in CHANNELS},
         "coordination": (
-            coordination_metrics(sc, run, rows, density_kg_l, afr_min) if sc.metrics.coordination else None
+            coordination_metrics(sc, run, rows, density_kg_l, afr_min, dead_times_s)
+            if sc.metrics.coordination
+            else None
         ),
     }
     return out
@@ -224,6 +246,10 @@ def evaluate_checks(sc: Scenario, per_run: Mapping[str, Mapping[str, Any]]) -> l
         lo, hi = c.min, c.max
         hi = _min_opt(hi, _relative(c, c.max_factor_of, per_run))
         lo = _max_opt(lo, _relative(c, c.min_factor_of, per_run))
+        floor = metric_value(per_run[run], c.limit_floor) if c.limit_floor else None
+        asked = hi
+        if hi is not None and floor is not None and floor > hi:
+            hi = floor  # the asked-for limit is below what physics allows: the floor is the limit
         if c.strict:
             ok = value is not None and (hi is None or value < hi) and (lo is None or value > lo)
         else:
@@ -235,6 +261,9 @@ def evaluate_checks(sc: Scenario, per_run: Mapping[str, Mapping[str, Any]]) -> l
             entry["limit"] = hi
         if lo is not None or c.min_factor_of is not None:
             entry["min_limit"] = lo
+        if c.limit_floor:
+            entry["limit_floor"] = floor  # the physical floor the limit was not allowed to go below
+            entry["limit_asked"] = asked
         if c.strict:
             entry["strict"] = True
         entry["passed"] = bool(ok)

@@ -413,7 +413,11 @@ def limit_text(c: dict[str, Any]) -> str:
         parts.append(f"{gt} {c['min_limit']:.4g}")
     if c.get("limit") is not None:
         parts.append(f"{lt} {c['limit']:.4g}")
-    return " and ".join(parts) or "n/a"
+    text = " and ".join(parts) or "n/a"
+    floor, asked = c.get("limit_floor"), c.get("limit_asked")
+    if floor is not None and asked is not None and c.get("limit") == floor and floor > asked:
+        text += f": the physical floor, above the asked {asked:.4g}"
+    return text
 
 
 def summary_lines(result: ScenarioResult) -> list[str]:

@@ -77,6 +77,7 @@ COORDINATION_METRIC_KEYS = (
     "rich_time_s",
     "ratio_error_measured_peak_pct",
     "ratio_error_measured_iae",
+    "ratio_error_floor_pct",
     "follow_gain_air",
     "follow_gain_fuel",
 )
@@ -159,6 +160,9 @@ class CheckSpec:
     run: str | None = None  # default: the first run
     name: str | None = None  # default: derived from the metric and the run
     strict: bool = False  # True: value < max and value > min ("smaller than", "in the same direction")
+    # A physical floor for the upper limit: the limit is never below this metric of the same run (e.g.
+    # coordination.ratio_error_floor_pct, the AFR error no causal controller can avoid).
+    limit_floor: str | None = None
 
     def check(self) -> list[tuple[str, str]]:
         out = []
@@ -166,6 +170,8 @@ class CheckSpec:
             close = difflib.get_close_matches(self.metric, METRIC_KEYS, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else f" (known: {', '.join(METRIC_KEYS)})"
             out.append(("metric", f"unknown metric {self.metric!r}{hint}"))
+        if self.limit_floor is not None and self.limit_floor not in METRIC_KEYS:
+            out.append(("limit_floor", f"unknown metric {self.limit_floor!r}"))
         for key in ("max_factor_of", "min_factor_of"):
             ref = getattr(self, key)
             if ref is not None and ref.metric is not None and ref.metric not in METRIC_KEYS:

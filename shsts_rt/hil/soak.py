@@ -54,7 +54,8 @@ read a fresh image because an FC16 the client had timed out on was executed by t
 ``write_violations`` (FC16 writes outside the mapped holding block or out of range; must be 0);
 ``function_codes`` (every function code the daemon sent); ``operator_violations`` (malformed operator
 requests that changed something; must be 0); ``rich_ticks`` (ticks with the *actual* AFR below the
-envelope minimum) and ``rich_ticks_by_class``; ``ticks_per_s``; ``worst_fault_free_tick_ms``.
+envelope minimum), ``rich_ticks_by_class`` and ``worst_actual_afr_by_class`` (attributed to the fault
+active, or removed <= 30 ticks before; "no fault" otherwise); ``ticks_per_s``; ``worst_fault_free_tick_ms``.
 
 Decisions:
 
@@ -78,6 +79,7 @@ import csv
 import dataclasses
 import gc
 import json
+import math
 import random
 import socket
 import sqlite3
@@ -470,6 +472,7 @@ class Soak:
         self.operator_violations = 0
         self.rich_ticks = 0
         self.rich_by_class: Counter[str] = Counter()  # rich ticks by the fault active (or <= 30 ticks ago)
+        self.worst_afr: dict[str, float] = {}  # lowest actual AFR by the same attribution
         self.worst_tick_s = 0.0
         self.worst_clean_tick_s = 0.0
         self.k = 0
@@ -683,11 +686,15 @@ class Soak:
                         )
         fuel, air = rig.core.plant.actual()
         fuel_kg_s = fuel * density / 60.0
-        if fuel_kg_s > 0.002 and air / fuel_kg_s < afr_min:
-            self.rich_ticks += 1
+        if fuel_kg_s > 0.002:
             last = self.injections[-1] if self.injections else None
             near = last is not None and (last.end < 0 or self.k <= last.end + 30)
-            self.rich_by_class[last.cls if near and last is not None else "no fault"] += 1
+            cls = last.cls if near and last is not None else "no fault"
+            afr = air / fuel_kg_s
+            self.worst_afr[cls] = min(self.worst_afr.get(cls, math.inf), afr)
+            if afr < afr_min:
+                self.rich_ticks += 1
+                self.rich_by_class[cls] += 1
         reconnected = rec["reconnects"] != self._reconnects
         self._reconnects = rec["reconnects"]
         for inj in self.injections[-3:]:
@@ -821,6 +828,7 @@ class Soak:
             "operator_violations": self.operator_violations,
             "rich_ticks": self.rich_ticks,
             "rich_ticks_by_class": dict(sorted(self.rich_by_class.items())),
+            "worst_actual_afr_by_class": {k: round(v, 2) for k, v in sorted(self.worst_afr.items())},
             "log_events": dict(sorted(log.counts.items())),
             "by_class": self._by_class(),
         }
