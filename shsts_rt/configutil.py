@@ -61,15 +61,43 @@ def rng(
     return {k: v for k, v in {"ge": ge, "gt": gt, "le": le, "lt": lt}.items() if v is not None}
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate mapping keys (plain safe_load keeps the last silently,
+    so an operator's earlier value would be lost without a word)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping",
+                    node.start_mark,
+                    f"found duplicate key {key!r}",
+                    key_node.start_mark,
+                )
+            seen[key] = True
+        return super().construct_mapping(node, deep=deep)
+
+
+def safe_load(text: str) -> Any:
+    """``yaml.safe_load`` semantics (no Python tags), but duplicate keys are an error."""
+    loader = _UniqueKeyLoader(text)  # what yaml.safe_load does, with the duplicate-key check added
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()  # type: ignore[no-untyped-call]
+
+
 def load_yaml(path: str | Path) -> Any:
-    """Read a YAML file with ``yaml.safe_load``; syntax errors become a ConfigError with the line."""
+    """Read a YAML file with :func:`safe_load`; syntax errors become a ConfigError with the line."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError([Problem("", f"cannot read file ({exc.strerror or exc})")], str(p)) from exc
     try:
-        return yaml.safe_load(text)
+        return safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
@@ -186,7 +214,8 @@ def _convert(tp: Any, value: Any, path: str, problems: list[Problem]) -> Any:
             if len(value) != len(args):
                 problems.append(Problem(path, f"must have {len(args)} entries, got {len(value)}"))
                 return tuple(value)
-            return tuple(_convert(a, v, _join(path, i), problems) for i, (a, v) in enumerate(zip(args, value)))
+            pairs = enumerate(zip(args, value, strict=True))
+            return tuple(_convert(a, v, _join(path, i), problems) for i, (a, v) in pairs)
         item = args[0] if args else Any
         out = [_convert(item, v, _join(path, i), problems) for i, v in enumerate(value)]
         return tuple(out) if origin is tuple else out
@@ -204,7 +233,9 @@ def _convert_dataclass(cls: Any, value: Any, path: str, problems: list[Problem])
         problems.append(Problem(path, f"must be a mapping, got {value!r}"))
         return None
     hints = get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    # fields marked metadata={"internal": True} are set by code (e.g. the file a config came from), never
+    # by the file itself
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and not f.metadata.get("internal")}
     start = len(problems)
     for key in value:
         if key not in fields:

@@ -8,6 +8,7 @@ float32 rounding and word order.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import struct
 from dataclasses import dataclass, field
@@ -74,7 +75,7 @@ class PlcMapConfig:
                 if name not in names:
                     out.append((f"{table}.{name}", f"unknown register (known: {', '.join(names)})"))
             spans = sorted((s.address, s.address + s.width, n) for n, s in regs.items())
-            for (_a0, a1, n0), (b0, _b1, n1) in zip(spans, spans[1:]):
+            for (_a0, a1, n0), (b0, _b1, n1) in itertools.pairwise(spans):
                 if b0 < a1:
                     out.append((f"{table}.{n1}.address", f"overlaps register {n0!r}"))
         return out
@@ -120,7 +121,9 @@ class RegisterMap:
             raw -= 0x10000
         return raw / spec.scale if spec.scale != 1.0 else raw
 
-    def _encode(self, specs: dict[str, RegisterSpec], start: int, count: int, values: dict[str, float]) -> list[int]:
+    def _encode(
+        self, specs: dict[str, RegisterSpec], start: int, count: int, values: dict[str, float]
+    ) -> list[int]:
         image = [0] * count
         for name, spec in specs.items():
             words = self._encode_one(spec, values.get(name, 0.0))

@@ -91,12 +91,6 @@ def test_grossly_rich_envelope_minimum_is_refused(tmp_path):
     assert lines and "afr_min" in lines[0]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="yaml.safe_load keeps the last of two duplicate keys silently: an operator's earlier value is "
-    "lost"
-    " without a word (configutil.load_yaml would need a duplicate-key-checking SafeLoader)",
-)
 def test_duplicate_keys_are_refused(tmp_path):
     p = tmp_path / "dup.yaml"
     p.write_text("plc:\n  timeout_s: 0.1\n  timeout_s: 0.2\n")

@@ -92,12 +92,10 @@ async def test_every_malformed_request_is_refused_and_changes_nothing(served_rig
     before = _state(rig)
     for name, payload in BAD_REQUESTS.items():
         reply = await _exchange(server.path, payload)
-        if reply is not None:
-            assert reply["ok"] is False, (name, reply)
-            msg = reply["message"]
-            assert msg.startswith("refused: ") and "\n" not in msg, (name, msg)
-        else:  # only the deep nesting case may end the connection without an answer
-            assert name == "deep_nesting", f"{name}: connection closed without a reply"
+        assert reply is not None, f"{name}: connection closed without a reply"
+        assert reply["ok"] is False, (name, reply)
+        msg = reply["message"]
+        assert msg.startswith("refused: ") and "\n" not in msg, (name, msg)
         assert _state(rig) == before, f"{name} changed something"
         (rec,) = await rig.run(1)  # the loop ticks on, unaffected
         assert rec["state"] == "normal"
@@ -142,22 +140,12 @@ async def test_refusals_do_not_poison_the_connection(served_rig):
         writer.close()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="OperatorServer.handle_line catches JSONDecodeError/UnicodeDecodeError but not RecursionError: "
-    "5000 nested brackets kill that connection's handler without a refusal (the daemon itself survives)",
-)
 async def test_deep_nesting_gets_a_refusal_reply(served_rig):
     rig, server, log = served_rig
     reply = await _exchange(server.path, BAD_REQUESTS["deep_nesting"])
     assert reply is not None and reply["ok"] is False
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="OperatorServer.handle ignores unknown fields: a request with an unexpected key is executed "
-    "instead of refused",
-)
 async def test_unknown_fields_are_refused(served_rig):
     rig, server, log = served_rig
     before = _state(rig)

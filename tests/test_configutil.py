@@ -86,3 +86,23 @@ def test_replace_path_revalidates():
     assert configutil.replace_path(o, "inner.gain", 3.0).inner.gain == 3.0
     with pytest.raises(ConfigError):
         configutil.replace_path(o, "inner.gain", -3.0)
+
+
+def test_duplicate_yaml_keys_are_refused_with_line(tmp_path):
+    p = tmp_path / "dup.yaml"
+    p.write_text("period_s: 1\ninner:\n  gain: 1\n  gain: 2\n")
+    with pytest.raises(ConfigError) as ei:
+        configutil.load(Outer, p)
+    assert "found duplicate key 'gain'" in str(ei.value) and "line 4" in str(ei.value)
+
+
+@dataclass(frozen=True)
+class WithInternal:
+    a: float = 1.0
+    origin: str | None = field(default=None, metadata={"internal": True})
+
+
+def test_internal_fields_are_not_file_keys():
+    with pytest.raises(ConfigError) as ei:
+        configutil.build(WithInternal, {"origin": "x"})
+    assert str(ei.value) == "origin: unknown key (known keys: a)"

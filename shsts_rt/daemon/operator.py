@@ -39,6 +39,11 @@ if TYPE_CHECKING:
 
 MASS_UNITS = {"kg/s": 1.0, "g/s": 1e-3, "kg/h": 1.0 / 3600.0, "kg/min": 1.0 / 60.0}
 FUEL_VOLUME_UNITS = {"l/min": 1.0, "l/h": 1.0 / 60.0, "lpm": 1.0}
+# the fields each request may carry; any other field is refused (naming it) and nothing is executed
+REQUEST_FIELDS: dict[str, frozenset[str]] = {
+    "status": frozenset({"cmd"}),
+    "set": frozenset({"cmd", "what", "value", "unit", "voltage"}),
+}
 
 
 def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float) -> float:
@@ -170,12 +175,28 @@ class OperatorServer:
             req = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError):
             return {"ok": False, "message": "refused: the request is not one JSON object per line"}
+        except RecursionError:  # e.g. thousands of nested brackets: refuse, keep the connection
+            return {"ok": False, "message": "refused: the request is nested too deeply to parse"}
+        except Exception as exc:  # any other parse failure still gets a reply, never a dropped handler
+            return {"ok": False, "message": f"refused: the request could not be parsed ({type(exc).__name__})"}
         if not isinstance(req, dict):
             return {"ok": False, "message": "refused: the request must be a JSON object"}
-        return self.handle(req)
+        try:
+            return self.handle(req)
+        except RecursionError:
+            return {"ok": False, "message": "refused: the request is nested too deeply to handle"}
 
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
         cmd = req.get("cmd")
+        allowed = REQUEST_FIELDS.get(cmd) if isinstance(cmd, str) else None
+        if allowed is not None:
+            unknown = sorted(str(k) for k in req if k not in allowed)
+            if unknown:  # refused before anything is executed: a typo must not be silently dropped
+                return {
+                    "ok": False,
+                    "message": f"refused: unknown field {', '.join(map(repr, unknown))} in a {cmd!r} "
+                    f"request (allowed: {', '.join(sorted(allowed))})",
+                }
         if cmd == "status":
             return {"ok": True, "message": "status", "status": self.loop.status()}
         if cmd != "set":
