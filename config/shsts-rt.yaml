@@ -22,6 +22,25 @@ quality:
   fuel_dead_ticks: 4             # ticks before a command change can show in the reading (3 s delay + lag)
   air_dead_ticks: 2              #   (air: 1 s delay + 0.5 s servo lag)
   echo_lag_ticks: 2              # heartbeat_echo further behind: alarm (PLC not accepting writes)
+  air_stuck_travel_kg_s: 0.01    # air: bit-identical readings while k' * sum|u + bias| * T (beyond the dead
+                                 #   time) implies this much valve travel: BAD (frozen transmitter)
+  # residual monitor: each reading against a model of its channel driven by the applied commands.
+  # Model parameters from config/plant.yaml / `python -m shsts_rt.emulator.bench --summary`.
+  residual_check: true
+  fuel_model_gain_lpm_per_v: 1.553        # static gain of eq 1 (Table 2)
+  fuel_model_time_constants_s: [0.3628, 0.0094]
+  fuel_model_delay_s: 3.0                 # gear flowmeter dead time (eq 2)
+  air_model_gain_kg_s2_per_v: 0.261       # integrator k' (eq 11, choked flow)
+  air_model_time_constants_s: [0.5]       # servo lag
+  air_model_delay_s: 1.0
+  fuel_residual_max_lpm: 0.3     # |residual| above this for residual_persist_ticks (3x at once): BAD
+  air_residual_max_kg_s: 0.1
+  residual_persist_ticks: 3
+  residual_bias_tau_s: 120.0     # fuel: slow input-bias adaptation (a +-0.1 V disturbance is not a fault)
+  air_observer_tau_s: 5.0        # air: PI observer (input bias + level) double pole
+  fuel_noise_max_lpm: 0.2        # RMS of the residual's steps over noise_window_ticks above this: BAD
+  air_noise_max_kg_s: 0.03
+  noise_window_ticks: 6
 fallback:
   hold_ticks: 3            # bad input / link loss: hold the outputs this many ticks, then the safe state
   recover_ticks: 2         # good ticks in a row before resuming (bumpless, controller re-initialised)

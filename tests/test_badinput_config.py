@@ -77,11 +77,6 @@ def test_run_with_bad_setpoints_file_refuses_and_keeps_the_file(tmp_path, capsys
 
 
 # ------------------------------------------------------------------------------------------ the open gaps
-@pytest.mark.xfail(
-    strict=True,
-    reason="control.envelope.afr_min has only gt=0: an afr_min of 5 (lambda 0.34 at AFR 14.7) is accepted, "
-    "so a configuration can permit a grossly fuel-rich mixture",
-)
 def test_grossly_rich_envelope_minimum_is_refused(tmp_path):
     p = tmp_path / "rich.yaml"
     p.write_text(

@@ -130,6 +130,48 @@ def test_air_leads_on_increase():
     )
 
 
+def test_fig6_ratio_consistent_step_never_cuts_the_fuel():
+    """Fig. 6: both setpoints 65 -> 100 % together. Air leads: the fuel waits for the measured air and
+    then rises, it never drops below its pre-step flow (the old envelope feed-forward cut it to 57 % of
+    it: a 93 % lean excursion), and the lean excursion is smaller than the PI loops' (37 %)."""
+    r = R.matched_step(CFG, "nsmpc")
+    pi = R.matched_step(CFG, "pi")
+    rec = r["record"]
+    after = rec["t"] >= 10.0
+    assert r["fuel_min_ratio"] >= 1.0 - 1e-6
+    assert np.all(rec["fuel_cmd"][after] >= rec["fuel_cmd"][9] - 1e-6)  # the command never falls either
+    assert r["lean_peak_pct"] < pi["lean_peak_pct"]
+    assert r["rich_time_s"] == 0.0
+    assert r["fuel_overshoot_pct"] <= 1.0 and r["air_overshoot_pct"] <= 1.0
+    assert rec["fuel_act"][-1] == pytest.approx(R.PAPER_FUEL_LPM, rel=0.005)
+    assert rec["air_act"][-1] == pytest.approx(R.PAPER_AIR_KG_S, rel=0.005)
+    # the envelope did hold the fuel back while the air rose (the case exercises the select), and during
+    # the transient at the target ratio, not at afr_min: not richer than 14.7 (2.53 % rich without it)
+    assert any("env.fuel_rich" in lim for lim in rec["limited"][10:13])
+    tr = (rec["t"] >= 10.0) & (rec["t"] < 30.0)
+    cap_target = rec["air_meas"][tr] / 14.7 * 60 / 0.78
+    assert np.all(rec["components"]["env.fuel_sp"][tr] <= cap_target + 1e-9)
+    assert r["rich_peak_pct"] < 0.5
+
+
+def test_transient_select_is_only_ever_leaner():
+    """R_min of a tick: afr_min in steady state; in a setpoint transient min(AFR setpoint, pair AFR) when
+    leaner, never richer than afr_min, never above the pair's own AFR (a lean target must not hold the
+    fuel below a richer but allowed pair's setpoint)."""
+    ctl = build_controller(CFG, "nsmpc")
+    m = Measurements(R.PAPER_FUEL_LPM, 1.0)
+    ctl.initialise(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 3.37, 0.0)
+    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
+    assert ctl._r_min == pytest.approx(14.7)  # start-up is a transient: at the target
+    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 20.0), m, 1.0)
+    assert ctl._r_min == pytest.approx(1.0 / (R.PAPER_FUEL_LPM * 0.78 / 60))  # the pair's own 14.7
+    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 0.9, 14.7), m, 1.0)
+    assert ctl._r_min == pytest.approx(14.0)  # a pair richer than the target: afr_min, not richer
+    for _ in range(25):
+        ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
+    assert ctl._r_min == pytest.approx(14.0)  # steady state: the afr_min head-room again
+
+
 @pytest.mark.parametrize("name", ["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio"])
 def test_bumpless_start_and_stable_component_keys(name):
     ctl = build_controller(CFG, name)

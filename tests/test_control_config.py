@@ -73,3 +73,25 @@ def test_fuel_command_cap():
     env = ControlConfig().envelope
     cap = fuel_cmd_cap(env, 3.0, 5.0, 1.0, 1.553)
     assert cap == pytest.approx(3.0 + (kg_s_to_lpm(1.0 / 14.0, 0.78) - 5.0) / 1.553)
+
+
+@pytest.mark.parametrize(
+    ("envelope", "message"),
+    [
+        ({"afr_min": 5.0}, "control.envelope.afr_min: 5 allows a fuel-rich mixture: must be >= 13.965"),
+        ({"afr_min": 13.9}, "control.envelope.afr_min: 13.9 allows a fuel-rich mixture"),
+        ({"afr_min": 15.0}, "control.envelope.afr_min: must not exceed afr_target (15 > 14.7)"),
+        ({"afr_target": 14.0}, "control.envelope.afr_target: must be >= 14.7"),
+    ],
+)
+def test_envelope_minimum_is_bounded(envelope, message):
+    with pytest.raises(ConfigError) as ei:
+        build_control_config({"envelope": envelope})
+    assert message in str(ei.value)
+
+
+def test_envelope_minimum_accepts_the_documented_range():
+    for afr_min in (13.965, 14.0, 14.7):
+        assert build_control_config({"envelope": {"afr_min": afr_min}}).envelope.afr_min == afr_min
+    lean = build_control_config({"envelope": {"afr_min": 16.0, "afr_target": 20.0}}).envelope
+    assert (lean.afr_min, lean.afr_target) == (16.0, 20.0)  # a lean target may keep a wide margin

@@ -89,10 +89,11 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         bad = [r for r in recs if r["q_fuel"] == "BAD"]
         assert bad, "NaN was never flagged"
         first_bad = recs.index(bad[0])
-        held = recs[first_bad - 1]["fuel_cmd_v"], recs[first_bad - 1]["air_cmd_v"]
+        # fuel held exactly; air 0 V: the integrating air valve holds its *position* at 0 V (gap 1)
+        held = recs[first_bad - 1]["fuel_cmd_v"], 0.0
         holds = recs[first_bad : first_bad + hold_ticks]
         assert [r["state"] for r in holds] == ["hold"] * hold_ticks
-        for r in holds:  # outputs held exactly, heartbeat still moving
+        for r in holds:  # outputs held, heartbeat still moving
             assert (r["fuel_cmd_v"], r["air_cmd_v"]) == held
             assert r["written"]
         safe = recs[first_bad + hold_ticks :]

@@ -426,10 +426,20 @@ async def test_exception_on_write_short_keeps_plc_outputs_and_is_bumpless(rel_ri
         assert rig.core.holding_values == hr  # the PLC kept the last accepted image, heartbeat included
         assert bad["heartbeat"] == hr["heartbeat"]
         rig.emu.set_exception(16, None)
-        rec2, _ = await _ticks(rig, 4)
-        assert all(r["written"] and r["state"] == "normal" for r in rec2)
-        assert abs(rec2[0]["fuel_cmd_v"] - hr["fuel_cmd"]) < BUMP_FUEL_V, (rec2[0]["fuel_cmd_v"], hr)
-        assert abs(rec2[0]["air_cmd_v"] - hr["air_cmd"]) < BUMP_AIR_V + 0.05
+        rec2, _ = await _ticks(rig, 5)
+        assert all(r["written"] for r in rec2)
+        # a refused write is a reason to hold (gap 7b: the controller must not step against commands the
+        # PLC never applied): the next tick holds (fuel as the PLC has it, air 0 V = the integrating valve
+        # holds its position), then recover_ticks GOOD ticks bring it back to normal, bumplessly
+        assert rec2[0]["state"] == "hold" and "write_refused" in rec2[0]["alarms"]
+        assert (
+            rec2[0]["fuel_cmd_v"] == pytest.approx(hr["fuel_cmd"], abs=1e-5) and rec2[0]["air_cmd_v"] == 0.0
+        )
+        first = next(i for i, r in enumerate(rec2) if r["state"] == "normal")
+        assert first <= rig.cfg.fallback.recover_ticks + 1
+        assert all(r["state"] == "normal" for r in rec2[first:])
+        assert abs(rec2[first]["fuel_cmd_v"] - hr["fuel_cmd"]) < BUMP_FUEL_V, (rec2[first]["fuel_cmd_v"], hr)
+        assert abs(rec2[first]["air_cmd_v"]) < BUMP_AIR_V + 0.05  # continues from the held 0 V
         assert log.named("alarm raised")
 
 
@@ -445,7 +455,9 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
         stale = rig.cfg.quality.stale_ticks
         bad, _ = await _ticks(rig, stale + hold + 2)
         states = [r["state"] for r in bad]
-        assert states == ["normal"] * stale + ["hold"] * hold + ["safe"] * 2, states
+        # the first refusal already holds (gap 7b), so the safe state follows hold_ticks after it; the
+        # inputs also go stale after stale_ticks, which keeps it there
+        assert states == ["normal"] + ["hold"] * hold + ["safe"] * (stale + 1), states
         assert all(not r["written"] for r in bad)
         assert "stale" in rig.loop.status()["alarms"]["fuel_bad"]
         rig.emu.set_exception(16, None)

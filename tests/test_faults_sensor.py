@@ -122,7 +122,12 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     held = [ticks[i][0] for i in run[: fb.hold_ticks]]
     # fuel: the last command exactly; air (an integrating valve): the last command, or 0 V = "valve holds"
     # (see test_hold_does_not_keep_the_integrating_air_valve_moving)
-    assert all(r["fuel_cmd_v"] == last_good["fuel_cmd_v"] for r in held)
+    # (or lower, where the hold's cross-limit acted: never above what the last GOOD air burns at afr_min)
+    assert all(
+        r["fuel_cmd_v"] == last_good["fuel_cmd_v"]
+        or ("hold_fuel_rich" in r["limited"] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
+        for r in held
+    )
     assert all(r["air_cmd_v"] in (last_good["air_cmd_v"], 0.0) for r in held)
     assert all(r["written"] for r in held)  # held, and the heartbeat still moves
     for i in run[fb.hold_ticks :]:
@@ -243,11 +248,6 @@ async def test_sensor_fault_detected_handled_not_poisoning(rel_rig, case, ch):
 
 
 # ------------------------------------------------------------------------------------------ the open gaps
-@pytest.mark.xfail(
-    strict=True,
-    reason="no model-residual check in daemon/quality.py: a fuel flowmeter reading 1 L/min low stays GOOD, "
-    "the loop adds fuel to match and the actual mixture goes rich (AFR ~12.3 against afr_min 14.0)",
-)
 async def test_fuel_meter_offset_reading_low_is_detected(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
@@ -257,21 +257,23 @@ async def test_fuel_meter_offset_reading_low_is_detected(rel_rig):
         assert any(_bad(r, "fuel") for r, _, _ in ticks[:20]), "offset never flagged"
 
 
-async def test_fuel_meter_offset_reading_low_makes_the_mixture_rich_measured(rel_rig):
-    """The measured consequence of the gap above (kept as a passing test so the figure stays honest): with
-    a -1 L/min offset, the actual AFR falls below afr_min while every reading is GOOD."""
+async def test_fuel_meter_offset_reading_low_keeps_the_mixture_lean_measured(rel_rig):
+    """The measured consequence of closing the gap above (this test pinned the gap before: with a -1 L/min
+    offset every reading stayed GOOD and the actual AFR fell to ~12.3). Now the residual monitor flags the
+    reading, the loop holds and then cuts the fuel, and the actual AFR never falls below afr_min."""
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
         await _drive(rig, spy, 10)
         rig.core.faults.fuel_offset = -1.0
-        ticks = await _drive(rig, spy, 40)
-        assert all(r["q_fuel"] == "GOOD" for r, _, _ in ticks[2:])
-        fuel, air = rig.core.plant.actual()
-        afr = air / (fuel * 0.78 / 60)
-        assert afr < 14.0, afr  # rich: what a residual check would have to prevent
+        afrs = []
+        for _ in range(40):
+            ((rec, _, _),) = await _drive(rig, spy, 1, fp=False)
+            fuel, air = rig.core.plant.actual()
+            afrs.append(air / (fuel * 0.78 / 60) if fuel > 0.05 else math.inf)
+        assert any(_bad(r, "fuel") for r in [rec]) or rig.loop.state in ("hold", "safe")
+        assert min(afrs) >= 14.0, min(afrs)
 
 
-@pytest.mark.xfail(strict=True, reason="no slow-drift (residual / AFR balance) check in daemon/quality.py")
 async def test_in_span_drift_is_detected(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
@@ -280,7 +282,6 @@ async def test_in_span_drift_is_detected(rel_rig):
         assert any(_bad(r, "fuel") for r, _, _ in ticks), "drift of -2 L/min over 40 ticks never flagged"
 
 
-@pytest.mark.xfail(strict=True, reason="no variance (noise) alarm in daemon/quality.py; only the rate check")
 async def test_moderate_noise_burst_raises_a_variance_alarm(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
@@ -292,12 +293,6 @@ async def test_moderate_noise_burst_raises_a_variance_alarm(rel_rig):
         assert any(r["alarms"] for r, _, _ in ticks), "sigma 1 L/min noise (20 % of the flow) never alarmed"
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="hold keeps the last *voltage*; the air servo valve is an integrator, so a held -0.4 V keeps "
-    "closing it: air 0.94 -> 0.63 kg/s in the 3 held ticks while fuel holds 5.23 L/min, actual AFR 9.3 "
-    "(daemon/loop.py: holding the integrating air channel means 0 V, the PLC's own 'valve holds')",
-)
 async def test_hold_does_not_keep_the_integrating_air_valve_moving(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
@@ -315,12 +310,6 @@ async def test_hold_does_not_keep_the_integrating_air_valve_moving(rel_rig):
         assert air / (fuel * 0.78 / 60) >= 14.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the stuck check needs the command to move >= 0.2 V; on the integrating air channel a small "
-    "constant negative command keeps closing the valve, so an air reading frozen 4 ticks into a setpoint "
-    "decrease is never flagged while the valve closes completely with the fuel on (actual AFR 0)",
-)
 async def test_frozen_air_reading_is_caught_before_the_mixture_is_rich(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):

@@ -234,26 +234,63 @@ class CoordinatorConfig:
 
 
 # ------------------------------------------------------------------------------------------ envelope
+KEROSENE_STOICH_AFR = 14.7  # stoichiometric air/fuel mass ratio of kerosene (Jet A ~14.7; the paper's 14.7)
+AFR_MIN_FLOOR_LAMBDA = 0.95  # afr_min may allow at most 5 % rich of stoichiometric (lambda 0.95): 13.965
+
+
 @dataclass(frozen=True)
 class EnvelopeConfig:
     """Combustion cross-limiting (reliability-and-safety.md sec. 4).
 
-    afr_min default 14.0 = 14.7 / 1.05 (excess-air factor lambda_min = 1.05, the common boiler figure):
-    5 % head-room for the coordinator and for setpoint changes, and still never richer than lambda 1.05.
+    ``afr_min`` (R_min of the selects fuel_ref = min(D_f, A / R_min), air_ref = max(D_a, F R_min)):
+    default 14.0 = 14.7 / 1.05, i.e. lambda 14.0 / 14.7 = 0.952: the selects let the mixture be up to
+    ~5 % *richer* than the target (not "never richer than lambda 1.05", which an earlier docstring said:
+    that would be AFR 15.4). It is the head-room the coordinator and setpoint transients use; the rig
+    loop still aims at the target, and the textbook form R_min = target was measured (docs/control.md,
+    "AFR minimum"): with afr_min = 14.7 an unseen +0.1 V fuel upset (Fig. 8; the flowmeter hides it for
+    3 s) is below 14.7 for 5-6 s whatever any causal controller does, and the Fig. 7 fuel follows the air
+    less (peak 4.49 % against the 3.98 % causality floor), so 14.0 stays the default.
+
+    Validation (decision): ``afr_target`` <= 80 and >= 14.7 (stoichiometric kerosene: a rich *target* is
+    never allowed); ``AFR_MIN_FLOOR_LAMBDA * KEROSENE_STOICH_AFR`` (13.965) <= afr_min <= afr_target.
+    The floor: lambda 0.95 is the richest transient a cross-limit may let through (CO and soot rise
+    steeply below it, and the daemon's measured-AFR guard ``limits.afr_guard`` 13.5 must stay below
+    afr_min as the last line); an absolute floor, not a fraction of the target, so a lean target with a
+    wide margin (target 20, afr_min 16) stays allowed. afr_min above the target would make every
+    setpoint pair at the target a rich request and keep the fuel below its setpoint.
+    ``afr_target`` only validates afr_min here; the loop follows the operator's AFR setpoint, which the
+    daemon checks against afr_min.
     ``afr_max`` (optional) adds the lean limits of double cross-limiting; the rich limit wins.
     ``rich_cmd_guard`` also caps the fuel *command* so that the model-predicted fuel flow one tick ahead
     cannot exceed measured air / afr_min (the selects alone bound only setpoints).
+    ``transient_at_target``: for 20 s after a setpoint change (``coordinator.hold_after_change_s``) the
+    selects and the command guard use min(AFR setpoint, the setpoint pair's own AFR) instead of afr_min
+    when that is leaner (Fig. 6 ran 2.5 % rich of 14.7 without it; see nsmpc.RigLoop._transient_afr_min).
     """
 
     afr_min: float = field(default=14.0, metadata=rng(gt=0))
+    afr_target: float = field(default=KEROSENE_STOICH_AFR, metadata=rng(ge=KEROSENE_STOICH_AFR, le=80))
     afr_max: float | None = None
     fuel_density_kg_per_l: float = field(default=0.78, metadata=rng(gt=0, le=2))
     rich_cmd_guard: bool = True
+    transient_at_target: bool = True  # setpoint transients cross-limit at the target ratio (nsmpc.RigLoop)
 
     def check(self) -> list[tuple[str, str]]:
+        out: list[tuple[str, str]] = []
+        floor = AFR_MIN_FLOOR_LAMBDA * KEROSENE_STOICH_AFR
+        if not self.afr_min >= floor - 1e-9:
+            out.append(
+                (
+                    "afr_min",
+                    f"{self.afr_min:g} allows a fuel-rich mixture: must be >= {floor:.3f} (lambda "
+                    f"{AFR_MIN_FLOOR_LAMBDA:g} of stoichiometric kerosene, AFR {KEROSENE_STOICH_AFR:g})",
+                )
+            )
+        elif not self.afr_min <= self.afr_target:
+            out.append(("afr_min", f"must not exceed afr_target ({self.afr_min:g} > {self.afr_target:g})"))
         if self.afr_max is not None and not self.afr_max > self.afr_min:
-            return [("afr_max", f"must be above afr_min ({self.afr_max} <= {self.afr_min})")]
-        return []
+            out.append(("afr_max", f"must be above afr_min ({self.afr_max} <= {self.afr_min})"))
+        return out
 
 
 # ------------------------------------------------------------------------------------------ baselines

@@ -48,8 +48,14 @@ def cross_limit(
     air_demand_kg_s: float,
     fuel_meas_lpm: float,
     air_meas_kg_s: float,
+    *,
+    afr_min: float | None = None,
 ) -> tuple[float, float, list[str]]:
-    """(fuel_ref L/min, air_ref kg/s, names of the selects that acted)."""
+    """(fuel_ref L/min, air_ref kg/s, names of the selects that acted).
+
+    ``afr_min``: the R_min of this tick when the rig loop tightens it (a setpoint transient, see
+    nsmpc.RigLoop); never below ``cfg.afr_min`` (only ever leaner)."""
+    r_min = cfg.afr_min if afr_min is None else max(cfg.afr_min, afr_min)
     rho = cfg.fuel_density_kg_per_l
     acted: list[str] = []
     fuel = fuel_demand_lpm
@@ -65,11 +71,11 @@ def cross_limit(
         if air > air_hi:
             air = air_hi
             acted.append("env.air_lean")
-    fuel_hi = kg_s_to_lpm(a / cfg.afr_min, rho)
+    fuel_hi = kg_s_to_lpm(a / r_min, rho)
     if fuel > fuel_hi:
         fuel = fuel_hi
         acted.append("env.fuel_rich")
-    air_lo = f_kg * cfg.afr_min
+    air_lo = f_kg * r_min
     if air < air_lo:
         air = air_lo
         acted.append("env.air_rich")
@@ -77,8 +83,16 @@ def cross_limit(
 
 
 def fuel_cmd_cap(
-    cfg: EnvelopeConfig, u_prev: float, fuel_hat_lpm: float, air_meas_kg_s: float, gain_lpm_per_v: float
+    cfg: EnvelopeConfig,
+    u_prev: float,
+    fuel_hat_lpm: float,
+    air_meas_kg_s: float,
+    gain_lpm_per_v: float,
+    *,
+    afr_min: float | None = None,
 ) -> float:
-    """Highest fuel command (V) whose predicted flow stays within measured air / afr_min."""
-    fuel_hi = kg_s_to_lpm(max(air_meas_kg_s, 0.0) / cfg.afr_min, cfg.fuel_density_kg_per_l)
+    """Highest fuel command (V) whose predicted flow stays within measured air / afr_min (``afr_min``
+    as in :func:`cross_limit`: a tighter R_min of this tick, never below ``cfg.afr_min``)."""
+    r_min = cfg.afr_min if afr_min is None else max(cfg.afr_min, afr_min)
+    fuel_hi = kg_s_to_lpm(max(air_meas_kg_s, 0.0) / r_min, cfg.fuel_density_kg_per_l)
     return u_prev + (fuel_hi - fuel_hat_lpm) / gain_lpm_per_v

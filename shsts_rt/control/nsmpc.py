@@ -12,7 +12,9 @@ One tick of :class:`RigLoop` (all controllers share it; only the channel laws di
 6. control, fuel first: each channel's law -> command, plus the feed-forward of the coordinator's
    correction (fuel: static inverse (ref - r)/gain; air: a one-period velocity pulse), so following
    does not wait for the loops' integral action; the air correction is computed after the fuel command
-   (the air follows the fuel deviation expected over the next period)
+   (the air follows the fuel deviation expected over the next period). On the fuel the same static
+   inverse follows the envelope's select while it moves with the measured air, but not the jump of
+   ref - r a setpoint step causes (re-based, see ``_command``: it cut the fuel at Fig. 6's step)
 7. limits: slew, range, rich-command guard; each that acts is named in ``limited``
 8. the channels are told the applied commands (anti-windup, bumpless)
 
@@ -169,6 +171,7 @@ class RigLoop:
         self._env_acted = False
         self._dev_prev: tuple[float, float] | None = None
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._shift_model = {
@@ -183,6 +186,7 @@ class RigLoop:
         self._guard_air_hat = 0.0
         self.initialised = False
         self.coord_on = False
+        self._r_min = cfg.envelope.afr_min
 
     # ------------------------------------------------------------------------------------- lifecycle
     def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -200,6 +204,7 @@ class RigLoop:
         self._env_acted = False
         self._dev_prev = None
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._base_prev = {"fuel": None, "air": None}
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
         self._reset_shift_models()
@@ -260,6 +265,27 @@ class RigLoop:
         ratio = ad / (lpm_to_kg_s(fd, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr)
         return abs(ratio - 1.0) <= RATIO_TOLERANCE
 
+    def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
+        """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
+        transient (the ``coordinator.hold_after_change_s`` = 20 s after a setpoint change or the start,
+        whether or not a coordinator is configured): there the leaner of afr_min and min(AFR target,
+        the setpoint pair's own AFR). Steady state (upsets, Figs 7/8, the uncoordinated references)
+        keeps afr_min, so the baselines' and the coordinator's steady-state figures do not move.
+
+        Decision (measured, docs/control.md): the afr_min head-room (14.0 = 5 % rich of 14.7) is for the
+        coordinator's corrections and the upsets it rejects in steady state. In a transient it let the
+        fuel reach its setpoint while the air (4 s trajectory) still lagged: Fig. 6's 65 -> 100 % step
+        ran 2.5 % rich of 14.7 (AFR 14.33) for several seconds. With the target ratio governing the
+        transient the fuel waits for the measured air at the setpoint ratio (rich peak 0). The setpoint
+        pair's own AFR bounds it so a lean AFR target with a richer (still >= afr_min) pair cannot hold
+        the fuel below its setpoint for ever; only ever leaner than afr_min."""
+        env = self.cfg.envelope
+        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
+        if not env.transient_at_target or self.coord_on or not transient or fd < MIN_FLOW or ad < MIN_FLOW:
+            return env.afr_min
+        pair = ad / lpm_to_kg_s(fd, env.fuel_density_kg_per_l)
+        return max(env.afr_min, min(sp.afr, pair))
+
     def _command(
         self,
         ch: str,
@@ -284,7 +310,7 @@ class RigLoop:
         if ch == "fuel" and env.rich_cmd_guard:
             # the guard's own model-based estimate of the actual fuel flow, whatever the law's predictor
             air_lo = min(meas.air_kg_s, self._guard_air_hat)  # the smaller air: only ever tightens the cap
-            cap = fuel_cmd_cap(env, u_prev, self._guard_hat, air_lo, ccfg.model.gain)
+            cap = fuel_cmd_cap(env, u_prev, self._guard_hat, air_lo, ccfg.model.gain, afr_min=self._r_min)
             cap_hi = max(lo, min(hi, cap))
         if ch in manual:
             u = float(manual[ch])
@@ -296,6 +322,18 @@ class RigLoop:
             law_ref = ref
             if self.feedforward and ccfg.model.kind == "lag":
                 ff = (ref - base_ref) / ccfg.model.gain  # static inverse of the coordinator/envelope shift
+                if self._base_prev[ch] is not None and base_ref != self._base_prev[ch]:
+                    # The operator's demand moved (a setpoint step): the envelope's shift ref - base_ref
+                    # jumps by -delta(base_ref) with no change of the limit itself. Fed forward, that jump
+                    # cut the fuel by 1.07 V at Fig. 6's ratio-consistent step (fuel 3.4 -> 1.94 L/min,
+                    # 93 % lean) while the limit had *risen*. Re-base the law's bias so this tick's ff
+                    # level change is not applied: the envelope's feed-forward follows moves of the limit
+                    # (the measured air), never moves of the demand, which the law itself tracks.
+                    # Only increments of ff reach the command (track(u - ff) puts each level into the
+                    # bias), so re-basing here loses nothing later. With a fuel reference trajectory
+                    # (ref_tau_s > 0) base_ref moves every tick of a transient and the envelope's
+                    # feed-forward then rests until it settles (the rich-command guard still acts).
+                    obj.track(u_prev - ff)
             elif self.feedforward:
                 # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
@@ -328,6 +366,7 @@ class RigLoop:
         obj.track(u - self.ff[ch])
         self.u_prev[ch] = u
         self.last_out[ch] = u
+        self._base_prev[ch] = base_ref
         return u
 
     def step(
@@ -359,6 +398,7 @@ class RigLoop:
         # 4 coordinator (coordinated mode): e_sync, fuzzy gains, integral
         co = self.coordinator
         self.coord_on = self._coordinated(sp, fd, ad, dt) and not manual
+        self._r_min = self._transient_afr_min(sp, fd, ad)
         corr_f = corr_a = 0.0
         dev_a_lead = 0.0
         if co is not None and self.coord_on:
@@ -380,7 +420,9 @@ class RigLoop:
             self._dev_prev = None
 
         # 5 envelope on the fuel reference (measured air), 6-7 fuel command
-        f_ref, _, acted = cross_limit(env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, meas.air_kg_s)
+        f_ref, _, acted = cross_limit(
+            env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, meas.air_kg_s, afr_min=self._r_min
+        )
         acted_all = [a for a in acted if a.startswith("env.fuel")]
         u_f_prev = self.u_prev["fuel"]
         u_f = self._command(
@@ -399,7 +441,9 @@ class RigLoop:
         # air floor: from the larger of the measured fuel and the guard's estimate of the actual fuel (the
         # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner)
         f_floor = max(meas.fuel_lpm, self._guard_hat)
-        _, a_ref, acted = cross_limit(env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s)
+        _, a_ref, acted = cross_limit(
+            env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=self._r_min
+        )
         acted_all += [a for a in acted if a.startswith("env.air")]
         u_a = self._command(
             "air",
@@ -418,7 +462,9 @@ class RigLoop:
         # period must stay within what the air *expected* over that period burns at afr_min
         if env.rich_cmd_guard and "fuel" not in manual:
             a_next = min(meas.air_kg_s, self._guard_air_hat) + self._guard_air.next_delta(u_a)
-            cap2 = fuel_cmd_cap(env, u_f_prev, self._guard_hat, a_next, self.cfg.fuel.model.gain)
+            cap2 = fuel_cmd_cap(
+                env, u_f_prev, self._guard_hat, a_next, self.cfg.fuel.model.gain, afr_min=self._r_min
+            )
             lo_f = max(self.cfg.fuel.u_min_v, u_f_prev - self.cfg.fuel.rate_v_per_s * dt)
             if u_f > max(lo_f, cap2):
                 u_f = max(lo_f, cap2)

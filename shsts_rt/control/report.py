@@ -172,6 +172,33 @@ def coordinated(
     }
 
 
+FIG6_START = (3.4, 0.65)  # 65 % load, AFR 14.7 (hil/scenarios/fig6_matched_responses.yaml)
+
+
+def matched_step(cfg: ControlConfig, name: str, t0: float = 10.0) -> dict[str, Any]:
+    """Fig. 6: both setpoints stepped together at t0, 3.4 L/min / 0.65 kg/s -> 0.068 kg/s / 1 kg/s (a
+    ratio-consistent increase, AFR 14.7 before and after); 100 s, noise off. "Air leads on increase": the
+    fuel must wait for the measured air, and must not drop below its pre-step flow meanwhile (a lean
+    excursion risks a lean blow-out). ``lean_peak_pct`` is the largest lean ratio error of the actual
+    flows, ``fuel_min_ratio`` the smallest actual fuel flow after t0 over the pre-step flow."""
+    plant = _plant()
+    sched = [(0.0, Setpoints(*FIG6_START, 14.7)), (t0, Setpoints(PAPER_FUEL_LPM, PAPER_AIR_KG_S, 14.7))]
+    r = _run(cfg, name, plant, FIG6_START, sched, 100.0)
+    t = r["t"]
+    rho = plant.fuel_density_kg_per_l
+    err = M.ratio_error(r["fuel_act"], r["air_act"], 14.7, rho)
+    after = t >= t0
+    return {
+        "lean_peak_pct": float(np.max(err[after]) * 100.0),
+        "rich_peak_pct": float(-np.min(err[after]) * 100.0),
+        "fuel_min_ratio": float(np.min(r["fuel_act"][after]) / FIG6_START[0]),
+        "rich_time_s": M.rich_time_s(r["fuel_act"], r["air_act"], cfg.envelope.afr_min, rho),
+        "fuel_overshoot_pct": M.overshoot_pct(t, r["fuel_meas"], FIG6_START[0], PAPER_FUEL_LPM, t0),
+        "air_overshoot_pct": M.overshoot_pct(t, r["air_meas"], FIG6_START[1], PAPER_AIR_KG_S, t0),
+        "record": r,
+    }
+
+
 # ------------------------------------------------------------------------------------------------ table
 CASES: dict[str, Callable[[ControlConfig, str], dict[str, Any]]] = {
     "fuel_step": lambda c, n: fuel_step(c, n),
@@ -186,6 +213,7 @@ CASES: dict[str, Callable[[ControlConfig, str], dict[str, Any]]] = {
     "coord_air_dist_uncoord": lambda c, n: coordinated(c, n, "air", coordinated=False),
     "coord_fuel_dist": lambda c, n: coordinated(c, n, "fuel"),
     "coord_fuel_dist_uncoord": lambda c, n: coordinated(c, n, "fuel", coordinated=False),
+    "matched_step": lambda c, n: matched_step(c, n),
 }
 
 
@@ -232,6 +260,10 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
         ("Fig 8 uncoordinated: ratio IAE % s", "coord_fuel_dist_uncoord", "ratio_iae", ""),
         ("Fig 8: air peak deviation %", "coord_fuel_dist", "air_peak_dev_pct", "same sign as fuel"),
         ("Fig 8: fuel peak deviation %", "coord_fuel_dist", "fuel_peak_dev_pct", ""),
+        ("Fig 6 65 -> 100 % step: lean peak ratio error %", "matched_step", "lean_peak_pct", "(info)"),
+        ("Fig 6: rich peak ratio error %", "matched_step", "rich_peak_pct", "(info)"),
+        ("Fig 6: min fuel after step / pre-step", "matched_step", "fuel_min_ratio", ">= 1"),
+        ("Fig 6: time below afr_min s", "matched_step", "rich_time_s", "0"),
     ]
     names = list(table)
     out = ["| case | limit | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
@@ -320,6 +352,43 @@ def ablation(cfg: ControlConfig | None = None) -> str:
         lines.append(
             f"| {label} | {_fmt(a['ratio_peak_pct'])} | {_fmt(a['ratio_iae'])} | "
             f"{_fmt(f['ratio_iae'])} | {_fmt(f['air_peak_dev_pct'])} |"
+        )
+    lines += [
+        "",
+        "| envelope.afr_min (NSMPC) | Fig 7 peak % | Fig 7 ratio IAE % s | Fig 8 s below 14.7 | "
+        "Fig 8 s below afr_min | Fig 7 noise: s below afr_min | Fig 6 lean peak % | Fig 6 rich peak % |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("14.0 (default, 14.7 / 1.05)", cfg),
+        ("14.7 (= the target, R_min = R)", _with(cfg, "envelope.afr_min", 14.7)),
+    ]:
+        f7, f8 = coordinated(c, "nsmpc", "air"), coordinated(c, "nsmpc", "fuel")
+        an, m = coordinated(c, "nsmpc", "air", noise=True), matched_step(c, "nsmpc")
+        below = M.rich_time_s(f8["record"]["fuel_act"], f8["record"]["air_act"], 14.7)
+        lines.append(
+            f"| {label} | {_fmt(f7['ratio_peak_pct'])} | {_fmt(f7['ratio_iae'])} | {_fmt(below)} | "
+            f"{_fmt(f8['rich_time_s'])} | {_fmt(an['rich_time_s'])} | {_fmt(m['lean_peak_pct'])} | "
+            f"{_fmt(m['rich_peak_pct'])} |"
+        )
+    lines += [
+        "",
+        "| Fig 6 variant (NSMPC) | lean peak % | rich peak % | min fuel / pre-step | fuel overshoot % | "
+        "air overshoot % |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, c in [
+        ("default", cfg),
+        (
+            "no transient select at the target (afr_min 14.0 throughout)",
+            _with(cfg, "envelope.transient_at_target", False),
+        ),
+    ]:
+        m = matched_step(c, "nsmpc")
+        lines.append(
+            f"| {label} | {_fmt(m['lean_peak_pct'])} | {_fmt(m['rich_peak_pct'])} | "
+            f"{_fmt(m['fuel_min_ratio'])} | {_fmt(m['fuel_overshoot_pct'])} | "
+            f"{_fmt(m['air_overshoot_pct'])} |"
         )
     return "\n".join(lines)
 

@@ -71,6 +71,28 @@ class QualitySection:
     fuel_dead_ticks: int = field(default=4, metadata=rng(ge=0))
     air_dead_ticks: int = field(default=2, metadata=rng(ge=0))
     echo_lag_ticks: int = field(default=2, metadata=rng(ge=1))  # heartbeat_echo behind by more: alarm
+    # air (integrating valve) stuck check: bit-identical readings while the applied commands imply at
+    # least this much valve travel, k' * sum |u| * T over the commands beyond the dead time (quality.py)
+    air_stuck_travel_kg_s: float = field(default=0.01, metadata=rng(gt=0))
+    # residual monitor (quality.py): each reading against a model of its channel driven by the applied
+    # commands. Model defaults from config/plant.yaml / `python -m shsts_rt.emulator.bench --summary`:
+    # fuel static gain 1.553 L/min per V, lags 0.3628 s and 0.0094 s, 3 s delay; air integrator
+    # k' = 0.261 kg/s per s per V behind a 0.5 s servo lag, 1 s delay.
+    residual_check: bool = True
+    fuel_model_gain_lpm_per_v: float = field(default=1.553, metadata=rng(gt=0))
+    fuel_model_time_constants_s: tuple[float, ...] = (0.3628, 0.0094)
+    fuel_model_delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
+    air_model_gain_kg_s2_per_v: float = field(default=0.261, metadata=rng(gt=0))
+    air_model_time_constants_s: tuple[float, ...] = (0.5,)
+    air_model_delay_s: float = field(default=1.0, metadata=rng(ge=0, le=60))
+    fuel_residual_max_lpm: float = field(default=0.3, metadata=rng(gt=0))  # |residual - bias| above: fault
+    air_residual_max_kg_s: float = field(default=0.1, metadata=rng(gt=0))
+    residual_persist_ticks: int = field(default=3, metadata=rng(ge=1))  # ... for this many ticks in a row
+    residual_bias_tau_s: float = field(default=120.0, metadata=rng(gt=0))  # fuel: slow bias adaptation
+    air_observer_tau_s: float = field(default=5.0, metadata=rng(gt=0))  # air: PI observer double pole
+    fuel_noise_max_lpm: float = field(default=0.2, metadata=rng(gt=0))  # RMS of residual steps over ...
+    air_noise_max_kg_s: float = field(default=0.03, metadata=rng(gt=0))
+    noise_window_ticks: int = field(default=6, metadata=rng(ge=3, le=100))  # ... this many ticks: noisy
 
     def check(self) -> list[tuple[str, str]]:
         return _range_problems("fuel_range_lpm", self.fuel_range_lpm) + _range_problems(

@@ -43,6 +43,7 @@ from typing import Any
 
 from ..clock import Clock
 from ..control.api import ControlOutput, Measurements, RigController, Setpoints
+from ..control.limits import fuel_cmd_cap
 from ..io.port import PlcPort, PlcRefused, PortError
 from ..registers import (
     CMD_REMOTE_ENABLE,
@@ -106,7 +107,7 @@ class ControlLoop:
         self.sp = Setpoints(fuel_lpm=sp.fuel_lpm, air_kg_s=sp.air_kg_s, afr=sp.afr)
         self.modes = {"fuel": sp.fuel_mode, "air": sp.air_mode}
         self.manual_v: dict[str, float] = {}
-        self.quality = InputQuality(cfg.quality)
+        self.quality = InputQuality(cfg.quality, cfg.loop.period_s)
         self._afr_min, self._density = envelope(cfg)
         # state
         self.state = "start"
@@ -117,6 +118,8 @@ class ControlLoop:
         self._bad_ticks = 0
         self._good_ticks = 0
         self._reset_pending = False
+        self._refused: str | None = None  # the reason while the PLC refuses our writes (cleared on accept)
+        self._last_good: dict[str, float] = {}  # last GOOD reading per channel (the hold fuel cap)
         self._alarms: dict[str, str] = {}
         self._stop = asyncio.Event()
         self._deadline: float | None = None
@@ -440,6 +443,9 @@ class ControlLoop:
                 and lag > self.cfg.quality.echo_lag_ticks
             ):
                 alarms["heartbeat_lag"] = f"PLC echoes heartbeat {lag} behind: it is not accepting writes"
+            for ch, key in (("fuel", "fuel_flow"), ("air", "air_flow")):
+                if not reasons[ch]:
+                    self._last_good[ch] = float(inputs[key])
             if not reasons["fuel"] and not reasons["air"]:
                 meas = Measurements(fuel_lpm=inputs["fuel_flow"], air_kg_s=inputs["air_flow"])
             if status & STATUS_LOCAL_MANUAL:
@@ -456,7 +462,12 @@ class ControlLoop:
             # a refused FC16 (Modbus exception) is an alarm for that tick; the controller is told what
             # the PLC really holds (track, below). If refusals persist, a lockstep PLC's cycle stops
             # (stale -> hold -> safe) and a realtime PLC's watchdog trips (-> safe at once).
-            good = meas is not None and not tripped and not local
+            # 7b: while the PLC refuses our writes (Modbus exception on FC16) the controller would step
+            # against commands that were never applied: the refusal is a reason to hold (not stepped), and
+            # it counts toward the safe state like any other bad tick.
+            if self._refused is not None and link_reason is None:
+                alarms["write_refused"] = self._refused
+            good = meas is not None and not tripped and not local and self._refused is None
             if self.state == "start":
                 if good:
                     self._enter_normal(meas, "start")  # type: ignore[arg-type]
@@ -493,7 +504,10 @@ class ControlLoop:
                     self._good_ticks = 0
                     cmd = None
             if cmd is None:
-                cmd = self.cmd if self.state != "safe" else (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
+                if self.state == "safe":
+                    cmd = (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
+                else:
+                    cmd = self._hold_commands(limited)
         if self.state == "hold":
             alarms.setdefault("fallback_hold", "outputs held: " + self._first_reason(alarms))
         elif self.state == "safe":
@@ -520,9 +534,11 @@ class ControlLoop:
                     await self.port.write_holding(self._image(cmd[0], cmd[1], reset))
                 written = True
                 self.cmd = cmd
+                self._refused = None
             except PlcRefused as exc:
                 self.write_failures += 1
                 alarms["write_refused"] = exc.reason
+                self._refused = exc.reason
                 self.heartbeat = prev_hb
             except (PortError, TimeoutError) as exc:
                 self.write_failures += 1
@@ -574,6 +590,7 @@ class ControlLoop:
             "skipped": self.skipped,
             "reconnects": self.reconnects,
         }
+        rec.update(self.quality.residuals())
         if out is not None:
             for key, v in out.components.items():
                 rec[f"c_{key}"] = v
@@ -687,6 +704,33 @@ class ControlLoop:
             air = min(max(air, a_lo), a_hi)
             limited.append("air_range")
         return (fuel, air), limited
+
+    def _hold_commands(self, limited: list[str]) -> tuple[float, float]:
+        """The commands written in ``hold`` (gap 1 of docs/reliability.md).
+
+        Air: 0 V. The servo-valve cylinder integrates its input (eq 11), so a held non-zero *voltage* keeps
+        the valve opening or closing; 0 V is what holds the valve *position* (the PLC's own fallback).
+        Fuel: the last command, but never above what the last GOOD measured air can burn at the envelope's
+        afr_min: the controller's own cross-limit (``control/limits.py:fuel_cmd_cap``), with the fuel
+        flow of the held command estimated with the static gain (``quality.fuel_model_gain_lpm_per_v``),
+        i.e. cap = (air / afr_min) / gain in flow terms. Clamped to the register range and never below
+        the safe fuel command."""
+        assert self.cmd is not None
+        fuel, _ = self.cmd
+        air = 0.0
+        env = getattr(self.cfg.control, "envelope", None)
+        gain = self.cfg.quality.fuel_model_gain_lpm_per_v
+        air_good = self._last_good.get("air")
+        if env is not None and air_good is not None:
+            # the fuel flow the held command gives (static gain); not the fuel reading, which is often
+            # the suspect input in a hold
+            cap = fuel_cmd_cap(env, fuel, gain * fuel, air_good, gain)
+            if fuel > cap:
+                fuel = max(cap, self.cfg.fallback.safe_fuel_cmd_v)
+                limited.append("hold_fuel_rich")
+        f_lo, f_hi = self.regmap.limits("fuel_cmd")
+        a_lo, a_hi = self.regmap.limits("air_cmd")
+        return min(max(fuel, f_lo), f_hi), min(max(air, a_lo), a_hi)
 
     def _set_state(self, state: str, why: str) -> None:
         if state != self.state:

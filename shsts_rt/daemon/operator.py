@@ -178,7 +178,10 @@ class OperatorServer:
         except RecursionError:  # e.g. thousands of nested brackets: refuse, keep the connection
             return {"ok": False, "message": "refused: the request is nested too deeply to parse"}
         except Exception as exc:  # any other parse failure still gets a reply, never a dropped handler
-            return {"ok": False, "message": f"refused: the request could not be parsed ({type(exc).__name__})"}
+            return {
+                "ok": False,
+                "message": f"refused: the request could not be parsed ({type(exc).__name__})",
+            }
         if not isinstance(req, dict):
             return {"ok": False, "message": "refused: the request must be a JSON object"}
         try:

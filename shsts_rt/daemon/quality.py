@@ -26,9 +26,21 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from ..registers import STATUS_LOCAL_MANUAL, STATUS_WATCHDOG_TRIPPED
 from .config import QualitySection
 
 GOOD, BAD = "GOOD", "BAD"
+# a residual this many times its limit is alarmed at once (no persistence): a -1 L/min fuel offset made
+# the loop add fuel within the 3 ticks of persistence (actual AFR 13.65, measured); model mismatch of the
+# paper's variations stays far below (see docs/daemon.md, residual monitor)
+GROSS_FACTOR = 3.0
+# drift (lag channels only): |residual| above half its limit and growing by more than this fraction of the
+# limit every tick for DRIFT_TICKS ticks. Not for the integrating air channel, where a growing residual is
+# exactly what a genuine input disturbance looks like until the observer has learnt it.
+DRIFT_TICKS = 4
+DRIFT_STEP_FRACTION = 0.1
 
 
 @dataclass
@@ -41,6 +53,9 @@ class ChannelQuality:
     stuck_ticks: int
     stuck_min_cmd_change_v: float
     dead_ticks: int = 0  # ticks before a command change can show in this reading (dead time + lag)
+    travel_gain: float = 0.0  # integrating channel: k' (unit/s per V); > 0 enables the travel stuck check
+    travel_min: float = math.inf  # implied travel (unit) over bit-identical readings that flags stuck
+    closed_below: float = 0.005  # reading at or below this: the valve is shut, closing commands do nothing
     last_good: float | None = None
     ticks_since_good: int = 0
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
@@ -73,6 +88,10 @@ class ChannelQuality:
             if y == self.stuck_at:
                 return f"{self.name} reading stuck at {y:g} {self.unit} (latched until it moves)"
             self.stuck_at = None
+        if self.travel_gain > 0:
+            reason = self._travel_stuck(y, period_s)
+            if reason is not None:
+                return reason
         if len(self.history) >= self.stuck_ticks + self.dead_ticks:
             # the commands old enough that their effect must show in the latest stuck_ticks readings
             hist = list(self.history)
@@ -88,6 +107,45 @@ class ChannelQuality:
                     )
         return None
 
+    def identical_run(self) -> int:
+        """How many of the latest readings are bit-identical to the newest one."""
+        hist = list(self.history)
+        n = 0
+        while n < len(hist) and hist[-1 - n][0] == hist[-1][0]:
+            n += 1
+        return n
+
+    def _travel_stuck(self, y: float, period_s: float) -> str | None:
+        """Integrating channel: the valve travel the applied commands imply, k' * sum |u| * T, over the
+        bit-identical readings (each interval's command taken ``dead_ticks`` earlier, beyond the dead
+        time). A live valve moved by that much changes the reading; a frozen transmitter does not. Needs no
+        varying command: a small constant closing command still moves the valve (gap 2)."""
+        hist = list(self.history)
+        n = 1
+        while n < len(hist) and hist[-1 - n][0] == y:
+            n += 1
+        if n < 2:
+            return None
+        travel = 0.0
+        for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
+            j = i - self.dead_ticks
+            if j < 0:
+                return None  # not enough history beyond the dead time yet
+            u = hist[j][1]
+            if not math.isfinite(u):
+                return None
+            if y <= self.closed_below and u < 0:
+                continue  # a shut valve cannot close further: identical readings are expected
+            travel += abs(u)
+        travel *= self.travel_gain * period_s
+        if travel >= self.travel_min:
+            self.stuck_at = y
+            return (
+                f"{self.name} reading stuck at {y:g} {self.unit} for {n} ticks while the applied commands "
+                f"imply {travel:.3g} {self.unit} of valve travel"
+            )
+        return None
+
     def reset_reference(self) -> None:
         """Forget the rate reference (after a long outage the plant may have moved legitimately)."""
         self.last_good = None
@@ -99,7 +157,7 @@ class ChannelQuality:
 class InputQuality:
     """Quality of the two flowmeters and of the PLC data as a whole (freshness via ``plc_cycle``)."""
 
-    def __init__(self, cfg: QualitySection) -> None:
+    def __init__(self, cfg: QualitySection, period_s: float = 1.0) -> None:
         self.cfg = cfg
         self.fuel = ChannelQuality(
             "fuel_flow",
@@ -118,7 +176,40 @@ class InputQuality:
             cfg.stuck_ticks,
             cfg.stuck_min_cmd_change_v,
             dead_ticks=cfg.air_dead_ticks,
+            travel_gain=cfg.air_model_gain_kg_s2_per_v,
+            travel_min=cfg.air_stuck_travel_kg_s,
         )
+        self.monitors: dict[str, ResidualMonitor] = {}
+        if cfg.residual_check:
+            common = dict(
+                dt=period_s,
+                persist=cfg.residual_persist_ticks,
+                window=cfg.noise_window_ticks,
+                bias_tau_s=cfg.residual_bias_tau_s,
+            )
+            self.monitors["fuel"] = ResidualMonitor(
+                "fuel_flow",
+                "L/min",
+                "lag",
+                cfg.fuel_model_gain_lpm_per_v,
+                cfg.fuel_model_time_constants_s,
+                cfg.fuel_model_delay_s,
+                residual_max=cfg.fuel_residual_max_lpm,
+                noise_max=cfg.fuel_noise_max_lpm,
+                **common,  # type: ignore[arg-type]
+            )
+            common["bias_tau_s"] = cfg.air_observer_tau_s
+            self.monitors["air"] = ResidualMonitor(
+                "air_flow",
+                "kg/s",
+                "integrating",
+                cfg.air_model_gain_kg_s2_per_v,
+                cfg.air_model_time_constants_s,
+                cfg.air_model_delay_s,
+                residual_max=cfg.air_residual_max_kg_s,
+                noise_max=cfg.air_noise_max_kg_s,
+                **common,  # type: ignore[arg-type]
+            )
         self._last_cycle: float | None = None
         self.cycle_unchanged = 0
 
@@ -139,14 +230,267 @@ class InputQuality:
         )
         fuel_cmd, air_cmd = last_cmd if last_cmd is not None else (None, None)
         fuel = self.fuel.check(inputs.get("fuel_flow", math.nan), fuel_cmd, period_s)
-        air = self.air.check(inputs.get("air_flow", math.nan), air_cmd, period_s)
+        m_air = self.monitors.get("air")
+        air_valve = air_cmd
+        if air_cmd is not None and m_air is not None and m_air.started:
+            # the valve moves with the command *plus* the input disturbance the observer has learnt: a
+            # steady -0.1 V that balances a +0.1 V disturbance holds the valve still (Fig. 7, measured:
+            # flagged as stuck with the bare command)
+            air_valve = air_cmd + m_air.b_u
+        air = self.air.check(inputs.get("air_flow", math.nan), air_valve, period_s)
+        fresh = self.cycle_unchanged == 0  # a new PLC sample: the models advance one period
+        status = int(inputs.get("plc_status", 0) or 0)
+        if status & (STATUS_WATCHDOG_TRIPPED | STATUS_LOCAL_MANUAL):
+            # the PLC drives the outputs itself (forced safe / local): the commands we hold are not what
+            # the plant gets, and a trip means ticks were missed; start the models afresh afterwards
+            for m in self.monitors.values():
+                m.restart()
+        elif fresh and last_cmd is not None and self.monitors:
+            fuel_cmd, air_cmd = last_cmd
+            # always advanced (the model follows the applied commands); adapted only on a GOOD reading
+            r_fuel = self.monitors["fuel"].update(inputs.get("fuel_flow", math.nan), fuel_cmd, fuel is None)
+            r_air = self.monitors["air"].update(inputs.get("air_flow", math.nan), air_cmd, air is None)
+            # a frozen reading that disagrees with the model of its commands: stuck, without waiting for
+            # the residual's persistence (bit-identical for 3 samples and one residual beyond the limit)
+            for ch, q in (("fuel", self.fuel), ("air", self.air)):
+                m = self.monitors[ch]
+                if (
+                    (r_fuel if ch == "fuel" else r_air) is None
+                    and (fuel if ch == "fuel" else air) is None
+                    and m.age > m.warmup_ticks
+                    and abs(m.e) > m.residual_max
+                    and q.identical_run() >= 3
+                ):
+                    q.stuck_at = q.history[-1][0]
+                    msg = (
+                        f"{q.name} reading stuck at {q.stuck_at:g} {q.unit} while the model of its commands "
+                        f"departs by {m.e:+.3g} {q.unit}"
+                    )
+                    if ch == "fuel":
+                        r_fuel = msg
+                    else:
+                        r_air = msg
+            fuel = fuel or r_fuel
+            air = air or r_air
         if stale:
             fuel = fuel or stale
             air = air or stale
         return {"fuel": fuel, "air": air, "stale": stale}
 
+    def residuals(self) -> dict[str, float]:
+        """The monitors' present residuals and input biases (for the tick record)."""
+        out: dict[str, float] = {}
+        for ch, m in self.monitors.items():
+            out[f"resid_{ch}"] = m.e
+            out[f"resid_{ch}_bias_v"] = m.b_u
+        return out
+
     def reset_reference(self) -> None:
         self.fuel.reset_reference()
         self.air.reset_reference()
+        for m in self.monitors.values():
+            m.restart()
         self._last_cycle = None
         self.cycle_unchanged = 0
+
+
+class ResidualMonitor:
+    """Model residual, drift and noise check of one flowmeter (gap 3 of docs/reliability.md).
+
+    The reading y(k) is compared with the output of a nominal model of its channel driven by the commands
+    that were really applied (what the PLC holds, so holds, the safe state and manual voltages count):
+
+        x(k+1) = Ad x(k) + Bd (u(k) + b_u),   y_m(k) = C x(k),   e(k) = y(k) - y_m(k - d)
+
+    with (Ad, Bd, C) the ZOH model of ``control/predictor.py`` (:func:`discrete_model`, reused so the
+    daemon and the controller share one model code), d = round(delay / T) and b_u a slowly adapted input
+    bias (V) that absorbs genuine slow changes: a +-0.1 V input disturbance, a gain or a1 variation, the
+    valve nonlinearity of the air channel.
+
+    * lag channel (fuel): b_u += (T / tau_b) e / gain  (first-order, time constant ``residual_bias_tau_s``);
+    * integrating channel (air): a constant input disturbance turns e into a ramp, so the observer is
+      second order (PI): the output state is corrected by gamma_l e and b_u by gamma_b e, with
+      gamma_l = 2 (1 - p) and gain T gamma_b = (1 - p)^2, p = exp(-T / tau_o) (critically damped
+      double pole at p; tau_o = ``air_observer_tau_s`` = 5 s: a +0.1 V input disturbance makes the
+      residual ramp at k' T 0.1 = 0.026 kg/s per tick, which a 20 s observer let reach the 0.1 kg/s
+      limit in 4 ticks (Fig. 7 failed, measured); with 5 s its peak is about k' T 0.1 tau_o / e =
+      0.05 kg/s);
+
+    Alarms (each a BAD reason, so the loop holds and then drives the safe state):
+
+    * **residual**: |e - 0| above ``*_residual_max`` for ``residual_persist_ticks`` ticks in a row
+      (an offset, or a drift once it has grown past the threshold);
+    * **noise**: RMS of the residual's first differences over ``noise_window_ticks`` above
+      ``*_noise_max`` (the model explains commanded moves, so what is left is the instrument's noise,
+      sigma 0.003 L/min / 0.8 g/s on the rig, far below the limits).
+
+    Decisions: the bias is frozen while the channel is BAD (a fault must not be learned); for the first
+    d + 3 ticks after a (re)start nothing is alarmed and the model is pulled onto the reading (the plant's
+    response to commands from before the start is unknown); a tick without a fresh PLC sample (plc_cycle
+    unchanged) does not advance the model.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        unit: str,
+        kind: str,
+        gain: float,
+        taus: tuple[float, ...],
+        delay_s: float,
+        dt: float,
+        residual_max: float,
+        noise_max: float,
+        persist: int,
+        window: int,
+        bias_tau_s: float,
+    ) -> None:
+        from ..control.config import ModelConfig
+        from ..control.predictor import discrete_model
+
+        self.name, self.unit, self.kind, self.gain, self.dt = name, unit, kind, gain, dt
+        model = ModelConfig(kind=kind, gain=gain, time_constants_s=taus, delay_s=delay_s)  # type: ignore[arg-type]
+        self.Ad, self.Bd, self.C = discrete_model(model, dt)
+        self.d = int(round(delay_s / dt))
+        self.residual_max, self.noise_max = residual_max, noise_max
+        self.persist, self.window = persist, window
+        if kind == "integrating":
+            p = math.exp(-dt / bias_tau_s)
+            self.gamma_l = 2.0 * (1.0 - p)
+            self.gamma_b = (1.0 - p) ** 2 / (gain * dt)
+        else:
+            self.gamma_l = 0.0
+            self.gamma_b = dt / bias_tau_s / gain
+        self.warmup_ticks = self.d + 3
+        self.started = False
+        self.x = np.zeros(len(self.Bd))
+        self.ym: deque[float] = deque(maxlen=self.d + 1)
+        self.b_u = 0.0
+        self.e = 0.0
+        self.age = 0
+        self.over = 0
+        self.steps: deque[float] = deque(maxlen=window)
+        self.alarm: str | None = None
+        self.prev_ok = False
+        self.noisy = False
+        self.noise_rms = 0.0
+        self.e_prev = 0.0
+        self.growing = 0
+
+    def _noise(self) -> str | None:
+        """Variance check with hysteresis: raised when the RMS of the residual steps over the window
+        exceeds the limit; once raised, released when the last two steps are both within the limit (the
+        window is then cleared, so a noisy transmitter is alarmed again after a full window)."""
+        if self.noisy:
+            last = list(self.steps)[-2:]
+            if len(last) == 2 and all(abs(s) <= self.noise_max for s in last):
+                self.noisy = False
+                self.steps.clear()
+                return None
+        elif len(self.steps) == self.window:
+            rms = math.sqrt(sum(s * s for s in self.steps) / self.window)
+            self.noisy = rms > self.noise_max
+            self.noise_rms = rms
+        if self.noisy:
+            return (
+                f"{self.name} reading noise {self.noise_rms:.3g} {self.unit} RMS over {self.window} ticks "
+                f"(limit {self.noise_max:g}): noisy transmitter"
+            )
+        return None
+
+    def restart(self) -> None:
+        self.started = False
+
+    def _start(self, y: float, u: float) -> None:
+        n = len(self.x)
+        if self.kind == "integrating":  # at rest: u balances an unknown disturbance (b_u = -u)
+            self.x = np.zeros(n)
+            self.x[n - 1] = y
+            self.b_u = -u
+        else:  # settled: the states sit at u + b_u, and b_u absorbs the offset y - gain u
+            self.b_u = y / self.gain - u
+            self.x = np.full(n, u + self.b_u)
+        ym = float(self.C @ self.x)
+        self.ym.clear()
+        self.ym.extend([ym] * (self.d + 1))
+        self.e = 0.0
+        self.age = 0
+        self.over = 0
+        self.steps.clear()
+        self.noisy = False
+        self.prev_ok = True
+        self.e_prev = 0.0
+        self.growing = 0
+        self.alarm = None
+        self.started = True
+
+    def _shift(self, de: float) -> None:
+        """Move the model output (state and delay line) by de."""
+        n = len(self.x)
+        if self.kind == "integrating":
+            self.x[n - 1] += de
+        else:
+            self.x += de / self.gain
+            self.b_u += de / self.gain
+        for i in range(len(self.ym)):
+            self.ym[i] += de
+
+    def update(self, y: float, u: float, adapt: bool) -> str | None:
+        """One fresh sample y (with u the command applied over the period that produced it); the reason
+        for an alarm, or None. ``adapt`` False (the channel is BAD for another reason): bias frozen."""
+        if not math.isfinite(u):
+            return None
+        if not self.started:
+            if math.isfinite(y):
+                self._start(y, u)
+            return None
+        # the model follows the applied command whatever the reading is
+        self.x = self.Ad @ self.x + self.Bd * (u + self.b_u)
+        self.ym.append(float(self.C @ self.x))
+        if not math.isfinite(y):  # the finite check reports it; no residual from this sample
+            self.prev_ok = False
+            return None
+        e = y - self.ym[0]
+        self.age += 1
+        if self.age <= self.warmup_ticks:  # the response to commands from before the start is unknown
+            self._shift(e)
+            self.e = 0.0
+            self.prev_ok = True
+            return None
+        # residual steps for the noise check only between consecutive otherwise-GOOD samples: a spike
+        # or an out-of-range sample is the rate / range check's business, not noise
+        if adapt and self.prev_ok:
+            self.steps.append(e - self.e)
+        self.prev_ok = adapt
+        self.e = e
+        over = abs(e) > self.residual_max
+        if adapt:  # a sample BAD for another reason (range, rate) neither counts nor resets persistence
+            self.over = self.over + 1 if over else 0
+        alarm: str | None = None
+        gross = adapt and abs(e) > GROSS_FACTOR * self.residual_max
+        if adapt:
+            grow = (
+                abs(e) > abs(self.e_prev) + DRIFT_STEP_FRACTION * self.residual_max and e * self.e_prev >= 0
+            )
+            self.growing = self.growing + 1 if grow else 0
+        self.e_prev = e
+        drifting = self.kind == "lag" and self.growing >= DRIFT_TICKS and abs(e) > 0.5 * self.residual_max
+        if self.over >= self.persist or gross:
+            alarm = (
+                f"{self.name} reading departs from the model of its commands by {e:+.3g} {self.unit} "
+                f"for {self.over} ticks (limit {self.residual_max:g}): offset or drift"
+            )
+        elif drifting:
+            alarm = (
+                f"{self.name} reading drifts from the model of its commands: residual {e:+.3g} {self.unit}, "
+                f"growing for {self.growing} ticks"
+            )
+        else:
+            alarm = self._noise()
+        if adapt and alarm is None and not over:  # a residual beyond the limit is never learned
+            if self.kind == "integrating":
+                self._shift(self.gamma_l * e)
+                self.e = e - self.gamma_l * e
+            self.b_u += self.gamma_b * e
+        self.alarm = alarm
+        return alarm
