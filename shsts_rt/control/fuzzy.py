@@ -17,6 +17,8 @@ Choices where the paper is silent (documented in docs/control.md):
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 LABELS = ("NB", "NM", "NS", "ZO", "PS", "PM", "PB")
@@ -32,6 +34,8 @@ RULES: tuple[tuple[str, ...], ...] = (
     ("ZO", "ZO", "PS", "PM", "PM", "PB", "PB"),
 )
 _RULE_IDX = np.array([[LABELS.index(lbl) for lbl in row] for row in RULES])
+# _RULE_MASK[k, i, j]: rule (i, j) concludes output label k (aggregation = max over those rules)
+_RULE_MASK = _RULE_IDX[None, :, :] == np.arange(len(LABELS))[:, None, None]
 
 
 def label_peaks(lo: float = -1.0, hi: float = 1.0) -> np.ndarray:
@@ -58,12 +62,23 @@ def mamdani(e: float, de: float, out_range: float, grid_points: int = 201) -> fl
     mu_e = tri_memberships(e, peaks_in)
     mu_de = tri_memberships(de, peaks_in)
     firing = np.minimum(mu_e[:, None], mu_de[None, :])  # AND = min, rule (i, j)
-    strength = np.zeros(len(LABELS))  # aggregated strength per output label (max over its rules)
-    np.maximum.at(strength, _RULE_IDX.ravel(), firing.ravel())
-    grid = np.linspace(-out_range, out_range, grid_points)
-    mu_out = tri_memberships(grid, label_peaks(-out_range, out_range))  # (7, G)
+    # aggregated strength per output label: max over the rules that conclude it
+    strength = np.where(_RULE_MASK, firing[None, :, :], 0.0).max(axis=(1, 2))
+    grid, mu_out = _output_grid(out_range, grid_points)
     agg = np.max(np.minimum(mu_out, strength[:, None]), axis=0)  # min implication, max aggregation
     return centroid(grid, agg)
+
+
+@functools.lru_cache(maxsize=16)
+def _output_grid(out_range: float, grid_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """The output domain's sample grid and its (7, G) label memberships: built once per domain (the
+    coordinator calls mamdani four times a tick with two fixed domains; rebuilding these was ~60 % of
+    the tick's computation, measured by the timing benchmark)."""
+    grid = np.linspace(-out_range, out_range, grid_points)
+    mu_out = tri_memberships(grid, label_peaks(-out_range, out_range))
+    grid.setflags(write=False)
+    mu_out.setflags(write=False)
+    return grid, mu_out
 
 
 def centroid(x: np.ndarray, mu: np.ndarray) -> float:

@@ -259,6 +259,9 @@ class ControlLoop:
         """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1."""
         self._reset_pending = True
         self._resume_requested = True  # also lets the loop leave its own safe state (auto_recover off)
+        # the operator's reset also restarts the residual models (re-learnt from the readings): the way
+        # out of a residual alarm that is not a fault any more (see quality.py, relearn)
+        self.quality.restart_models()
         self.log.info("plc watchdog reset requested")
         return Reply(True, "accepted: PLC watchdog reset sent with the next tick")
 
@@ -422,7 +425,7 @@ class ControlLoop:
         meas: Measurements | None = None
         if inputs is not None:
             self.last_inputs = inputs
-            reasons = self.quality.assess(inputs, self.cmd, self.period_s)
+            reasons = self.quality.assess(inputs, self.cmd, self.period_s, safe=self.state == "safe")
             status = int(inputs.get("plc_status", 0))
             for ch in CHANNELS:
                 if reasons[ch]:

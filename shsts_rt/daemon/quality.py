@@ -16,6 +16,13 @@ Checks, in order, per channel (fuel L/min, air kg/s):
    command is not flagged. Once flagged,
    the channel stays BAD until the reading moves (else holding the command would "clear" it).
 
+   For the integrating air channel also: bit-identical readings while the applied commands imply valve
+   travel k' * sum |u + b_u| * T >= ``air_stuck_travel_kg_s`` beyond the dead time (a small constant
+   closing command keeps closing the valve; gap 2 of docs/reliability.md);
+6. **model residual, drift, noise** (:class:`ResidualMonitor`, gap 3): the reading against a model of its
+   channel driven by the applied commands; a frozen reading (3 identical samples) whose residual exceeds
+   its limit is flagged stuck at once.
+
 A BAD reading is never used as a measurement: the loop then does not call ``controller.step`` (adaptation
 and predictor history stay frozen) and holds, then drives the safe state (see ``loop.py``).
 """
@@ -40,6 +47,9 @@ GROSS_FACTOR = 3.0
 # limit every tick for DRIFT_TICKS ticks. Not for the integrating air channel, where a growing residual is
 # exactly what a genuine input disturbance looks like until the observer has learnt it.
 DRIFT_TICKS = 4
+# fuel residual alarm in safe at 0 V this long (more than the 3 s dead time + lags): re-learn if the
+# reading is at zero (see InputQuality._relearn_fuel)
+RELEARN_TICKS = 10
 DRIFT_STEP_FRACTION = 0.1
 
 
@@ -213,8 +223,17 @@ class InputQuality:
         self._last_cycle: float | None = None
         self.cycle_unchanged = 0
 
+    def restart_models(self) -> None:
+        """Restart the residual models (operator reset): re-learnt from the next readings."""
+        for m in self.monitors.values():
+            m.restart()
+
     def assess(
-        self, inputs: dict[str, float], last_cmd: tuple[float, float] | None, period_s: float
+        self,
+        inputs: dict[str, float],
+        last_cmd: tuple[float, float] | None,
+        period_s: float,
+        safe: bool = False,
     ) -> dict[str, str | None]:
         """Reasons per channel (None = GOOD) plus ``stale`` for the PLC data as a whole."""
         cycle = inputs.get("plc_cycle")
@@ -270,12 +289,33 @@ class InputQuality:
                         r_fuel = msg
                     else:
                         r_air = msg
+            r_fuel = self._relearn_fuel(r_fuel, fuel, inputs, fuel_cmd, safe)
             fuel = fuel or r_fuel
             air = air or r_air
         if stale:
             fuel = fuel or stale
             air = air or stale
         return {"fuel": fuel, "air": air, "stale": stale}
+
+    def _relearn_fuel(
+        self, r_fuel: str | None, other: str | None, inputs: dict[str, float], u: float, safe: bool
+    ) -> str | None:
+        """Automatic way out of a fuel residual alarm that outlived its fault: in the safe state with the
+        pump commanded to 0 V the true flow is 0 after the dead time, so the reading itself tells whether
+        the flowmeter is sound. After ``RELEARN_TICKS`` alarmed ticks in safe, at 0 V, with an otherwise
+        GOOD reading within the residual limit of 0, the model restarts (re-learnt). A reading away from 0
+        with the pump stopped keeps the alarm (an offset, proven). The air channel has no such zero
+        reference (0 V holds the valve wherever it is), so its model restarts only on an operator reset,
+        a reconnect or a PLC trip (fail-safe: the loop stays in safe)."""
+        m = self.monitors["fuel"]
+        m.alarm_ticks = m.alarm_ticks + 1 if r_fuel is not None else 0
+        if r_fuel is None or other is not None or not safe or u > 0.0:
+            return r_fuel
+        y = inputs.get("fuel_flow", math.nan)
+        if m.alarm_ticks >= RELEARN_TICKS and abs(y) <= m.residual_max:
+            m.restart()
+            return None
+        return r_fuel
 
     def residuals(self) -> dict[str, float]:
         """The monitors' present residuals and input biases (for the tick record)."""
@@ -376,6 +416,7 @@ class ResidualMonitor:
         self.noise_rms = 0.0
         self.e_prev = 0.0
         self.growing = 0
+        self.alarm_ticks = 0
 
     def _noise(self) -> str | None:
         """Variance check with hysteresis: raised when the RMS of the residual steps over the window
@@ -453,7 +494,8 @@ class ResidualMonitor:
         e = y - self.ym[0]
         self.age += 1
         if self.age <= self.warmup_ticks:  # the response to commands from before the start is unknown
-            self._shift(e)
+            if adapt:  # pulled only onto otherwise GOOD samples (a spike must not set the level)
+                self._shift(e)
             self.e = 0.0
             self.prev_ok = True
             return None
