@@ -123,7 +123,11 @@ def build(cls: type[T], data: Any, *, source: str | None = None, path: str = "")
 def to_dict(obj: Any) -> Any:
     """Dataclass -> plain YAML-able structure (tuples become lists)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {
+            f.name: to_dict(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not f.metadata.get("internal")  # set by code, not a file key (see _convert_dataclass)
+        }
     if isinstance(obj, tuple | list):
         return [to_dict(v) for v in obj]
     if isinstance(obj, dict):
@@ -139,7 +143,9 @@ def replace_path(obj: T, dotted: str, value: Any) -> T:
     for k in keys[:-1]:
         node = node[k]
     node[keys[-1]] = value
-    return build(type(obj), data)
+    new = build(type(obj), data)
+    internal = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.metadata.get("internal")}
+    return dataclasses.replace(new, **internal) if internal else new  # type: ignore[type-var]
 
 
 def _join(path: str, key: str | int) -> str:

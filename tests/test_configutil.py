@@ -1,5 +1,6 @@
 """The shared configuration builder: every problem, with its key path, collected in one error."""
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -106,3 +107,10 @@ def test_internal_fields_are_not_file_keys():
     with pytest.raises(ConfigError) as ei:
         configutil.build(WithInternal, {"origin": "x"})
     assert str(ei.value) == "origin: unknown key (known keys: a)"
+
+
+def test_internal_fields_survive_replace_path_and_stay_out_of_to_dict():
+    o = dataclasses.replace(configutil.build(WithInternal, {"a": 2}), origin="f.yaml")
+    assert configutil.to_dict(o) == {"a": 2.0}
+    o2 = configutil.replace_path(o, "a", 3.0)
+    assert (o2.a, o2.origin) == (3.0, "f.yaml")

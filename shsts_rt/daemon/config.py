@@ -166,7 +166,8 @@ class DaemonConfig:
     log: LogSection = field(default_factory=LogSection)
     control: ControlConfig = field(default_factory=ControlConfig)
     state_dir: str = ""  # "" = $STATE_DIRECTORY, else ./state
-    source: str = field(default="", compare=False)  # the file this came from (set by the loader)
+    # the file this came from: set by the loader, never a key of the file itself
+    source: str = field(default="", compare=False, metadata={"internal": True})
 
     def state_path(self) -> Path:
         return resolve_state_dir(self.state_dir or None)
@@ -206,8 +207,6 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
     p = Path(path) if path is not None else DEFAULT_CONFIG
     data = configutil.load_yaml(p)
     data = {} if data is None else data
-    if isinstance(data, dict) and "source" in data:
-        raise ConfigError([Problem("source", "unknown key (set by the loader)")], str(p))
     cfg = configutil.build(DaemonConfig, data, source=str(p))
     import dataclasses
 
