@@ -144,7 +144,8 @@ def replace_path(obj: T, dotted: str, value: Any) -> T:
         node = node[k]
     node[keys[-1]] = value
     new = build(type(obj), data)
-    internal = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj) if f.metadata.get("internal")}
+    fields = dataclasses.fields(obj)  # type: ignore[arg-type]
+    internal = {f.name: getattr(obj, f.name) for f in fields if f.metadata.get("internal")}
     return dataclasses.replace(new, **internal) if internal else new  # type: ignore[type-var]
 
 
