@@ -32,7 +32,7 @@ def _apply(cfg: Any, overrides: dict[str, Any], where: str) -> tuple[Any, list[P
 
 def plant_config_for(sc: Scenario, run: RunSpec, base: Any | None = None) -> Any:
     """The plant configuration of one run: defaults, scenario overrides, run overrides, disturbances."""
-    from ..plant.config import Disturbance, load_plant_config
+    from ..plant.config import load_plant_config
 
     cfg = base if base is not None else load_plant_config()
     problems: list[Problem] = []
@@ -42,9 +42,7 @@ def plant_config_for(sc: Scenario, run: RunSpec, base: Any | None = None) -> Any
     if problems:
         raise ConfigError(problems, sc.source or sc.name)
     dist = sc.disturbances if run.disturbances is None else run.disturbances
-    return cfg.with_disturbances(
-        [Disturbance(channel=d.channel, t_s=d.t_s, offset_v=d.offset_v, until_s=d.until_s) for d in dist]
-    )
+    return cfg.with_disturbances(list(dist))
 
 
 def _prefixed(overrides: dict[str, Any]) -> dict[str, Any]:

@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
+from ..plant.config import Disturbance
 
 DEFAULT_SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "hil" / "scenarios"
 
@@ -113,19 +114,9 @@ class SetpointChange:
         return out
 
 
-@dataclass(frozen=True)
-class DisturbanceSpec:
-    """An input-voltage offset added to a channel's command inside the plant (eqs 1 and 3 input)."""
-
-    channel: Literal["fuel", "air"]
-    t_s: float = field(metadata=rng(ge=0))
-    offset_v: float = field(metadata=rng(ge=-10, le=10))
-    until_s: float | None = None
-
-    def check(self) -> list[tuple[str, str]]:
-        if self.until_s is not None and not self.until_s > self.t_s:
-            return [("until_s", f"must be after t_s ({self.until_s} <= {self.t_s})")]
-        return []
+# A scheduled disturbance in a scenario is exactly the plant's own Disturbance (one definition, one
+# validation): channel, t_s, offset_v, until_s.
+DisturbanceSpec = Disturbance
 
 
 @dataclass(frozen=True)
