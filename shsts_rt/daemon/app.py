@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import os
 import signal
 import sys
@@ -189,6 +190,10 @@ async def run_daemon(
         notifier.ready("running" if port.connected else "waiting for PLC")
         if ready is not None:
             ready.set()
+        # Move everything allocated at start-up (imports, numpy/scipy, config) out of the cyclic GC's view:
+        # a generation-2 pass over it cost 11-25 ms of one tick (docs/timing.md); the tick itself makes
+        # little cyclic garbage.
+        gc.freeze()
         try:
             await loop.run(ticks)
         finally:
