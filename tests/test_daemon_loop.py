@@ -331,3 +331,19 @@ async def test_a_refused_write_is_not_reported_to_the_controller_as_applied(tmp_
         assert not rec["written"] and rec["ctrl_fuel_cmd_v"] != accepted["fuel_cmd"]
         # anti-windup: the controller hears what the PLC really holds, not what was refused
         assert spy.tracks[-1] == pytest.approx((accepted["fuel_cmd"], accepted["air_cmd"]))
+
+
+async def test_last_line_slew_limits_fuel_rises_but_never_slows_a_fuel_cut(tmp_path):
+    """Fuel leads on a decrease: the daemon's per-tick slew bounds a fuel rise, never a fuel cut."""
+    from shsts_rt.control.api import ControlOutput, Measurements
+
+    async with lockstep_rig(tmp_path, settle=(5.2308, 1.0), transport="inprocess") as rig:
+        await rig.run(2)
+        slew = rig.loop.cfg.limits.fuel_slew_v_per_tick
+        meas = Measurements(5.23, 1.0)
+        rig.loop.cmd = (8.0, 0.0)
+        (fuel, _), limited = rig.loop._limit(ControlOutput(0.5, 0.0), meas)
+        assert fuel == 0.5 and "fuel_slew" not in limited  # a 7.5 V cut in one tick
+        rig.loop.cmd = (1.0, 0.0)
+        (fuel, _), limited = rig.loop._limit(ControlOutput(9.9, 0.0), meas)
+        assert fuel == 1.0 + slew and "fuel_slew" in limited

@@ -680,9 +680,10 @@ class ControlLoop:
         fuel, air = out.fuel_cmd_v, out.air_cmd_v
         f_lo, f_hi = self.regmap.limits("fuel_cmd")
         a_lo, a_hi = self.regmap.limits("air_cmd")
-        # slew (manual channels too: an operator typo cannot jump an actuator)
-        if abs(fuel - prev_f) > lim.fuel_slew_v_per_tick:
-            fuel = prev_f + math.copysign(lim.fuel_slew_v_per_tick, fuel - prev_f)
+        # slew (manual channels too: an operator typo cannot jump an actuator). Fuel only on increases:
+        # a fuel cut is the safe direction ("fuel leads on decrease") and is never slowed here.
+        if fuel - prev_f > lim.fuel_slew_v_per_tick:
+            fuel = prev_f + lim.fuel_slew_v_per_tick
             limited.append("fuel_slew")
         if abs(air - prev_a) > lim.air_slew_v_per_tick:
             air = prev_a + math.copysign(lim.air_slew_v_per_tick, air - prev_a)
