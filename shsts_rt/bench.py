@@ -77,6 +77,8 @@ from typing import Any
 
 import numpy as np
 
+from .daemon.logsetup import RecordingLog
+
 REPO = Path(__file__).resolve().parent.parent
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG = 0, 1, 2
 CHILD_MARK = "SHSTS-BENCH-RESULT "
@@ -338,28 +340,6 @@ def _lockstep_core(cfg: Any, settle: tuple[float, float]) -> tuple[Any, Any]:
     return core, regmap
 
 
-class _QuietLog:
-    """Keeps the daemon's state-transition log lines off the console during the benchmark (counts them)."""
-
-    def __init__(self) -> None:
-        self.events: list[tuple[str, str]] = []
-
-    def _add(self, level: str, event: str, **_: Any) -> None:
-        self.events.append((level, event))
-
-    def debug(self, event: str, **kw: Any) -> None:
-        self._add("debug", event, **kw)
-
-    def info(self, event: str, **kw: Any) -> None:
-        self._add("info", event, **kw)
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self._add("warning", event, **kw)
-
-    def error(self, event: str, **kw: Any) -> None:
-        self._add("error", event, **kw)
-
-
 # ================================================================================================ compute
 async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, Any]:
     """The daemon tick's computation: ``ControlLoop.tick`` minus port and historian time (module doc)."""
@@ -385,7 +365,7 @@ async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, Any]:
         hist,  # type: ignore[arg-type]
         setpoints=SetpointsFile(fuel_lpm=f0, air_kg_s=a0, afr=14.7),
         regmap=regmap,
-        log=_QuietLog(),
+        log=RecordingLog(),
     )
     compute: list[float] = []
     compute_cpu: list[float] = []
@@ -519,7 +499,7 @@ async def measure_lateness(
         setpoints=SetpointsFile(fuel_lpm=f0, air_kg_s=a0, afr=14.7),
         regmap=regmap,
         wall_period_s=plan.lateness_period_s,
-        log=_QuietLog(),
+        log=RecordingLog(),
     )
     bound = 30.0 + 3 * plan.lateness_ticks * plan.lateness_period_s
     with (

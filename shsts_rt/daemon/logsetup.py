@@ -7,6 +7,8 @@ import contextlib
 import logging
 import os
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import structlog
 
@@ -57,3 +59,36 @@ def get_logger(name: str = "shsts-rt") -> structlog.typing.FilteringBoundLogger:
     if not structlog.is_configured():
         configure()
     return structlog.get_logger(name)
+
+
+class RecordingLog:
+    """A stand-in for the daemon's structlog logger that keeps its state transitions in ``events``
+    (dicts: tick, level, event, fields) instead of printing them: used by the HIL runner (events go into
+    metrics.json; a run's console shows the progress line only) and by the timing benchmark (keeps the
+    console quiet). ``tick`` returns the current tick number for entries that do not carry one."""
+
+    def __init__(self, tick: Callable[[], int] | None = None) -> None:
+        self.events: list[dict[str, Any]] = []
+        self._k = tick or (lambda: 0)
+
+    def _add(self, level: str, event: str, **kw: Any) -> None:
+        entry = {"tick": kw.pop("tick", self._k()), "level": level, "event": event}
+        entry.update(
+            {k: v if isinstance(v, int | float | str | bool) or v is None else str(v) for k, v in kw.items()}
+        )
+        self.events.append(entry)
+
+    def debug(self, event: str, **kw: Any) -> None:
+        pass
+
+    def info(self, event: str, **kw: Any) -> None:
+        self._add("info", event, **kw)
+
+    def warning(self, event: str, **kw: Any) -> None:
+        self._add("warning", event, **kw)
+
+    def error(self, event: str, **kw: Any) -> None:
+        self._add("error", event, **kw)
+
+    def bind(self, **kw: Any) -> RecordingLog:
+        return self

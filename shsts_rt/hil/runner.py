@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from ..configutil import ConfigError
+from ..daemon.logsetup import RecordingLog
 from . import build, evaluate, outputs, plots
 from .scenario import RunSpec, Scenario, load_scenario
 
@@ -110,37 +111,6 @@ class ScenarioResult:
         }
 
 
-class _EventLog:
-    """Stands in for the daemon's structlog logger: keeps its state transitions for metrics.json
-    instead of printing them (a HIL run's console shows the progress line only)."""
-
-    def __init__(self, clock_k: Callable[[], int]) -> None:
-        self.events: list[dict[str, Any]] = []
-        self._k = clock_k
-
-    def _add(self, level: str, event: str, **kw: Any) -> None:
-        entry = {"tick": kw.pop("tick", self._k()), "level": level, "event": event}
-        entry.update(
-            {k: v if isinstance(v, int | float | str | bool) or v is None else str(v) for k, v in kw.items()}
-        )
-        self.events.append(entry)
-
-    def debug(self, event: str, **kw: Any) -> None:
-        pass
-
-    def info(self, event: str, **kw: Any) -> None:
-        self._add("info", event, **kw)
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self._add("warning", event, **kw)
-
-    def error(self, event: str, **kw: Any) -> None:
-        self._add("error", event, **kw)
-
-    def bind(self, **kw: Any) -> _EventLog:
-        return self
-
-
 class ScenarioRunError(RuntimeError):
     """The scenario could not be run as written (a refused setpoint, an unsupported fault, ...)."""
 
@@ -204,7 +174,7 @@ async def run_once(
     rows: list[dict[str, Any]] = []
     ticks = sc.ticks
     loop_ref: list[Any] = []
-    log = _EventLog(lambda: loop_ref[0].k if loop_ref else 0)
+    log = RecordingLog(lambda: loop_ref[0].k if loop_ref else 0)
 
     async def drive(port: Any, emu: Any | None) -> None:
         loop = ControlLoop(
