@@ -42,7 +42,10 @@ def test_finite_inputs_give_finite_outputs_within_limits(name, data):
         assert 0.0 <= out.fuel_cmd_v <= 10.0 and -10.0 <= out.air_cmd_v <= 10.0
         assert all(math.isfinite(v) for v in out.components.values())
         if prev is not None:
-            assert abs(out.fuel_cmd_v - prev.fuel_cmd_v) <= CFG.fuel.rate_v_per_s + 1e-9
+            # the slew limit bounds every fuel rise; a faster cut only where the rich-command guard asked
+            assert out.fuel_cmd_v - prev.fuel_cmd_v <= CFG.fuel.rate_v_per_s + 1e-9
+            if prev.fuel_cmd_v - out.fuel_cmd_v > CFG.fuel.rate_v_per_s + 1e-9:
+                assert "env.fuel_cmd" in out.limited, out.limited
             assert abs(out.air_cmd_v - prev.air_cmd_v) <= CFG.air.rate_v_per_s + 1e-9
         prev = out
 
@@ -86,3 +89,18 @@ def test_other_bad_inputs_have_clear_errors():
         ctl.step(Setpoints(1.0, 1.0), m, 1.0, manual={"oxygen": 1.0})
     with pytest.raises(InputError, match="manual_fuel_v must be a finite number"):
         ctl.step(Setpoints(1.0, 1.0), m, 1.0, manual={"fuel": math.nan})
+
+
+def test_rich_command_guard_cut_is_not_slowed_by_the_slew_limit():
+    """Fuel leads on a decrease: when the measured air collapses at a high fuel flow, the guard's fuel cut
+    comes in one tick, not at the slew limit's 5 V/s (which would hold a rich mixture a second longer)."""
+    from shsts_rt.control import build_controller
+
+    ctl = build_controller(CFG, "nsmpc")
+    gain = CFG.fuel.model.gain
+    fuel_lpm = 9.0 * gain  # 9 V steady: 14 L/min, which needs 2.2 kg/s of air at AFR 14.7
+    sp = Setpoints(fuel_lpm=fuel_lpm, air_kg_s=2.2)
+    ctl.initialise(sp, Measurements(fuel_lpm, 2.2), 9.0, 0.0)
+    out = ctl.step(sp, Measurements(fuel_lpm, 0.05), 1.0)  # the air reading collapses
+    assert "env.fuel_cmd" in out.limited
+    assert 9.0 - out.fuel_cmd_v > CFG.fuel.rate_v_per_s  # more than one slew step in a single tick

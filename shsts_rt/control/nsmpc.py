@@ -311,7 +311,10 @@ class RigLoop:
             # the guard's own model-based estimate of the actual fuel flow, whatever the law's predictor
             air_lo = min(meas.air_kg_s, self._guard_air_hat)  # the smaller air: only ever tightens the cap
             cap = fuel_cmd_cap(env, u_prev, self._guard_hat, air_lo, ccfg.model.gain, afr_min=self._r_min)
-            cap_hi = max(lo, min(hi, cap))
+            cap_hi = max(ccfg.u_min_v, min(hi, cap))
+            # a cut the rich-command guard asks for is never slowed by the slew limit (fuel leads on a
+            # decrease): the lower slew bound yields to the cap
+            lo = min(lo, cap_hi)
         if ch in manual:
             u = float(manual[ch])
             self.ff[ch] = 0.0
@@ -351,7 +354,10 @@ class RigLoop:
                     "env.fuel_cmd" if cap_hi < hi else f"{ch}.rate" if hi < ccfg.u_max_v else f"{ch}.range"
                 )
             elif u < lo:
-                limited.append(f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range")
+                limited.append(
+                    "env.fuel_cmd" if lo == cap_hi < u_prev - ccfg.rate_v_per_s * dt
+                    else f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range"
+                )
             u = clamp(u, lo, cap_hi)
             self.ff[ch] = ff
             # the coordination part of the feed-forward drives the shift model (see _realised)
@@ -465,7 +471,7 @@ class RigLoop:
             cap2 = fuel_cmd_cap(
                 env, u_f_prev, self._guard_hat, a_next, self.cfg.fuel.model.gain, afr_min=self._r_min
             )
-            lo_f = max(self.cfg.fuel.u_min_v, u_f_prev - self.cfg.fuel.rate_v_per_s * dt)
+            lo_f = self.cfg.fuel.u_min_v  # as in the first pass: the slew limit never slows this cut
             if u_f > max(lo_f, cap2):
                 u_f = max(lo_f, cap2)
                 limited.append("env.fuel_cmd")
