@@ -25,8 +25,7 @@ output is then its own anti-windup, and (re)starting from the actuator's value i
 from __future__ import annotations
 
 from .config import ChannelConfig, ControlConfig, ModelConfig
-from .nsmpc import ReferenceTrajectory
-from .predictor import make_predictor
+from .nsmpc import PredictedChannel
 
 
 def simc_pi(
@@ -49,7 +48,7 @@ def simc_pi(
     return kc, tau_i
 
 
-class PiChannel:
+class PiChannel(PredictedChannel):
     """Velocity-form PI on the measurement or on the model prediction."""
 
     def __init__(
@@ -61,40 +60,16 @@ class PiChannel:
         tau_c_factor: float,
         ref_tau_s: float = 0.0,
     ) -> None:
-        self.name = name
-        self.cfg = cfg
-        p = cfg.predictor
-        self.predictor = make_predictor(
-            "model" if smith else "none",
-            cfg.model,
-            dt,
-            p.ar_coeffs,
-            p.ar_horizon,
-            p.trend_gain,
-            p.trend_filter,
-        )
+        super().__init__(name, cfg, dt, "model" if smith else "none", ref_tau_s)
         kc, tau_i = simc_pi(cfg.model, dt, tau_c_factor, predicted=smith)
         self.kc = kc
         self.ki = -tau_i if tau_i < 0 else (kc / tau_i if tau_i > 0 else 0.0)  # integral gain, V/(unit s)
-        self.traj = ReferenceTrajectory(ref_tau_s)
-        self.y_hat = 0.0
         self.e_prev: float | None = None
-        self.u = 0.0
         self.e = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
-        self.predictor.reset(y, u)
-        self.traj.reset(y if self.traj.tau_s > 0 else sp)
-        self.y_hat = y
+        super().reset(y, u, sp)
         self.e_prev = None
-        self.u = u
-
-    def predict(self, y: float, u_prev: float) -> float:
-        self.y_hat = self.predictor.update(y, u_prev)
-        return self.y_hat
-
-    def reference(self, sp: float, dt: float) -> float:
-        return self.traj.step(sp, dt)
 
     def control(
         self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0

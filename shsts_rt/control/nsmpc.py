@@ -91,28 +91,25 @@ class ReferenceTrajectory:
         return new
 
 
-class NsmpcChannel:
-    """Predictor + RBF sliding-mode law for one channel (eqs 14-28)."""
+class PredictedChannel:
+    """What every channel law shares (NSMPC here, the PI baselines in baselines.py): the dead-time
+    predictor, the reference trajectory, the prediction y_hat and the last command u."""
 
-    def __init__(self, name: str, cfg: ChannelConfig, dt: float, predictor: str | None = None) -> None:
+    def __init__(self, name: str, cfg: ChannelConfig, dt: float, predictor: str, ref_tau_s: float) -> None:
         self.name = name
         self.cfg = cfg
         p = cfg.predictor
         self.predictor = make_predictor(
-            predictor or p.kind, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter
+            predictor, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter
         )
-        self.law = RbfSlidingMode(cfg.rbf)
-        self.traj = ReferenceTrajectory(cfg.ref_tau_s)
+        self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0
-        self.y_hat_prev: float | None = None
         self.u = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
         self.predictor.reset(y, u)
-        self.law.reset(u)
-        self.traj.reset(y if self.cfg.ref_tau_s > 0 else sp)
+        self.traj.reset(y if self.traj.tau_s > 0 else sp)
         self.y_hat = y
-        self.y_hat_prev = None
         self.u = u
 
     def predict(self, y: float, u_prev: float) -> float:
@@ -121,6 +118,20 @@ class NsmpcChannel:
 
     def reference(self, sp: float, dt: float) -> float:
         return self.traj.step(sp, dt)
+
+
+class NsmpcChannel(PredictedChannel):
+    """Predictor + RBF sliding-mode law for one channel (eqs 14-28)."""
+
+    def __init__(self, name: str, cfg: ChannelConfig, dt: float, predictor: str | None = None) -> None:
+        super().__init__(name, cfg, dt, predictor or cfg.predictor.kind, cfg.ref_tau_s)
+        self.law = RbfSlidingMode(cfg.rbf)
+        self.y_hat_prev: float | None = None
+
+    def reset(self, y: float, u: float, sp: float) -> None:
+        super().reset(y, u, sp)
+        self.law.reset(u)
+        self.y_hat_prev = None
 
     def control(
         self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
