@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import sys
 import types
 import typing
 from collections.abc import Mapping
@@ -52,6 +53,12 @@ class ConfigError(ValueError):
 
     def __str__(self) -> str:
         return "\n".join(self.lines())
+
+    def report(self, prefix: str = "") -> int:
+        """Print every problem to stderr, one line each; return exit code 2 (bad configuration)."""
+        for line in self.lines():
+            print(f"{prefix}{line}", file=sys.stderr)
+        return 2
 
 
 def rng(

@@ -95,9 +95,7 @@ async def run_daemon(
     try:
         sp = store.load()
     except ConfigError as exc:
-        for line in exc.lines():
-            print(line, file=sys.stderr)
-        return EXIT_CONFIG
+        return exc.report()
     problems = validate_setpoints(cfg, sp.fuel_lpm, sp.air_kg_s, sp.afr)
     if problems:
         print(f"{store.path}: " + "; ".join(problems), file=sys.stderr)
@@ -244,9 +242,7 @@ def run_cli(ns: argparse.Namespace) -> int:
     try:
         cfg = load_daemon_config(ns.config)
     except ConfigError as exc:
-        for line in exc.lines():
-            print(line, file=sys.stderr)
-        return EXIT_CONFIG
+        return exc.report()
     logsetup.configure(cfg.log.format, cfg.log.level)
     state_dir = Path(ns.state_dir) if ns.state_dir else cfg.state_path()
     try:

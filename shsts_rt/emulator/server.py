@@ -237,9 +237,7 @@ def run_cli(ns: argparse.Namespace) -> int:
     try:
         core = build_core(ns)
     except ConfigError as exc:
-        for line in exc.lines():
-            print(f"shsts-rt emulator: {line}", file=sys.stderr)
-        return 2
+        return exc.report("shsts-rt emulator: ")
     except (OSError, ValueError) as exc:
         print(f"shsts-rt emulator: {exc}", file=sys.stderr)
         return 2

@@ -358,9 +358,7 @@ def bench_cli(ns: argparse.Namespace) -> int:
     try:
         scenarios = [load_scenario(p) for p in scenario_paths(ns.scenarios)]
     except ConfigError as exc:
-        for line in exc.lines():
-            print(line, file=sys.stderr)
-        return 2
+        return exc.report()
     if not scenarios:
         print(f"{ns.scenarios}: no *.yaml scenario files in this folder", file=sys.stderr)
         return 2

@@ -419,9 +419,7 @@ def run_cli(ns: argparse.Namespace) -> int:
     try:
         sc = load_scenario(ns.scenario)
     except ConfigError as exc:
-        for line in exc.lines():
-            print(line, file=sys.stderr)
-        return 2
+        return exc.report()
     if ns.controller is not None:
         from ..control.config import CONTROLLER_NAMES
 
