@@ -38,12 +38,17 @@ class ModelConfig:
     ``kind = "integrating"``: y/u = gain / (s prod(tau_i s + 1)) (air: eq 11 with the 812 rad/s
     hydraulic mode dropped, gain k' in kg/s per s per V).
     ``delay_s`` is the measurement dead time (eq 2 tau, eq 12 tau_1).
+    ``noise_sigma`` is the flowmeter's noise standard deviation (L/min or kg/s): the channel's state
+    estimator and residual monitor read it (``shsts-rt identify`` fits it from the residuals).
+    This is the one model of the channel: the controllers, predictor, envelope, guard and residual monitor
+    all read it.
     """
 
     kind: Literal["lag", "integrating"] = "lag"
     gain: float = field(default=1.553, metadata=rng(gt=0))
     time_constants_s: tuple[float, ...] = (0.3628, 0.00940)
     delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
+    noise_sigma: float = field(default=0.003, metadata=rng(ge=0))
 
     def check(self) -> list[tuple[str, str]]:
         if any(not t >= 0 for t in self.time_constants_s):
@@ -61,6 +66,7 @@ class FuelModelConfig(ModelConfig):
     gain: float = field(default=1.553, metadata=rng(gt=0))
     time_constants_s: tuple[float, ...] = (0.3628, 0.00940)
     delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
+    noise_sigma: float = field(default=0.003, metadata=rng(ge=0))  # L/min (config/plant.yaml sensors)
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,7 @@ class AirModelConfig(ModelConfig):
     gain: float = field(default=0.2611, metadata=rng(gt=0))
     time_constants_s: tuple[float, ...] = (0.5,)
     delay_s: float = field(default=1.0, metadata=rng(ge=0, le=60))
+    noise_sigma: float = field(default=0.0008, metadata=rng(ge=0))  # kg/s (config/plant.yaml sensors)
 
 
 # ----------------------------------------------------------------------------------------- predictor
