@@ -97,6 +97,7 @@ class PredictorConfig:
     ar_horizon: int = field(default=5, metadata=rng(ge=1, le=50))
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.5, metadata=rng(ge=0, lt=1))
+    resid_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))
 
     def check(self) -> list[tuple[str, str]]:
         if not 1 <= len(self.ar_coeffs) <= 32:
@@ -107,12 +108,18 @@ class PredictorConfig:
 @dataclass(frozen=True)
 class FuelPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
+    # robustness filter on the model error (decision, measured with the robustness scenarios: fuel dead
+    # time 2 s / 4 s against the model's 3 s overshot 15 % and never settled unfiltered; 2 s: <= 3.4 %)
+    resid_tau_s: float = field(default=2.0, metadata=rng(ge=0, le=600))
 
 
 @dataclass(frozen=True)
 class AirPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=1.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.6, metadata=rng(ge=0, lt=1))
+    # air delay 2 s against the model's 1 s overshot 30 % unfiltered; 4 s also halves the air reading's
+    # noise that reached the fuel through the coordinator
+    resid_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
 
 
 # ------------------------------------------------------------------------------------------- RBF-SMC
@@ -196,7 +203,9 @@ class AirChannelConfig(ChannelConfig):
     model: AirModelConfig = field(default_factory=AirModelConfig)
     predictor: AirPredictorConfig = field(default_factory=AirPredictorConfig)
     rbf: AirRbfConfig = field(default_factory=AirRbfConfig)
-    ref_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
+    # 6 s (was 4 s): with the valve gain 1.3 x the model's or the reading 2 s late, the 4 s trajectory's
+    # velocity feed-forward overshot the air 5-30 %; 6 s keeps it <= 4 % over the robustness range
+    ref_tau_s: float = field(default=6.0, metadata=rng(ge=0, le=600))
     u_min_v: float = -10.0
     u_max_v: float = 10.0
     rate_v_per_s: float = field(default=20.0, metadata=rng(gt=0))
@@ -226,7 +235,9 @@ class CoordinatorConfig:
     dki_air: float = field(default=0.01, metadata=rng(ge=0))  # paper: air Delta-K_I on (-0.01, 0.01)
     e_range: float = field(default=0.1, metadata=rng(gt=0))  # e_sync that maps to E = 1
     ec_range: float = field(default=0.05, metadata=rng(gt=0))  # per second, maps to EC = 1
-    deadband: float = field(default=0.0, metadata=rng(ge=0, le=0.5))  # relative deviation not followed
+    # relative deviation not followed: 0.4 % (was 0) keeps the air reading's noise out of the fuel (actual
+    # fuel sigma 0.0045 -> 0.0015 L/min at the default noise; the PI baseline's is 0.0012)
+    deadband: float = field(default=0.004, metadata=rng(ge=0, le=0.5))
     follow_filter: float = field(default=0.0, metadata=rng(ge=0, lt=1))  # EWMA factor on the followed air dev
     hold_after_change_s: float = field(
         default=20.0, metadata=rng(ge=0, le=3600)
@@ -237,6 +248,8 @@ class CoordinatorConfig:
     self_weight: float = field(default=0.0, metadata=rng(ge=0, le=1))  # weight of own_i in the P terms
     lead_s: float = field(default=0.0, metadata=rng(ge=0, le=10))  # extrapolate the deviations this far
     max_corr: float = field(default=0.15, metadata=rng(ge=0, le=1))  # |correction| / setpoint bound
+    # engages after hold_after_change_s only once both flows are this close (relative) to their references
+    engage_band: float = field(default=0.01, metadata=rng(gt=0, le=1))
     grid_points: int = field(default=201, metadata=rng(ge=21, le=5001))  # defuzzification grid
 
 
@@ -281,6 +294,12 @@ class EnvelopeConfig:
     fuel_density_kg_per_l: float = field(default=0.78, metadata=rng(gt=0, le=2))
     rich_cmd_guard: bool = True
     transient_at_target: bool = True  # setpoint transients cross-limit at the target ratio (nsmpc.RigLoop)
+    # the plants the guard and the air floor must hold for (predictor.FlowBounds): gain factors of the
+    # channel model's gain and the dead-time margin either side of the model's (a rig is never its model)
+    fuel_gain_factors: tuple[float, float] = (0.7, 1.5)
+    fuel_delay_margin_s: float = field(default=1.0, metadata=rng(ge=0, le=30))
+    air_gain_factors: tuple[float, float] = (0.7, 1.3)
+    air_delay_margin_s: float = field(default=1.0, metadata=rng(ge=0, le=30))
 
     def check(self) -> list[tuple[str, str]]:
         out: list[tuple[str, str]] = []
@@ -295,6 +314,10 @@ class EnvelopeConfig:
             )
         elif not self.afr_min <= self.afr_target:
             out.append(("afr_min", f"must not exceed afr_target ({self.afr_min:g} > {self.afr_target:g})"))
+        for key in ("fuel_gain_factors", "air_gain_factors"):
+            lo, hi = getattr(self, key)
+            if not 0 < lo <= 1.0 <= hi <= 10:
+                out.append((key, f"must be [low, high] with 0 < low <= 1 <= high <= 10, got [{lo:g}, {hi:g}]"))
         if self.afr_max is not None and not self.afr_max > self.afr_min:
             out.append(("afr_max", f"must be above afr_min ({self.afr_max} <= {self.afr_min})"))
         return out

@@ -12,12 +12,12 @@ minimum allowed AFR. On a load increase the air demand rises at once while the f
 the measured air; on a decrease the fuel follows at once and the air waits for the measured fuel.
 
 The fuel *command* guard (``rich_cmd_guard``): the selects bound references, not the loop's own
-transients, so the fuel command is also capped where the model says the fuel flow one period ahead would
-exceed A / R_min: u_max = u_prev + (A/R_min - y_hat_fuel) / gain_fuel, with y_hat_fuel a model-based
-(Smith-form) estimate of the actual fuel flow now that the rig loop keeps for the guard alone, so a
-controller without a predictor does not weaken it; A is the smaller of the reading and the guard's own
-estimate of the actual air flow (a falling air flow is seen before the 1 s-late reading shows it). Both
-substitutions only ever tighten a limit. Every select that acts is reported by name in ``limited``.
+transients, so the fuel command is also capped where the fuel flow one period ahead could exceed
+A_lo / R_min for any plant within the envelope's ranges (gain factors, dead-time margin): the rig loop
+keeps an upper bound of the actual fuel flow and a lower bound of the actual air flow
+(``predictor.FlowBounds``) for the guard alone, so a controller without a predictor does not weaken it,
+and a rig whose pump gain or dead time differs from the model's does not either. Every select that acts
+is reported by name in ``limited``.
 """
 
 from __future__ import annotations
@@ -82,17 +82,8 @@ def cross_limit(
     return fuel, air, acted
 
 
-def fuel_cmd_cap(
-    cfg: EnvelopeConfig,
-    u_prev: float,
-    fuel_hat_lpm: float,
-    air_meas_kg_s: float,
-    gain_lpm_per_v: float,
-    *,
-    afr_min: float | None = None,
-) -> float:
-    """Highest fuel command (V) whose predicted flow stays within measured air / afr_min (``afr_min``
-    as in :func:`cross_limit`: a tighter R_min of this tick, never below ``cfg.afr_min``)."""
+def fuel_limit_lpm(cfg: EnvelopeConfig, air_kg_s: float, *, afr_min: float | None = None) -> float:
+    """The most fuel (L/min) an air flow burns at R_min (``afr_min`` as in :func:`cross_limit`: a tighter
+    R_min of this tick, never below ``cfg.afr_min``)."""
     r_min = cfg.afr_min if afr_min is None else max(cfg.afr_min, afr_min)
-    fuel_hi = kg_s_to_lpm(max(air_meas_kg_s, 0.0) / r_min, cfg.fuel_density_kg_per_l)
-    return u_prev + (fuel_hi - fuel_hat_lpm) / gain_lpm_per_v
+    return kg_s_to_lpm(max(air_kg_s, 0.0) / r_min, cfg.fuel_density_kg_per_l)

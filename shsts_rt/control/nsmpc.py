@@ -40,8 +40,8 @@ import numpy as np
 from .api import ControlOutput, InputError, Measurements, Setpoints, require_finite
 from .config import ChannelConfig, ControlConfig
 from .coupling import FuzzyPiCoordinator
-from .limits import clamp, cross_limit, fuel_cmd_cap, lpm_to_kg_s
-from .predictor import ArPredictor, ModelPredictor, NoPredictor, discrete_model, make_predictor
+from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
+from .predictor import ArPredictor, FlowBounds, ModelPredictor, NoPredictor, discrete_model, make_predictor
 from .rbf_smc import RbfSlidingMode
 
 MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
@@ -100,7 +100,7 @@ class PredictedChannel:
         self.cfg = cfg
         p = cfg.predictor
         self.predictor = make_predictor(
-            predictor, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter
+            predictor, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter, p.resid_tau_s
         )
         self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0
@@ -185,16 +185,21 @@ class RigLoop:
         self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
+        self._engaged = False  # the coordinator has engaged since the last setpoint change
         self._shift_model = {
             ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
         }
         self._reset_shift_models()
-        # the rich-command guard keeps its own fuel estimator (Smith form), independent of the law's
-        # predictor: a controller without one (nsmpc_nopred, pi) must not weaken the guard
-        self._guard = ModelPredictor(cfg.fuel.model, cfg.period_s)
-        self._guard_air = ModelPredictor(cfg.air.model, cfg.period_s, trend_gain=1.0, trend_filter=0.6)
-        self._guard_hat = 0.0
-        self._guard_air_hat = 0.0
+        # the rich-command guard and the air floor keep their own bounds on the actual flows, independent
+        # of the law's predictor (a controller without one must not weaken them) and valid over the
+        # envelope's plant ranges (a rig is never its model: predictor.FlowBounds)
+        env = cfg.envelope
+        self._fuel_bounds = FlowBounds(
+            cfg.fuel.model, cfg.period_s, env.fuel_gain_factors, env.fuel_delay_margin_s
+        )
+        self._air_bounds = FlowBounds(cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s)
+        self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
+        self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
         self.initialised = False
         self.coord_on = False
         self._r_min = cfg.envelope.afr_min
@@ -218,11 +223,12 @@ class RigLoop:
         self._base_prev = {"fuel": None, "air": None}
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
+        self._engaged = False
         self._reset_shift_models()
-        self._guard.reset(meas.fuel_lpm, fuel_cmd_v)
-        self._guard_air.reset(meas.air_kg_s, air_cmd_v)
-        self._guard_hat = meas.fuel_lpm
-        self._guard_air_hat = meas.air_kg_s
+        self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
+        self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
+        self._fuel_hi = self._fuel_bounds.upper
+        self._air_lo = self._air_bounds.lower
         self.initialised = True
 
     def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -264,6 +270,7 @@ class RigLoop:
         if key != self._sp_last:
             self._sp_last = key
             self._sp_age_s = 0.0
+            self._engaged = False
         else:
             self._sp_age_s += dt
         if self._sp_age_s < self.cfg.coordinator.hold_after_change_s:
@@ -274,7 +281,20 @@ class RigLoop:
         if rf is None or ra is None or rf < MIN_FLOW or ra < MIN_FLOW:
             return False
         ratio = ad / (lpm_to_kg_s(fd, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr)
-        return abs(ratio - 1.0) <= RATIO_TOLERANCE
+        if abs(ratio - 1.0) > RATIO_TOLERANCE:
+            return False
+        if not self._engaged:
+            # Engage only once the transient is over: both flows (predicted) inside engage_band of their
+            # references and no envelope select acting. Decision, measured: engaged by the clock alone
+            # (20 s after a change) while a slow plant still had the fuel held by the envelope, the
+            # coordinator read that deficit as an upset, pulled the air down to follow it, the envelope
+            # lowered the fuel further: a limit cycle of +-0.5 L/min that never settled. Once engaged it
+            # stays on until the next setpoint change (an upset is exactly what it is for).
+            band = self.cfg.coordinator.engage_band
+            f_dev = abs(self.fuel.y_hat / rf - 1.0) if hasattr(self.fuel, "y_hat") else 0.0
+            a_dev = abs(self.air.y_hat / ra - 1.0) if hasattr(self.air, "y_hat") else 0.0
+            self._engaged = f_dev <= band and a_dev <= band and not self._env_acted
+        return self._engaged
 
     def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
         """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
@@ -319,9 +339,13 @@ class RigLoop:
         hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
         cap_hi = hi
         if ch == "fuel" and env.rich_cmd_guard:
-            # the guard's own model-based estimate of the actual fuel flow, whatever the law's predictor
-            air_lo = min(meas.air_kg_s, self._guard_air_hat)  # the smaller air: only ever tightens the cap
-            cap = fuel_cmd_cap(env, u_prev, self._guard_hat, air_lo, ccfg.model.gain, afr_min=self._r_min)
+            # the highest command whose fuel flow one period ahead stays within what the air (its lower
+            # bound now) burns at R_min, for every plant of the envelope's ranges
+            # (at afr_min, not at the transient's target ratio: the selects keep the nominal plant at the
+            # target; the guard is the hard limit, and the head-room between the two absorbs the bounds'
+            # transient conservatism, which at the target ratio cut the fuel every few ticks of a load
+            # step and limit-cycled the fuel loop, measured)
+            cap = self._fuel_bounds.max_command(fuel_limit_lpm(env, self._air_lo))
             cap_hi = max(ccfg.u_min_v, min(hi, cap))
             # a cut the rich-command guard asks for is never slowed by the slew limit (fuel leads on a
             # decrease): the lower slew bound yields to the cap
@@ -403,8 +427,11 @@ class RigLoop:
 
         # 2 predict (with the command applied over the last period)
         f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
-        self._guard_hat = self._guard.update(meas.fuel_lpm, self.u_prev["fuel"])
-        self._guard_air_hat = self._guard_air.update(meas.air_kg_s, self.u_prev["air"])
+        self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
+        self._air_lo = self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])[0]
+        # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
+        # seen before the late reading shows it; only ever tightens the fuel select)
+        air_sel = min(meas.air_kg_s, self._air_lo)
         a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])
 
         # 3 demands and reference trajectories
@@ -438,7 +465,7 @@ class RigLoop:
 
         # 5 envelope on the fuel reference (measured air), 6-7 fuel command
         f_ref, _, acted = cross_limit(
-            env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, meas.air_kg_s, afr_min=self._r_min
+            env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, air_sel, afr_min=self._r_min
         )
         acted_all = [a for a in acted if a.startswith("env.fuel")]
         u_f_prev = self.u_prev["fuel"]
@@ -455,9 +482,12 @@ class RigLoop:
                 f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
             )
         self.corr = (corr_f, corr_a)
-        # air floor: from the larger of the measured fuel and the guard's estimate of the actual fuel (the
-        # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner)
-        f_floor = max(meas.fuel_lpm, self._guard_hat)
+        # air floor: from the larger of the measured fuel and the model's estimate of the actual fuel (the
+        # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner). Not the upper
+        # bound: a floor that moves with the bound's transient conservatism closed a loop air floor ->
+        # air bound -> fuel cap that limit-cycled (measured); the fuel cap above already holds the
+        # mixture over the whole plant range, the floor is the second line
+        f_floor = max(meas.fuel_lpm, self._fuel_bounds.nominal)
         _, a_ref, acted = cross_limit(
             env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=self._r_min
         )
@@ -478,10 +508,8 @@ class RigLoop:
         # second pass of the rich-command guard, now that the air command is known: the fuel over the next
         # period must stay within what the air *expected* over that period burns at afr_min
         if env.rich_cmd_guard and "fuel" not in manual:
-            a_next = min(meas.air_kg_s, self._guard_air_hat) + self._guard_air.next_delta(u_a)
-            cap2 = fuel_cmd_cap(
-                env, u_f_prev, self._guard_hat, a_next, self.cfg.fuel.model.gain, afr_min=self._r_min
-            )
+            a_next = self._air_bounds.next_lower(u_a)
+            cap2 = self._fuel_bounds.max_command(fuel_limit_lpm(env, a_next))
             lo_f = self.cfg.fuel.u_min_v  # as in the first pass: the slew limit never slows this cut
             if u_f > max(lo_f, cap2):
                 u_f = max(lo_f, cap2)
@@ -503,4 +531,9 @@ class RigLoop:
         comps["coord.dev_a_lead"] = dev_a_lead
         comps["env.fuel_sp"] = f_ref
         comps["env.air_sp"] = a_ref
+        comps["env.fuel_hi"] = self._fuel_hi
+        comps["env.fuel_nom"] = self._fuel_bounds.nominal
+        comps["env.air_lo"] = self._air_lo
+        comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
+        comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))

@@ -174,8 +174,21 @@ class ModelPredictor:
     float64 costs nothing measurable for years of operation at these magnitudes.
     """
 
-    def __init__(self, model: ModelConfig, dt: float, trend_gain: float = 0.0, trend_filter: float = 0.5):
+    def __init__(
+        self,
+        model: ModelConfig,
+        dt: float,
+        trend_gain: float = 0.0,
+        trend_filter: float = 0.5,
+        resid_tau_s: float = 0.0,
+    ):
         self.model = model
+        # robustness filter on the model error (filtered Smith predictor, Normey-Rico & Camacho): the
+        # residual y - y_m(k-d) reaches the prediction through a first-order low-pass of this time
+        # constant, so a dead-time or gain error of the model (and the flowmeter noise) is corrected
+        # slowly instead of being fed back at the loop's full bandwidth
+        self.resid_alpha = 1.0 if resid_tau_s <= 0 else 1.0 - math.exp(-dt / resid_tau_s)
+        self._resid_f = 0.0
         self.dt = dt
         self.d = int(round(model.delay_s / dt))
         self.Ad, self.Bd, self.C = discrete_model(model, dt)
@@ -203,6 +216,7 @@ class ModelPredictor:
         self._ym.clear()
         self._ym.extend([ym] * (self.d + 1))
         self._resid = y - ym
+        self._resid_f = self._resid
         self._started = True
         self._u_ss = u
 
@@ -225,7 +239,8 @@ class ModelPredictor:
         diff = resid - self._resid
         self._resid = resid
         self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
-        return ym_now + resid + self.trend_gain * self._trend * self.d
+        self._resid_f += self.resid_alpha * (resid - self._resid_f)
+        return ym_now + self._resid_f + self.trend_gain * self._trend * self.d
 
     def next_delta(self, u: float) -> float:
         """Model change of the output over the next period if u is applied now (y_hat(k+1) - y_hat(k))."""
@@ -248,9 +263,10 @@ def make_predictor(
     horizon: int,
     trend_gain: float,
     trend_filter: float,
+    resid_tau_s: float = 0.0,
 ) -> ArPredictor | ModelPredictor | NoPredictor:
     if kind == "model":
-        return ModelPredictor(model, dt, trend_gain, trend_filter)
+        return ModelPredictor(model, dt, trend_gain, trend_filter, resid_tau_s)
     if kind == "levinson":
         return ArPredictor(ar_coeffs, horizon)
     if kind == "none":
@@ -262,3 +278,173 @@ def dc_gain(a: tuple[float, ...] | np.ndarray) -> float:
     """Steady-state gain of the AR recursion: 1 / (1 + sum a_i); infinite at sum a_i = -1."""
     s = 1.0 + float(np.sum(a))
     return math.inf if s == 0 else 1.0 / s
+
+
+# ------------------------------------------------------------------------------- robust flow bounds
+class FlowBounds:
+    """Bounds on the *actual* flow of one channel now (and one period ahead), valid for every plant whose
+    gain lies in ``gain_factors`` x the model's gain and whose measurement dead time lies within
+    ``delay_margin_s`` of the model's, narrowed by what the record has shown; the lags are the model's
+    (they are shorter than one period).
+
+    The reading carries the dead time: y(k) = F(k - d). With m(k) the unit-gain model output driven by
+    the applied commands, each hypothesis (d, g) gives F(k) = y(k) + g (m(k) - m(k - d)). The bounds are
+    the extremes over the hypotheses *still consistent with the data*:
+
+    * one hypothesis per candidate dead time d (whole ticks). Each keeps an exponentially weighted
+      least-squares fit of the reading's increments on the model's increments d ticks earlier,
+      dy(k) = g_d dm(k - d) (increments: an offset or an input bias drops out), with its residual energy;
+    * a hypothesis whose residual energy exceeds the best one's by more than ``reject_ratio`` (and more
+      than the noise floor) is dropped; with enough excitation the gain of a kept hypothesis is narrowed
+      to g_d x (1 +- ``estimate_margin``), clipped to the prior range, else the prior range holds.
+
+    Once the commands have been still for the longest dead time all hypotheses meet the reading, so the
+    bounds cost nothing in steady state; at a start from rest (no record yet) they take the whole prior
+    range, which is exactly where a pump 1.5 x the model's gain ran rich with the nominal model's
+    estimate (AFR 10.9, measured). Decision (measured): with the prior range for ever, the hypotheses
+    that the data had already refuted (a 4 s dead time re-adding a step the reading already showed)
+    clipped the fuel law every few ticks and the fuel limit-cycled on the nominal plant.
+    A noise margin of ``noise_k`` sigma widens both bounds.
+    """
+
+    LAMBDA = 0.97  # forgetting factor of the fits (~33 ticks of memory)
+    MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
+
+    def __init__(
+        self,
+        model: ModelConfig,
+        dt: float,
+        gain_factors: tuple[float, float],
+        delay_margin_s: float,
+        noise_k: float = 2.0,
+        estimate_margin: float = 0.15,
+        reject_ratio: float = 4.0,
+    ) -> None:
+        unit = ModelConfig(
+            kind=model.kind, gain=1.0, time_constants_s=model.time_constants_s, delay_s=model.delay_s
+        )
+        self.Ad, self.Bd, self.C = discrete_model(unit, dt)
+        self.kind = model.kind
+        self.gain = model.gain
+        self.prior_lo = model.gain * gain_factors[0]
+        self.prior_hi = model.gain * gain_factors[1]
+        self.estimate_margin = estimate_margin
+        self.reject_ratio = reject_ratio
+        d = model.delay_s / dt
+        self.d_lo = max(0, int(math.floor((model.delay_s - delay_margin_s) / dt + 1e-9)))
+        self.d_hi = max(self.d_lo, int(math.ceil((model.delay_s + delay_margin_s) / dt - 1e-9)), int(round(d)))
+        self.d_nom = int(round(d))
+        self.margin = noise_k * model.noise_sigma
+        # residual energy a true hypothesis collects from the reading's noise alone (increments: 2 sigma^2)
+        self.noise_energy = 2.0 * max(model.noise_sigma, 1e-6) ** 2 / (1.0 - self.LAMBDA)
+        self.noise_floor = 9.0 * self.noise_energy  # 3 sigma
+        self.x = np.zeros(len(self.Bd))
+        self._m: deque[float] = deque(maxlen=self.d_hi + 2)
+        self._u_ss = 0.0
+        self._y_prev: float | None = None
+        n = self.d_hi - self.d_lo + 1
+        self._sxx = np.zeros(n)
+        self._sxy = np.zeros(n)
+        self._syy = np.zeros(n)
+        self.upper = self.lower = self.nominal = 0.0
+        self.kept: list[int] = list(range(self.d_lo, self.d_hi + 1))
+        self.g_ranges: list[tuple[float, float]] = [(self.prior_lo, self.prior_hi)] * n
+        # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
+        self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
+
+    def reset(self, y: float, u: float) -> None:
+        """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
+        kept: what the record showed of the plant stays true across a bumpless restart."""
+        self._u_ss = u if self.kind == "integrating" else 0.0
+        self.x = np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u)
+        self._m.clear()
+        self._m.extend([float(self.C @ self.x)] * (self.d_hi + 2))
+        self._y_prev = y
+        self.upper = y + self.margin
+        self.lower = y - self.margin
+        self.nominal = y
+
+    def update(self, y: float, u_prev: float) -> tuple[float, float]:
+        """The reading at tick k and the command applied over the last period -> (lower, upper) now."""
+        if not self._m:
+            self.reset(y, u_prev)
+        self.x = self.Ad @ self.x + self.Bd * (u_prev - self._u_ss)
+        self._m.append(float(self.C @ self.x))
+        m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
+        self._fit(y, m)
+        hi = lo = None
+        for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
+            if d not in self.kept:
+                continue
+            g_lo, g_hi = self.g_ranges[i]
+            delta = m[-1] - m[-1 - d]
+            up = g_hi * delta if delta > 0 else g_lo * delta
+            dn = g_lo * delta if delta > 0 else g_hi * delta
+            hi = up if hi is None else max(hi, up)
+            lo = dn if lo is None else min(lo, dn)
+        assert hi is not None and lo is not None  # the best hypothesis is always kept
+        self.upper = y + hi + self.margin
+        self.lower = y + lo - self.margin
+        self.nominal = y + self.gain * (m[-1] - m[-1 - self.d_nom])
+        return self.lower, self.upper
+
+    def _fit(self, y: float, m: list[float]) -> None:
+        y_prev, self._y_prev = self._y_prev, y
+        if y_prev is None:
+            return
+        dy = y - y_prev
+        lam = self.LAMBDA
+        for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
+            dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
+            self._sxx[i] = lam * self._sxx[i] + dm * dm
+            self._sxy[i] = lam * self._sxy[i] + dm * dy
+            self._syy[i] = lam * self._syy[i] + dy * dy
+        resid = np.empty(len(self._sxx))
+        gains = np.empty(len(self._sxx))
+        for i in range(len(self._sxx)):
+            g = self._sxy[i] / self._sxx[i] if self._sxx[i] > 1e-12 else self.gain
+            g = min(max(g, self.prior_lo), self.prior_hi)
+            gains[i] = g
+            resid[i] = max(0.0, self._syy[i] - 2.0 * g * self._sxy[i] + g * g * self._sxx[i])
+        best = float(resid.min())
+        limit = max(self.reject_ratio * best, best + self.noise_floor)
+        # enough excitation: the model's moves explain far more than the reading's noise could
+        excited = self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
+        kept, ranges = [], []
+        for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
+            if excited and resid[i] > limit:
+                ranges.append(self.g_ranges[i])
+                continue
+            kept.append(d)
+            if excited:
+                g = gains[i]
+                lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
+                hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
+                ranges.append((min(lo, hi), max(lo, hi)))
+            else:
+                ranges.append((self.prior_lo, self.prior_hi))
+        self.kept, self.g_ranges = kept, ranges
+        used = [ranges[d - self.d_lo] for d in kept]
+        self.g_lo = min(r[0] for r in used)
+        self.g_hi = max(r[1] for r in used)
+
+    def _next_delta(self, u: float) -> float:
+        now = float(self.C @ self.x)
+        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now
+
+    def next_upper(self, u: float) -> float:
+        delta = self._next_delta(u)
+        return self.upper + (self.g_hi * delta if delta > 0 else self.g_lo * delta)
+
+    def next_lower(self, u: float) -> float:
+        delta = self._next_delta(u)
+        return self.lower + (self.g_lo * delta if delta > 0 else self.g_hi * delta)
+
+    def max_command(self, limit: float) -> float:
+        """Highest command whose flow one period ahead stays <= ``limit`` for every kept hypothesis (a
+        rising move is taken at the highest gain; if the present move alone overshoots, the command that
+        stops it soonest)."""
+        c0 = self._next_delta(self._u_ss)  # the model's move with u = u_ss (0 V for the lag channel)
+        c1 = float(self.C @ self.Bd)
+        room = limit - self.upper
+        return ((room / self.g_hi if room >= 0 else room / self.g_lo) - c0) / c1 + self._u_ss

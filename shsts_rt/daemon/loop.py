@@ -43,7 +43,7 @@ from typing import Any
 
 from ..clock import Clock
 from ..control.api import ControlOutput, Measurements, RigController, Setpoints
-from ..control.limits import fuel_cmd_cap
+from ..control.limits import fuel_limit_lpm
 from ..io.port import PlcPort, PlcRefused, PortError
 from ..registers import (
     CMD_REMOTE_ENABLE,
@@ -715,20 +715,19 @@ class ControlLoop:
         Air: 0 V. The servo-valve cylinder integrates its input (eq 11), so a held non-zero *voltage* keeps
         the valve opening or closing; 0 V is what holds the valve *position* (the PLC's own fallback).
         Fuel: the last command, but never above what the last GOOD measured air can burn at the envelope's
-        afr_min: the controller's own cross-limit (``control/limits.py:fuel_cmd_cap``), with the fuel
-        flow of the held command estimated with the static gain (``quality.fuel_model_gain_lpm_per_v``),
-        i.e. cap = (air / afr_min) / gain in flow terms. Clamped to the register range and never below
+        afr_min, with the fuel flow of the held command estimated with the highest static gain the
+        envelope allows for (``control.fuel.model.gain`` x ``control.envelope.fuel_gain_factors[1]``),
+        i.e. cap = (air / afr_min) / gain_hi in flow terms. Clamped to the register range and never below
         the safe fuel command."""
         assert self.cmd is not None
         fuel, _ = self.cmd
         air = 0.0
         env = getattr(self.cfg.control, "envelope", None)
-        gain = self.cfg.quality.fuel_model_gain_lpm_per_v
         air_good = self._last_good.get("air")
         if env is not None and air_good is not None:
-            # the fuel flow the held command gives (static gain); not the fuel reading, which is often
-            # the suspect input in a hold
-            cap = fuel_cmd_cap(env, fuel, gain * fuel, air_good, gain)
+            # the fuel flow the held command gives (static gain, its upper bound); not the fuel reading,
+            # which is often the suspect input in a hold
+            cap = fuel_limit_lpm(env, air_good) / (self.cfg.control.fuel.model.gain * env.fuel_gain_factors[1])
             if fuel > cap:
                 fuel = max(cap, self.cfg.fallback.safe_fuel_cmd_v)
                 limited.append("hold_fuel_rich")
