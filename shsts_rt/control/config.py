@@ -92,12 +92,13 @@ class PredictorConfig:
     EWMA factor of that trend (0..1, larger is smoother).
     """
 
-    kind: Literal["model", "levinson", "none"] = "model"
+    kind: Literal["model", "kalman", "levinson", "none"] = "model"
     ar_coeffs: tuple[float, ...] = PAPER_FUEL_AR
     ar_horizon: int = field(default=5, metadata=rng(ge=1, le=50))
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.5, metadata=rng(ge=0, lt=1))
     resid_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))
+    dist_sigma: float = field(default=0.01, metadata=rng(gt=0, le=10))  # kalman: input disturbance, V/tick
 
     def check(self) -> list[tuple[str, str]]:
         if not 1 <= len(self.ar_coeffs) <= 32:
@@ -119,7 +120,7 @@ class AirPredictorConfig(PredictorConfig):
     trend_filter: float = field(default=0.6, metadata=rng(ge=0, lt=1))
     # air delay 2 s against the model's 1 s overshot 30 % unfiltered; 4 s also halves the air reading's
     # noise that reached the fuel through the coordinator
-    resid_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
+    resid_tau_s: float = field(default=1.0, metadata=rng(ge=0, le=600))
 
 
 # ------------------------------------------------------------------------------------------- RBF-SMC
@@ -235,9 +236,9 @@ class CoordinatorConfig:
     dki_air: float = field(default=0.01, metadata=rng(ge=0))  # paper: air Delta-K_I on (-0.01, 0.01)
     e_range: float = field(default=0.1, metadata=rng(gt=0))  # e_sync that maps to E = 1
     ec_range: float = field(default=0.05, metadata=rng(gt=0))  # per second, maps to EC = 1
-    # relative deviation not followed: 0.4 % (was 0) keeps the air reading's noise out of the fuel (actual
-    # fuel sigma 0.0045 -> 0.0015 L/min at the default noise; the PI baseline's is 0.0012)
-    deadband: float = field(default=0.004, metadata=rng(ge=0, le=0.5))
+    deadband: float = field(default=0.0, metadata=rng(ge=0, le=0.5))  # relative deviation not followed
+    # ... and at least this many of the air reading's estimated relative noise sigmas (coupling._db)
+    deadband_sigmas: float = field(default=4.0, metadata=rng(ge=0, le=20))
     follow_filter: float = field(default=0.0, metadata=rng(ge=0, lt=1))  # EWMA factor on the followed air dev
     hold_after_change_s: float = field(
         default=20.0, metadata=rng(ge=0, le=3600)

@@ -33,6 +33,7 @@ cross-limiting selects govern the ratio ("air leads on increase, fuel leads on d
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Literal, Protocol
 
 import numpy as np
@@ -41,10 +42,19 @@ from .api import ControlOutput, InputError, Measurements, Setpoints, require_fin
 from .config import ChannelConfig, ControlConfig
 from .coupling import FuzzyPiCoordinator
 from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
-from .predictor import ArPredictor, FlowBounds, ModelPredictor, NoPredictor, discrete_model, make_predictor
+from .predictor import (
+    ArPredictor,
+    FlowBounds,
+    KalmanPredictor,
+    ModelPredictor,
+    NoPredictor,
+    discrete_model,
+    make_predictor,
+)
 from .rbf_smc import RbfSlidingMode
 
 MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
+RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
 
 
@@ -52,7 +62,7 @@ class ChannelLaw(Protocol):
     """What RigLoop needs from a channel (NsmpcChannel, baselines.PiChannel)."""
 
     traj: ReferenceTrajectory
-    predictor: ArPredictor | ModelPredictor | NoPredictor
+    predictor: ArPredictor | ModelPredictor | NoPredictor | KalmanPredictor
 
     def reset(self, y: float, u: float, sp: float) -> None: ...
     def predict(self, y: float, u_prev: float) -> float: ...
@@ -100,7 +110,15 @@ class PredictedChannel:
         self.cfg = cfg
         p = cfg.predictor
         self.predictor = make_predictor(
-            predictor, cfg.model, dt, p.ar_coeffs, p.ar_horizon, p.trend_gain, p.trend_filter, p.resid_tau_s
+            predictor,
+            cfg.model,
+            dt,
+            p.ar_coeffs,
+            p.ar_horizon,
+            p.trend_gain,
+            p.trend_filter,
+            p.resid_tau_s,
+            p.dist_sigma,
         )
         self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0
@@ -186,6 +204,9 @@ class RigLoop:
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
+        self._resid_hist: deque[float] = deque(maxlen=3)
+        self._air_var = 0.0
+        self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
         self._shift_model = {
             ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
         }
@@ -242,6 +263,34 @@ class RigLoop:
     def _reset_shift_models(self) -> None:
         self._shift_x = {ch: np.zeros(len(m[1])) for ch, m in self._shift_model.items()}
         self._realised = {"fuel": 0.0, "air": 0.0}  # flow moved by the coordination feed-forward so far
+
+    NOISE_FILTER = 0.97  # EWMA factor of the air estimate's noise (about 30 ticks)
+
+    def _track_air_noise(self, a_hat_prev: float) -> None:
+        """Estimate the air reading's noise sigma from the model residual's second differences
+        (r(k) - 2 r(k-1) + r(k-2): an offset and a ramp, i.e. an input disturbance on the integrating
+        channel, drop out; white noise gives 6 sigma^2), smoothed over ~30 ticks."""
+        pred = self.air.predictor
+        if not isinstance(pred, ModelPredictor):
+            return
+        r = pred.components()["resid"]
+        hist = self._resid_hist
+        hist.append(r)
+        if len(hist) == 3:
+            d2 = hist[2] - 2.0 * hist[1] + hist[0]
+            self._air_var = self.NOISE_FILTER * self._air_var + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
+            self._air_noise = math.sqrt(self._air_var)
+
+    def _adapt_delays(self) -> None:
+        """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has
+        rejected every candidate but one (FlowBounds: a fit of the reading's increments on the model's,
+        per candidate dead time), that one. Decision, measured: an air reading 2 s late against the
+        model's 1 s overshot the air 10-30 % and a 4 s fuel dead time against 3 s overshot the fuel
+        whatever the filter; the record tells the dead time within a few moves."""
+        for ch, bounds in (("fuel", self._fuel_bounds), ("air", self._air_bounds)):
+            pred = getattr(self, ch).predictor
+            if isinstance(pred, ModelPredictor) and bounds.excited and len(bounds.kept) == 1:
+                pred.set_delay(bounds.kept[0])
 
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
@@ -429,6 +478,8 @@ class RigLoop:
         f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
         self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
         self._air_lo = self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])[0]
+        self._adapt_delays()
+        self._track_air_noise(a_hat_prev=self.air.y_hat if hasattr(self.air, "y_hat") else meas.air_kg_s)
         # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
         # seen before the late reading shows it; only ever tightens the fuel select)
         air_sel = min(meas.air_kg_s, self._air_lo)
@@ -442,7 +493,12 @@ class RigLoop:
         # 4 coordinator (coordinated mode): e_sync, fuzzy gains, integral
         co = self.coordinator
         self.coord_on = self._coordinated(sp, fd, ad, dt) and not manual
-        self._r_min = self._transient_afr_min(sp, fd, ad)
+        # R_min tightens at once but relaxes at most RMIN_RELAX_PER_S: when a setpoint transient ends the
+        # selects open from the target ratio to afr_min as a ramp, not a step (decision, measured: the
+        # step of the fuel select, 1.5 % of the flow at Fig. 6's end of transient, kicked the fuel law
+        # to a 2.5 % overshoot of the step)
+        r_new = self._transient_afr_min(sp, fd, ad)
+        self._r_min = max(r_new, self._r_min - RMIN_RELAX_PER_S * dt) if self.initialised else r_new
         corr_f = corr_a = 0.0
         dev_a_lead = 0.0
         if co is not None and self.coord_on:
@@ -457,6 +513,7 @@ class RigLoop:
             if self._dev_prev is not None:
                 dev_a_lead = dev_a + self.cfg.coordinator.lead_s / dt * (dev_a - self._dev_prev[1])
             self._dev_prev = (dev_f, dev_a)
+            co.set_noise(self._air_noise / ar)
             co.begin(f_hat / fr - 1.0, a_hat / ar - 1.0 + dev_a_lead - dev_a, dt, freeze=self._env_acted)
             corr_f = co.fuel_correction(dev_a_lead, (f_hat - self._realised["fuel"]) / fr - 1.0)
         elif co is not None:
@@ -535,5 +592,9 @@ class RigLoop:
         comps["env.fuel_nom"] = self._fuel_bounds.nominal
         comps["env.air_lo"] = self._air_lo
         comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
+        comps["coord.air_noise"] = self._air_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
+        comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
+        comps["fuel.d"] = float(getattr(fuel.predictor, "d", 0))
+        comps["air.d"] = float(getattr(air.predictor, "d", 0))
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))

@@ -164,6 +164,9 @@ def discrete_model(model: ModelConfig, dt: float) -> tuple[np.ndarray, np.ndarra
     return E[:n, :n], E[:n, n], C
 
 
+MAX_DELAY_ADAPT = 4  # ticks beyond the configured dead time the model predictor keeps history for
+
+
 class ModelPredictor:
     """Smith/ARX-style predictor: y_hat(k) = y(k) + y_m(k) - y_m(k-d) + g * trend * d.
 
@@ -195,7 +198,8 @@ class ModelPredictor:
         self.trend_gain = trend_gain
         self.trend_filter = trend_filter
         self.x = np.zeros(len(self.Bd))
-        self._ym: deque[float] = deque(maxlen=self.d + 1)
+        self.d_max = self.d + MAX_DELAY_ADAPT
+        self._ym: deque[float] = deque(maxlen=self.d_max + 1)
         self._resid = 0.0
         self._trend = 0.0
         self._started = False
@@ -214,7 +218,7 @@ class ModelPredictor:
             self.x = np.full(n, u)
         ym = float(self.C @ self.x)
         self._ym.clear()
-        self._ym.extend([ym] * (self.d + 1))
+        self._ym.extend([ym] * (self.d_max + 1))
         self._resid = y - ym
         self._resid_f = self._resid
         self._started = True
@@ -235,12 +239,17 @@ class ModelPredictor:
         self.x = self.Ad @ self.x + self.Bd * u_in
         ym_now = float(self.C @ self.x)
         self._ym.append(ym_now)
-        resid = y - self._ym[0]  # y(k) - y_m(k-d)
+        resid = y - self._ym[-1 - self.d]  # y(k) - y_m(k-d)
         diff = resid - self._resid
         self._resid = resid
         self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
         self._resid_f += self.resid_alpha * (resid - self._resid_f)
         return ym_now + self._resid_f + self.trend_gain * self._trend * self.d
+
+    def set_delay(self, d: int) -> None:
+        """Use a dead time of d ticks from now on (the rig loop's dead-time estimate, FlowBounds); the
+        model history is kept long enough for any d up to the configured one + MAX_DELAY_ADAPT."""
+        self.d = max(0, min(int(d), self.d_max))
 
     def next_delta(self, u: float) -> float:
         """Model change of the output over the next period if u is applied now (y_hat(k+1) - y_hat(k))."""
@@ -255,6 +264,100 @@ class ModelPredictor:
         return {"resid": self._resid, "trend": self._trend}
 
 
+class KalmanPredictor:
+    """Steady-state Kalman filter on the delay-augmented channel model with an input-disturbance state:
+    the estimate of the undelayed flow now, from the late reading and the applied commands.
+
+    State X = [model states (ModelConfig's lag chain, then the integrator or the output), b, z_1 .. z_d]
+    with b an input disturbance (random walk, V) added to the command and z_i(k) = y_m(k - i) the delay
+    chain, so the reading is y(k) = z_d(k) + v. The process noise is ``dist_sigma`` (V per tick) on b and
+    the measurement noise the model's ``noise_sigma``; the gain comes from the discrete Riccati equation
+    (scipy.linalg.solve_discrete_are), computed once.
+
+    Why (decision, measured with the robustness scenarios): the residual-plus-trend predictor passed the
+    air reading's noise through the trend extrapolation (times d) into the coordinator and on into the
+    fuel; the filter weighs the reading against the model by the noise it actually has, and its bias
+    state rejects an input disturbance (Fig. 7's +0.1 V) without that amplification. ``d``: as the
+    model predictor (round(delay_s / dt)).
+    """
+
+    def __init__(self, model: ModelConfig, dt: float, dist_sigma: float) -> None:
+        from scipy.linalg import solve_discrete_are
+
+        self.model = model
+        self.d = d = int(round(model.delay_s / dt))
+        Ad, Bd, C = discrete_model(model, dt)
+        n = len(Bd)
+        N = n + 1 + d
+        A = np.zeros((N, N))
+        A[:n, :n] = Ad
+        A[:n, n] = Bd  # b enters with the command
+        A[n, n] = 1.0
+        B = np.zeros(N)
+        B[:n] = Bd
+        if d > 0:
+            A[n + 1, :n] = C  # z_1(k+1) = y_m(k)
+            for i in range(1, d):
+                A[n + 1 + i, n + i] = 1.0
+        Cm = np.zeros(N)
+        if d > 0:
+            Cm[N - 1] = 1.0
+        else:
+            Cm[:n] = C
+        self.A, self.B, self.Cm, self.Cy = A, B, Cm, np.concatenate([C, np.zeros(1 + d)])
+        self.n = n
+        q = np.zeros((N, N))
+        q[n, n] = max(dist_sigma, 1e-9) ** 2
+        # a little process noise on the model states keeps the filter from trusting the model for ever
+        for i in range(n):
+            q[i, i] = (1e-3 * max(dist_sigma, 1e-9)) ** 2
+        r = np.array([[max(model.noise_sigma, 1e-6) ** 2]])
+        P = solve_discrete_are(A.T, Cm.reshape(-1, 1), q, r)
+        S = float(Cm @ P @ Cm) + float(r[0, 0])
+        self.K = (P @ Cm) / S
+        self.X = np.zeros(N)
+        self._started = False
+        self._innov = 0.0
+
+    def reset(self, y: float, u: float = 0.0) -> None:
+        """At rest with reading y under command u: for the integrating channel u balances an input
+        disturbance (b = -u, the flow still); for a lag channel the reading's offset from the model is an
+        input bias (b = y / gain - u)."""
+        m = self.model
+        n = self.n
+        X = np.zeros(len(self.X))
+        if m.kind == "integrating":
+            X[:n] = 0.0
+            X[n - 1] = y
+            X[n] = -u
+        else:
+            b = y / m.gain - u
+            X[:n] = u + b
+            X[n] = b
+        X[n + 1 :] = y
+        self.X = X
+        self._started = True
+        self._innov = 0.0
+
+    def update(self, y: float, u_prev: float) -> float:
+        if not self._started:
+            self.reset(y, u_prev)
+        X = self.A @ self.X + self.B * u_prev
+        self._innov = y - float(self.Cm @ X)
+        self.X = X + self.K * self._innov
+        return float(self.Cy @ self.X)
+
+    def next_delta(self, u: float) -> float:
+        return float(self.Cy @ (self.A @ self.X + self.B * u)) - float(self.Cy @ self.X)
+
+    @property
+    def bias(self) -> float:
+        return float(self.X[self.n])
+
+    def components(self) -> dict[str, float]:
+        return {"resid": self._innov, "trend": self.bias}
+
+
 def make_predictor(
     kind: str,
     model: ModelConfig,
@@ -264,14 +367,17 @@ def make_predictor(
     trend_gain: float,
     trend_filter: float,
     resid_tau_s: float = 0.0,
-) -> ArPredictor | ModelPredictor | NoPredictor:
+    dist_sigma: float = 0.01,
+) -> ArPredictor | ModelPredictor | NoPredictor | KalmanPredictor:
     if kind == "model":
         return ModelPredictor(model, dt, trend_gain, trend_filter, resid_tau_s)
+    if kind == "kalman":
+        return KalmanPredictor(model, dt, dist_sigma)
     if kind == "levinson":
         return ArPredictor(ar_coeffs, horizon)
     if kind == "none":
         return NoPredictor()
-    raise ValueError(f"unknown predictor kind {kind!r} (choices: model, levinson, none)")
+    raise ValueError(f"unknown predictor kind {kind!r} (choices: model, kalman, levinson, none)")
 
 
 def dc_gain(a: tuple[float, ...] | np.ndarray) -> float:
@@ -308,6 +414,7 @@ class FlowBounds:
     """
 
     LAMBDA = 0.97  # forgetting factor of the fits (~33 ticks of memory)
+    BIAS_FILTER = 0.6  # EWMA factor of the integrating channel's unexplained rate (as the predictor's trend)
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
 
     def __init__(
@@ -342,12 +449,15 @@ class FlowBounds:
         self._m: deque[float] = deque(maxlen=self.d_hi + 2)
         self._u_ss = 0.0
         self._y_prev: float | None = None
+        self._bias_rate = 0.0
         n = self.d_hi - self.d_lo + 1
         self._sxx = np.zeros(n)
         self._sxy = np.zeros(n)
         self._syy = np.zeros(n)
         self.upper = self.lower = self.nominal = 0.0
         self.kept: list[int] = list(range(self.d_lo, self.d_hi + 1))
+        self.excited = False
+        self.best_delay = self.d_nom
         self.g_ranges: list[tuple[float, float]] = [(self.prior_lo, self.prior_hi)] * n
         # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
         self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
@@ -360,6 +470,7 @@ class FlowBounds:
         self._m.clear()
         self._m.extend([float(self.C @ self.x)] * (self.d_hi + 2))
         self._y_prev = y
+        self._bias_rate = 0.0  # at rest: u holds the flow still
         self.upper = y + self.margin
         self.lower = y - self.margin
         self.nominal = y
@@ -377,7 +488,9 @@ class FlowBounds:
             if d not in self.kept:
                 continue
             g_lo, g_hi = self.g_ranges[i]
-            delta = m[-1] - m[-1 - d]
+            # integrating channel: an input disturbance moves the flow at the rate the reading shows
+            # beyond the model's increments; it goes on over the d ticks the reading has not shown yet
+            delta = m[-1] - m[-1 - d] + self._bias_rate * d
             up = g_hi * delta if delta > 0 else g_lo * delta
             dn = g_lo * delta if delta > 0 else g_hi * delta
             hi = up if hi is None else max(hi, up)
@@ -393,6 +506,10 @@ class FlowBounds:
         if y_prev is None:
             return
         dy = y - y_prev
+        if self.kind == "integrating":
+            # unexplained increment (model units per tick): the input disturbance's rate, smoothed
+            unexplained = dy / self.gain - (m[-1 - self.d_nom] - m[-2 - self.d_nom])
+            self._bias_rate = self.BIAS_FILTER * self._bias_rate + (1.0 - self.BIAS_FILTER) * unexplained
         lam = self.LAMBDA
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
@@ -424,13 +541,15 @@ class FlowBounds:
             else:
                 ranges.append((self.prior_lo, self.prior_hi))
         self.kept, self.g_ranges = kept, ranges
+        self.excited = excited
+        self.best_delay = self.d_lo + int(np.argmin(resid))
         used = [ranges[d - self.d_lo] for d in kept]
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
 
     def _next_delta(self, u: float) -> float:
         now = float(self.C @ self.x)
-        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now
+        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now + self._bias_rate
 
     def next_upper(self, u: float) -> float:
         delta = self._next_delta(u)
