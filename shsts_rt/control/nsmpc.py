@@ -204,6 +204,7 @@ class RigLoop:
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
+        self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
         self._resid_hist: deque[float] = deque(maxlen=3)
         self._air_var = 0.0
         self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
@@ -291,6 +292,13 @@ class RigLoop:
             pred = getattr(self, ch).predictor
             if isinstance(pred, ModelPredictor) and bounds.excited and len(bounds.kept) == 1:
                 pred.set_delay(bounds.kept[0])
+            # the lag channel's gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded,
+            # 2.0 unloaded); the feed-forward's static inverse uses the same estimate
+            g = bounds.gain_estimate()
+            if g is not None and bounds.kind == "lag":
+                self._gain_est[ch] = g
+                if isinstance(pred, ModelPredictor):
+                    pred.set_gain(g)
 
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
@@ -399,6 +407,19 @@ class RigLoop:
             # a cut the rich-command guard asks for is never slowed by the slew limit (fuel leads on a
             # decrease): the lower slew bound yields to the cap
             lo = min(lo, cap_hi)
+        if ch == "air" and env.rich_cmd_guard and "fuel" not in manual:
+            # the air's side of the same guard: the air may not fall faster than the fuel (its upper bound
+            # one period ahead, after this tick's fuel command) allows at afr_min ("fuel leads on a
+            # decrease", on the commands). Decision, measured: without it the air law's rejection of
+            # Fig. 7's upset drove the air's lower bound below the setpoint and the fuel guard then had
+            # to cut the fuel the coordinator had just raised (ratio error 21 % lean against the 4 %
+            # floor); with it the air comes down only as fast as the fuel can follow
+            f_next = self._fuel_bounds.next_upper(self.u_prev["fuel"])
+            need = lpm_to_kg_s(max(f_next, 0.0), env.fuel_density_kg_per_l) * env.afr_min
+            floor = self._air_bounds.min_command(need)
+            if floor > lo:
+                lo = min(floor, hi)
+                limited.append("env.air_cmd")
         if ch in manual:
             u = float(manual[ch])
             self.ff[ch] = 0.0
@@ -408,7 +429,7 @@ class RigLoop:
             ff = 0.0
             law_ref = ref
             if self.feedforward and ccfg.model.kind == "lag":
-                ff = (ref - base_ref) / ccfg.model.gain  # static inverse of the coordinator/envelope shift
+                ff = (ref - base_ref) / self._gain_est[ch]  # static inverse of the coordinator/envelope shift
                 if self._base_prev[ch] is not None and base_ref != self._base_prev[ch]:
                     # The operator's demand moved (a setpoint step): the envelope's shift ref - base_ref
                     # jumps by -delta(base_ref) with no change of the limit itself. Fed forward, that jump
@@ -448,7 +469,7 @@ class RigLoop:
             ff_coord = ff - (
                 rate_ref / ccfg.model.gain
                 if ccfg.model.kind == "integrating"
-                else (ref - base_ref - coord_shift) / ccfg.model.gain
+                else (ref - base_ref - coord_shift) / self._gain_est[ch]
             )
             Ad, Bd, C = self._shift_model[ch]
             self._shift_x[ch] = Ad @ self._shift_x[ch] + Bd * ff_coord

@@ -204,6 +204,7 @@ class ModelPredictor:
         self._trend = 0.0
         self._started = False
         self._u_ss = 0.0
+        self._gain_factor = 1.0
 
     def steady_state(self, y: float, u: float) -> None:
         """Model at rest with output y under constant input u. Lag: the states settle at u and the
@@ -245,6 +246,27 @@ class ModelPredictor:
         self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
         self._resid_f += self.resid_alpha * (resid - self._resid_f)
         return ym_now + self._resid_f + self.trend_gain * self._trend * self.d
+
+    @property
+    def gain(self) -> float:
+        return self.model.gain * self._gain_factor
+
+    def set_gain(self, g: float) -> None:
+        """Lag channel: use static gain g from now on (the rig loop's estimate, FlowBounds). The model
+        history is rescaled and the residual shifted with it, so the prediction moves only by what the
+        new gain says about the moves still inside the dead time (no bump)."""
+        if self.model.kind != "lag" or not g > 0:
+            return
+        f = g / self.gain
+        if abs(f - 1.0) < 1e-9:
+            return
+        old_d = self._ym[-1 - self.d]
+        self._ym = deque((v * f for v in self._ym), maxlen=self._ym.maxlen)
+        self.C = self.C * f
+        shift = old_d - self._ym[-1 - self.d]
+        self._resid += shift
+        self._resid_f += shift
+        self._gain_factor *= f
 
     def set_delay(self, d: int) -> None:
         """Use a dead time of d ticks from now on (the rig loop's dead-time estimate, FlowBounds); the
@@ -414,8 +436,11 @@ class FlowBounds:
     """
 
     LAMBDA = 0.97  # forgetting factor of the fits (~33 ticks of memory)
+    REL_MARGIN = 0.005  # relative widening of both bounds: lag and noise-level errors of the model
+    BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     BIAS_FILTER = 0.6  # EWMA factor of the integrating channel's unexplained rate (as the predictor's trend)
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
+    MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
 
     def __init__(
         self,
@@ -449,8 +474,11 @@ class FlowBounds:
         self._m: deque[float] = deque(maxlen=self.d_hi + 2)
         self._u_ss = 0.0
         self._y_prev: float | None = None
-        self._bias_rate = 0.0
+        self._bias_lo = self._bias_hi = 0.0
         n = self.d_hi - self.d_lo + 1
+        self._bias_rates = np.zeros(n)
+        self._n_info = 0.0
+        self._g_static: float | None = None
         self._sxx = np.zeros(n)
         self._sxy = np.zeros(n)
         self._syy = np.zeros(n)
@@ -470,7 +498,8 @@ class FlowBounds:
         self._m.clear()
         self._m.extend([float(self.C @ self.x)] * (self.d_hi + 2))
         self._y_prev = y
-        self._bias_rate = 0.0  # at rest: u holds the flow still
+        self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
+        self._bias_rates = np.zeros(len(self._bias_rates))
         self.upper = y + self.margin
         self.lower = y - self.margin
         self.nominal = y
@@ -488,16 +517,22 @@ class FlowBounds:
             if d not in self.kept:
                 continue
             g_lo, g_hi = self.g_ranges[i]
-            # integrating channel: an input disturbance moves the flow at the rate the reading shows
-            # beyond the model's increments; it goes on over the d ticks the reading has not shown yet
-            delta = m[-1] - m[-1 - d] + self._bias_rate * d
+            delta = m[-1] - m[-1 - d]
             up = g_hi * delta if delta > 0 else g_lo * delta
             dn = g_lo * delta if delta > 0 else g_hi * delta
+            # integrating channel: an input disturbance moves the flow at the rate the reading shows
+            # beyond the model's increments, and goes on over the d ticks the reading has not shown yet.
+            # (the rate is what the hypothesis' gain range cannot explain, so a gain error is not
+            # counted twice)
+            b = self._bias_rates[i] * d
+            up += b
+            dn += b
             hi = up if hi is None else max(hi, up)
             lo = dn if lo is None else min(lo, dn)
         assert hi is not None and lo is not None  # the best hypothesis is always kept
-        self.upper = y + hi + self.margin
-        self.lower = y + lo - self.margin
+        margin = self.margin + self.REL_MARGIN * abs(y)
+        self.upper = y + hi + margin
+        self.lower = y + lo - margin
         self.nominal = y + self.gain * (m[-1] - m[-1 - self.d_nom])
         return self.lower, self.upper
 
@@ -507,9 +542,26 @@ class FlowBounds:
             return
         dy = y - y_prev
         if self.kind == "integrating":
-            # unexplained increment (model units per tick): the input disturbance's rate, smoothed
-            unexplained = dy / self.gain - (m[-1 - self.d_nom] - m[-2 - self.d_nom])
-            self._bias_rate = self.BIAS_FILTER * self._bias_rate + (1.0 - self.BIAS_FILTER) * unexplained
+            # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
+            # rate if that dead time is the true one (under a wrong one it is the timing error, which is
+            # why each hypothesis keeps its own: the bounds take the extremes over them), smoothed
+            sigma = max(self.margin / 2.0, 1e-9)
+            for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
+                dm = m[-1 - d] - m[-2 - d]
+                g_a, g_b = self.g_ranges[i]
+                if (g_b - g_a) * abs(dm) <= 3.0 * sigma:
+                    # the model barely moved: the reading's increment is the disturbance's, whatever the
+                    # gain (identifiable), learnt at the predictor's trend rate
+                    target, a = dy - 0.5 * (g_a + g_b) * dm, self.BIAS_FILTER
+                else:
+                    # the model moved: only what no gain of the range explains is surely disturbance;
+                    # the estimate follows that slowly (a disturbance persists over a few seconds)
+                    lo_i, hi_i = sorted((g_a * dm, g_b * dm))
+                    target, a = dy - min(max(dy, lo_i), hi_i), self.BIAS_HOLD
+                self._bias_rates[i] = a * self._bias_rates[i] + (1.0 - a) * target
+            kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
+            self._bias_lo = float(min(self._bias_rates[i] for i in kept))
+            self._bias_hi = float(max(self._bias_rates[i] for i in kept))
         lam = self.LAMBDA
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
@@ -525,10 +577,24 @@ class FlowBounds:
             resid[i] = max(0.0, self._syy[i] - 2.0 * g * self._sxy[i] + g * g * self._sxx[i])
         best = float(resid.min())
         limit = max(self.reject_ratio * best, best + self.noise_floor)
-        # enough excitation: the model's moves explain far more than the reading's noise could
-        excited = self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
+        # enough excitation: the model's moves explain far more than the reading's noise could, over
+        # several informative ticks (one big move fits anything); once trusted, the fits stay trusted
+        # (the plant does not change while the commands are still, and the sums decay together)
+        dm_nom = m[-1 - self.d_nom] - m[-2 - self.d_nom]
+        informative = self.gain**2 * dm_nom * dm_nom > 25.0 * max(self.margin / 2.0, 1e-6) ** 2
+        self._n_info = lam * self._n_info + (1.0 if informative else 0.0)
+        excited = self.excited or (
+            self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
+            and self._n_info >= self.MIN_INFORMATIVE
+        )
+        static = self._static_gain(y, m)
         kept, ranges = [], []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
+            if static is not None and not excited:
+                # still commands: every hypothesis agrees on the static gain y / m (lag channel)
+                lo = max(self.prior_lo, static * (1.0 - self.estimate_margin))
+                hi = min(self.prior_hi, static * (1.0 + self.estimate_margin))
+                self.g_ranges[i] = (min(lo, hi), max(lo, hi))
             if excited and resid[i] > limit:
                 ranges.append(self.g_ranges[i])
                 continue
@@ -539,7 +605,7 @@ class FlowBounds:
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
                 ranges.append((min(lo, hi), max(lo, hi)))
             else:
-                ranges.append((self.prior_lo, self.prior_hi))
+                ranges.append(self.g_ranges[i])
         self.kept, self.g_ranges = kept, ranges
         self.excited = excited
         self.best_delay = self.d_lo + int(np.argmin(resid))
@@ -547,17 +613,55 @@ class FlowBounds:
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
 
+    def gain_estimate(self) -> float | None:
+        """The plant's gain as the record shows it (the best hypothesis' fit once trusted, else the lag
+        channel's static gain), or None while it shows nothing."""
+        if self.excited:
+            i = self.best_delay - self.d_lo
+            lo, hi = self.g_ranges[i]
+            return 0.5 * (lo + hi) if hi > lo else lo
+        return self._g_static
+
+    def min_command(self, need: float) -> float:
+        """Lowest command whose flow one period ahead stays >= ``need`` for every kept hypothesis (a
+        falling move taken at the highest gain)."""
+        c0 = self._next_delta(self._u_ss)
+        c1 = float(self.C @ self.Bd)
+        room = need - self.lower - self._bias_lo
+        if c1 <= 0:
+            return -math.inf
+        return ((room / self.g_hi if room <= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
+
+    STILL_TICKS = 2  # still commands this many ticks beyond the longest dead time: a static-gain sample
+    MIN_LEVEL = 0.3  # model output (V-equivalent) below which a static-gain sample is too noisy
+
+    def _static_gain(self, y: float, m: list[float]) -> float | None:
+        """Lag channel with still commands: the reading is the steady flow of the present model output,
+        so y / m is the static gain (an input offset such as Fig. 5's 0.1 V shows up as ~3 % of it,
+        inside the margin). Smoothed; None while there is no sample. A scenario that starts settled (Figs
+        5-8) thereby knows its gain within a few ticks; before, the prior range (1.5 x) clipped every
+        coordination move of the fuel (measured: Fig. 7's ratio error 41 % against its 4 % floor)."""
+        if self.kind != "lag":
+            return None
+        hist = list(self._m)[-(self.STILL_TICKS + 1) :] + [m[-1]]
+        level = m[-1]
+        if level >= self.MIN_LEVEL and max(m) - min(m) <= 0.01 * level + 1e-3 and len(hist) > 1:
+            g = y / level
+            if 0.5 * self.prior_lo <= g <= 2.0 * self.prior_hi:
+                self._g_static = g if self._g_static is None else self._g_static + 0.3 * (g - self._g_static)
+        return self._g_static
+
     def _next_delta(self, u: float) -> float:
         now = float(self.C @ self.x)
-        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now + self._bias_rate
+        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now
 
     def next_upper(self, u: float) -> float:
         delta = self._next_delta(u)
-        return self.upper + (self.g_hi * delta if delta > 0 else self.g_lo * delta)
+        return self.upper + (self.g_hi * delta if delta > 0 else self.g_lo * delta) + self._bias_hi
 
     def next_lower(self, u: float) -> float:
         delta = self._next_delta(u)
-        return self.lower + (self.g_lo * delta if delta > 0 else self.g_hi * delta)
+        return self.lower + (self.g_lo * delta if delta > 0 else self.g_hi * delta) + self._bias_lo
 
     def max_command(self, limit: float) -> float:
         """Highest command whose flow one period ahead stays <= ``limit`` for every kept hypothesis (a
@@ -565,5 +669,5 @@ class FlowBounds:
         stops it soonest)."""
         c0 = self._next_delta(self._u_ss)  # the model's move with u = u_ss (0 V for the lag channel)
         c1 = float(self.C @ self.Bd)
-        room = limit - self.upper
+        room = limit - self.upper - self._bias_hi
         return ((room / self.g_hi if room >= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
