@@ -395,6 +395,7 @@ class RigLoop:
         lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
         hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
         cap_hi = hi
+        air_floor = -math.inf
         if ch == "fuel" and env.rich_cmd_guard:
             # the highest command whose fuel flow one period ahead stays within what the air (its lower
             # bound now) burns at R_min, for every plant of the envelope's ranges
@@ -416,10 +417,9 @@ class RigLoop:
             # floor); with it the air comes down only as fast as the fuel can follow
             f_next = self._fuel_bounds.next_upper(self.u_prev["fuel"])
             need = lpm_to_kg_s(max(f_next, 0.0), env.fuel_density_kg_per_l) * env.afr_min
-            floor = self._air_bounds.min_command(need)
-            if floor > lo:
-                lo = min(floor, hi)
-                limited.append("env.air_cmd")
+            air_floor = self._air_bounds.min_command(need)
+            if air_floor > lo:
+                lo = min(air_floor, hi)
         if ch in manual:
             u = float(manual[ch])
             self.ff[ch] = 0.0
@@ -461,6 +461,7 @@ class RigLoop:
             elif u < lo:
                 limited.append(
                     "env.fuel_cmd" if lo == cap_hi < u_prev - ccfg.rate_v_per_s * dt
+                    else "env.air_cmd" if lo == air_floor
                     else f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range"
                 )
             u = clamp(u, lo, cap_hi)

@@ -533,7 +533,10 @@ class FlowBounds:
         margin = self.margin + self.REL_MARGIN * abs(y)
         self.upper = y + hi + margin
         self.lower = y + lo - margin
-        self.nominal = y + self.gain * (m[-1] - m[-1 - self.d_nom])
+        # the point estimate: the record's gain and dead time where it has shown them, else the model's
+        g = self.gain_estimate() or self.gain
+        d = self.kept[0] if self.excited and len(self.kept) == 1 else self.d_nom
+        self.nominal = y + g * (m[-1] - m[-1 - d])
         return self.lower, self.upper
 
     def _fit(self, y: float, m: list[float]) -> None:

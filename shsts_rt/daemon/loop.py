@@ -430,6 +430,7 @@ class ControlLoop:
             for ch in CHANNELS:
                 if reasons[ch]:
                     alarms[f"{ch}_bad"] = str(reasons[ch])
+            alarms.update(self.quality.advisories())  # model error: advisory, never a BAD input
             if status & STATUS_WATCHDOG_TRIPPED:
                 alarms["plc_watchdog_tripped"] = "PLC watchdog tripped: outputs forced safe by the PLC"
             if status & STATUS_LOCAL_MANUAL:

@@ -50,6 +50,11 @@ DRIFT_TICKS = 4
 # fuel residual alarm in safe at 0 V this long (more than the 3 s dead time + lags): re-learn if the
 # reading is at zero (see InputQuality._relearn_fuel)
 RELEARN_TICKS = 10
+# commands within this band (V) over the residual's window count as still: a residual that moves then is a
+# sensor's doing, whatever the plant's gain and dead time
+STILL_CMD_V = 0.02
+# soft residual alarms on this many ticks (decaying by one per quiet tick): the model is wrong, say so
+MISMATCH_TICKS = 20
 DRIFT_STEP_FRACTION = 0.1
 
 
@@ -317,6 +322,23 @@ class InputQuality:
             return None
         return r_fuel
 
+    def advisories(self) -> dict[str, str]:
+        """Soft evidence (model error, not a sensor fault): advisory alarms, never a BAD input.
+        ``model_residual_<ch>`` while the residual is beyond its limit with moving commands;
+        ``model_mismatch_<ch>`` once that has persisted (MISMATCH_TICKS), with the hint to identify."""
+        out: dict[str, str] = {}
+        for ch, m in self.monitors.items():
+            if m.advisory is None:
+                continue
+            out[f"model_residual_{ch}"] = m.advisory
+            if m.soft_ticks >= MISMATCH_TICKS:
+                out[f"model_mismatch_{ch}"] = (
+                    f"{m.name} keeps departing from its channel model while the commands move (residual "
+                    f"{m.e:+.3g} {m.unit}): the rig's gain or dead time differs from the model; run "
+                    "`shsts-rt identify` and apply its model"
+                )
+        return out
+
     def residuals(self) -> dict[str, float]:
         """The monitors' present residuals and input biases (for the tick record)."""
         out: dict[str, float] = {}
@@ -417,6 +439,10 @@ class ResidualMonitor:
         self.e_prev = 0.0
         self.growing = 0
         self.alarm_ticks = 0
+        self.cmds: deque[float] = deque(maxlen=self.d + persist + 3)
+        self.was_still = False
+        self.soft_ticks = 0
+        self.advisory: str | None = None
 
     def _noise(self) -> str | None:
         """Variance check with hysteresis: raised when the RMS of the residual steps over the window
@@ -463,6 +489,10 @@ class ResidualMonitor:
         self.e_prev = 0.0
         self.growing = 0
         self.alarm = None
+        self.cmds.clear()
+        self.was_still = False
+        self.soft_ticks = 0
+        self.advisory = None
         self.started = True
 
     def _shift(self, de: float) -> None:
@@ -504,6 +534,15 @@ class ResidualMonitor:
         if adapt and self.prev_ok:
             self.steps.append(e - self.e)
         self.prev_ok = adapt
+        self.cmds.append(u)
+        still = self.commands_still()
+        if self.kind == "lag" and adapt and still and not self.was_still:
+            # the commands have just come to rest: whatever residual is left is the model's level error
+            # (a gain or lag error settles into a constant), learnt at once; from here on, any move of the
+            # residual with still commands is the sensor's (hard evidence)
+            self._shift(e)
+            e = 0.0
+        self.was_still = still
         self.e = e
         over = abs(e) > self.residual_max
         if adapt:  # a sample BAD for another reason (range, rate) neither counts nor resets persistence
@@ -529,10 +568,30 @@ class ResidualMonitor:
             )
         else:
             alarm = self._noise()
-        if adapt and alarm is None and not over:  # a residual beyond the limit is never learned
+        soft = alarm is not None and not still
+        if adapt and (alarm is None or soft) and (not over or soft):
+            # a residual beyond the limit is never learned while it is sensor evidence; model error (soft)
+            # is learned, so a rig that differs from its model settles into it instead of alarming for ever
             if self.kind == "integrating":
                 self._shift(self.gamma_l * e)
                 self.e = e - self.gamma_l * e
             self.b_u += self.gamma_b * e
         self.alarm = alarm
+        if soft:
+            # Soft evidence (decision, issue 11): the commands moved while the residual grew, so a gain or
+            # dead-time error of the model explains it as well as a sensor fault does. Advisory only: it
+            # never cuts fuel by itself. The same residual with still commands (the model's gain and dead
+            # time cannot matter then: any plant of the range gives a constant residual) stays hard.
+            self.soft_ticks += 1
+            self.advisory = alarm
+            return None
+        self.soft_ticks = max(0, self.soft_ticks - 1) if alarm is None else self.soft_ticks
+        if alarm is None and self.soft_ticks == 0:
+            self.advisory = None
         return alarm
+
+    def commands_still(self) -> bool:
+        """The applied commands did not move over the dead time, the lags and the persistence window."""
+        if len(self.cmds) < self.cmds.maxlen:  # type: ignore[operator]
+            return False
+        return max(self.cmds) - min(self.cmds) <= STILL_CMD_V
