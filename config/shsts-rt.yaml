@@ -24,15 +24,11 @@ quality:
   echo_lag_ticks: 2              # heartbeat_echo further behind: alarm (PLC not accepting writes)
   air_stuck_travel_kg_s: 0.01    # air: bit-identical readings while k' * sum|u + bias| * T (beyond the dead
                                  #   time) implies this much valve travel: BAD (frozen transmitter)
-  # residual monitor: each reading against a model of its channel driven by the applied commands.
-  # Model parameters from config/plant.yaml / `python -m shsts_rt.emulator.bench --summary`.
+  # residual monitor: each reading against the channel's one model (control.fuel.model, control.air.model)
+  # driven by the applied commands. A residual that grows while the commands move is model error (soft:
+  # advisory alarms model_residual_<ch> / model_mismatch_<ch>, never a fuel cut); one that moves while
+  # the commands are still is the sensor's (hard: hold -> safe).
   residual_check: true
-  fuel_model_gain_lpm_per_v: 1.553        # static gain of eq 1 (Table 2)
-  fuel_model_time_constants_s: [0.3628, 0.0094]
-  fuel_model_delay_s: 3.0                 # gear flowmeter dead time (eq 2)
-  air_model_gain_kg_s2_per_v: 0.261       # integrator k' (eq 11, choked flow)
-  air_model_time_constants_s: [0.5]       # servo lag
-  air_model_delay_s: 1.0
   fuel_residual_max_lpm: 0.3     # |residual| above this for residual_persist_ticks (3x at once): BAD
   air_residual_max_kg_s: 0.1
   residual_persist_ticks: 3

@@ -251,8 +251,11 @@ def _convert_dataclass(cls: Any, value: Any, path: str, problems: list[Problem])
     # by the file itself
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init and not f.metadata.get("internal")}
     start = len(problems)
+    moved: dict[str, str] = getattr(cls, "MOVED_KEYS", {})  # retired key -> where its value lives now
     for key in value:
-        if key not in fields:
+        if key in moved:
+            problems.append(Problem(_join(path, str(key)), f"this key has moved: set {moved[key]} instead"))
+        elif key not in fields:
             close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.75)
             hint = f" (did you mean {close[0]!r}?)" if close else f" (known keys: {', '.join(fields)})"
             problems.append(Problem(_join(path, str(key)), f"unknown key{hint}"))

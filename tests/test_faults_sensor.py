@@ -123,10 +123,10 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     # fuel: the last command exactly; air (an integrating valve): the last command, or 0 V = "valve holds"
     # (see test_hold_does_not_keep_the_integrating_air_valve_moving)
     # (or lower, where the hold's cross-limit acted: never above what the last GOOD air burns at afr_min)
+    capped = [any("hold_fuel_rich" in h["limited"] for h in held[: i + 1]) for i in range(len(held))]
     assert all(
-        r["fuel_cmd_v"] == last_good["fuel_cmd_v"]
-        or ("hold_fuel_rich" in r["limited"] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
-        for r in held
+        r["fuel_cmd_v"] == last_good["fuel_cmd_v"] or (capped[i] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
+        for i, r in enumerate(held)
     )
     assert all(r["air_cmd_v"] in (last_good["air_cmd_v"], 0.0) for r in held)
     assert all(r["written"] for r in held)  # held, and the heartbeat still moves
@@ -220,7 +220,9 @@ CASES = {
         None,
         0.0,
     ),
-    "stuck_while_command_moves": (_set("{ch}", "freeze"), _set("{ch}", None), 14, 7, None, 1.0),
+    # detected within 8 ticks: the stuck checks wait out the longest dead time the envelope allows for
+    # (the model's 3 s + control.envelope.fuel_delay_margin_s 1 s), so a 4 s rig is not called stuck
+    "stuck_while_command_moves": (_set("{ch}", "freeze"), _set("{ch}", None), 14, 8, None, 1.0),
     "noise_burst_large": (
         lambda f, ch: None,
         _set("{ch}_offset", 0.0),

@@ -16,7 +16,7 @@ import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import ClassVar, Any, Literal
 
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
@@ -59,6 +59,16 @@ class LoopSection:
 class QualitySection:
     """Per-input checks (reliability-and-safety.md §5.4): finite, in range, fresh, plausible rate, stuck."""
 
+    # the channel model has one home (issue 10): the old quality copies are refused with where it lives
+    MOVED_KEYS: ClassVar[dict[str, str]] = {
+        "fuel_model_gain_lpm_per_v": "control.fuel.model.gain",
+        "fuel_model_time_constants_s": "control.fuel.model.time_constants_s",
+        "fuel_model_delay_s": "control.fuel.model.delay_s",
+        "air_model_gain_kg_s2_per_v": "control.air.model.gain",
+        "air_model_time_constants_s": "control.air.model.time_constants_s",
+        "air_model_delay_s": "control.air.model.delay_s",
+    }
+
     fuel_range_lpm: tuple[float, float] = (-0.5, 25.0)  # flowmeter span with margin
     air_range_kg_s: tuple[float, float] = (-0.05, 3.0)
     fuel_max_rate_lpm_s: float = field(default=15.0, metadata=rng(gt=0))  # |dy/dt| above this: spike
@@ -74,17 +84,10 @@ class QualitySection:
     # air (integrating valve) stuck check: bit-identical readings while the applied commands imply at
     # least this much valve travel, k' * sum |u| * T over the commands beyond the dead time (quality.py)
     air_stuck_travel_kg_s: float = field(default=0.01, metadata=rng(gt=0))
-    # residual monitor (quality.py): each reading against a model of its channel driven by the applied
-    # commands. Model defaults from config/plant.yaml / `python -m shsts_rt.emulator.bench --summary`:
-    # fuel static gain 1.553 L/min per V, lags 0.3628 s and 0.0094 s, 3 s delay; air integrator
-    # k' = 0.261 kg/s per s per V behind a 0.5 s servo lag, 1 s delay.
+    # residual monitor (quality.py): each reading against the channel's one model (control.fuel.model,
+    # control.air.model: the same the controllers, predictor, envelope and guard read) driven by the
+    # applied commands
     residual_check: bool = True
-    fuel_model_gain_lpm_per_v: float = field(default=1.553, metadata=rng(gt=0))
-    fuel_model_time_constants_s: tuple[float, ...] = (0.3628, 0.0094)
-    fuel_model_delay_s: float = field(default=3.0, metadata=rng(ge=0, le=60))
-    air_model_gain_kg_s2_per_v: float = field(default=0.261, metadata=rng(gt=0))
-    air_model_time_constants_s: tuple[float, ...] = (0.5,)
-    air_model_delay_s: float = field(default=1.0, metadata=rng(ge=0, le=60))
     fuel_residual_max_lpm: float = field(default=0.3, metadata=rng(gt=0))  # |residual - bias| above: fault
     air_residual_max_kg_s: float = field(default=0.1, metadata=rng(gt=0))
     residual_persist_ticks: int = field(default=3, metadata=rng(ge=1))  # ... for this many ticks in a row

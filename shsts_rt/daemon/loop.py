@@ -107,7 +107,7 @@ class ControlLoop:
         self.sp = Setpoints(fuel_lpm=sp.fuel_lpm, air_kg_s=sp.air_kg_s, afr=sp.afr)
         self.modes = {"fuel": sp.fuel_mode, "air": sp.air_mode}
         self.manual_v: dict[str, float] = {}
-        self.quality = InputQuality(cfg.quality, cfg.loop.period_s)
+        self.quality = InputQuality(cfg.quality, cfg.loop.period_s, cfg.control)
         self._afr_min, self._density = envelope(cfg)
         # state
         self.state = "start"
@@ -425,7 +425,9 @@ class ControlLoop:
         meas: Measurements | None = None
         if inputs is not None:
             self.last_inputs = inputs
-            reasons = self.quality.assess(inputs, self.cmd, self.period_s, safe=self.state == "safe")
+            reasons = self.quality.assess(
+                inputs, self.cmd, self.period_s, safe=self.state == "safe", controlling=self.state == "normal"
+            )
             status = int(inputs.get("plc_status", 0))
             for ch in CHANNELS:
                 if reasons[ch]:
@@ -728,7 +730,13 @@ class ControlLoop:
         if env is not None and air_good is not None:
             # the fuel flow the held command gives (static gain, its upper bound); not the fuel reading,
             # which is often the suspect input in a hold
-            cap = fuel_limit_lpm(env, air_good) / (self.cfg.control.fuel.model.gain * env.fuel_gain_factors[1])
+            # the controller's own upper bound of the pump gain when it has learnt one (its bounds
+            # narrow to the rig's gain once the record shows it), else the envelope's prior
+            g_hi = self.cfg.control.fuel.model.gain * env.fuel_gain_factors[1]
+            learnt = (self.last_record or {}).get("c_env.fuel_gain_hi")
+            if isinstance(learnt, float) and math.isfinite(learnt) and learnt > 0:
+                g_hi = learnt
+            cap = fuel_limit_lpm(env, air_good) / g_hi
             if fuel > cap:
                 fuel = max(cap, self.cfg.fallback.safe_fuel_cmd_v)
                 limited.append("hold_fuel_rich")

@@ -53,6 +53,8 @@ RELEARN_TICKS = 10
 # commands within this band (V) over the residual's window count as still: a residual that moves then is a
 # sensor's doing, whatever the plant's gain and dead time
 STILL_CMD_V = 0.02
+# relative gain error the soft path allows for (the envelope's default range: 0.7-1.5 x the model)
+MODEL_UNCERTAINTY = 1.0
 # soft residual alarms on this many ticks (decaying by one per quiet tick): the model is wrong, say so
 MISMATCH_TICKS = 20
 DRIFT_STEP_FRACTION = 0.1
@@ -139,7 +141,9 @@ class ChannelQuality:
         n = 1
         while n < len(hist) and hist[-1 - n][0] == y:
             n += 1
-        if n < 2:
+        if n < 3:
+            # two identical readings of a live, noisy, quantised transmitter happen by chance (measured:
+            # about one tick in 20 at the rig's noise and 0.1 g/s quantum); three in a row do not
             return None
         travel = 0.0
         for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
@@ -172,7 +176,22 @@ class ChannelQuality:
 class InputQuality:
     """Quality of the two flowmeters and of the PLC data as a whole (freshness via ``plc_cycle``)."""
 
-    def __init__(self, cfg: QualitySection, period_s: float = 1.0) -> None:
+    def __init__(self, cfg: QualitySection, period_s: float = 1.0, control: Any = None) -> None:
+        """``control``: the daemon's ControlConfig (None: its defaults); its channel models
+        (``control.<ch>.model``) and the envelope's dead-time margins are the residual monitor's and
+        the stuck checks' model: one model per channel."""
+        from ..control.config import ControlConfig
+
+        ctl = control if control is not None else ControlConfig()
+        fm, am = ctl.fuel.model, ctl.air.model
+        env = ctl.envelope
+        # the stuck checks must wait out the longest dead time the envelope allows for, not the model's
+        fuel_dead = max(cfg.fuel_dead_ticks, math.ceil((fm.delay_s + env.fuel_delay_margin_s) / period_s) + 1)
+        air_dead = max(cfg.air_dead_ticks, math.ceil((am.delay_s + env.air_delay_margin_s) / period_s) + 1)
+        margin_ticks = {
+            "fuel": math.ceil(env.fuel_delay_margin_s / period_s),
+            "air": math.ceil(env.air_delay_margin_s / period_s),
+        }
         self.cfg = cfg
         self.fuel = ChannelQuality(
             "fuel_flow",
@@ -181,7 +200,7 @@ class InputQuality:
             cfg.fuel_max_rate_lpm_s,
             cfg.stuck_ticks,
             cfg.stuck_min_cmd_change_v,
-            dead_ticks=cfg.fuel_dead_ticks,
+            dead_ticks=fuel_dead,
         )
         self.air = ChannelQuality(
             "air_flow",
@@ -190,8 +209,8 @@ class InputQuality:
             cfg.air_max_rate_kg_s_s,
             cfg.stuck_ticks,
             cfg.stuck_min_cmd_change_v,
-            dead_ticks=cfg.air_dead_ticks,
-            travel_gain=cfg.air_model_gain_kg_s2_per_v,
+            dead_ticks=air_dead,
+            travel_gain=am.gain * env.air_gain_factors[0],  # the least travel any valve of the range gives
             travel_min=cfg.air_stuck_travel_kg_s,
         )
         self.monitors: dict[str, ResidualMonitor] = {}
@@ -206,9 +225,9 @@ class InputQuality:
                 "fuel_flow",
                 "L/min",
                 "lag",
-                cfg.fuel_model_gain_lpm_per_v,
-                cfg.fuel_model_time_constants_s,
-                cfg.fuel_model_delay_s,
+                fm.gain,
+                fm.time_constants_s,
+                fm.delay_s,
                 residual_max=cfg.fuel_residual_max_lpm,
                 noise_max=cfg.fuel_noise_max_lpm,
                 **common,  # type: ignore[arg-type]
@@ -218,13 +237,14 @@ class InputQuality:
                 "air_flow",
                 "kg/s",
                 "integrating",
-                cfg.air_model_gain_kg_s2_per_v,
-                cfg.air_model_time_constants_s,
-                cfg.air_model_delay_s,
+                am.gain,
+                am.time_constants_s,
+                am.delay_s,
                 residual_max=cfg.air_residual_max_kg_s,
                 noise_max=cfg.air_noise_max_kg_s,
                 **common,  # type: ignore[arg-type]
             )
+        self._margin_ticks = margin_ticks
         self._last_cycle: float | None = None
         self.cycle_unchanged = 0
 
@@ -239,6 +259,7 @@ class InputQuality:
         last_cmd: tuple[float, float] | None,
         period_s: float,
         safe: bool = False,
+        controlling: bool | None = None,
     ) -> dict[str, str | None]:
         """Reasons per channel (None = GOOD) plus ``stale`` for the PLC data as a whole."""
         cycle = inputs.get("plc_cycle")
@@ -272,8 +293,15 @@ class InputQuality:
         elif fresh and last_cmd is not None and self.monitors:
             fuel_cmd, air_cmd = last_cmd
             # always advanced (the model follows the applied commands); adapted only on a GOOD reading
-            r_fuel = self.monitors["fuel"].update(inputs.get("fuel_flow", math.nan), fuel_cmd, fuel is None)
-            r_air = self.monitors["air"].update(inputs.get("air_flow", math.nan), air_cmd, air is None)
+            # the level error is learnt only while the loop controls (not in hold or safe, where the
+            # commands come to rest because of a fault, whose reading must not become the model's level)
+            settle = (not safe) if controlling is None else controlling
+            r_fuel = self.monitors["fuel"].update(
+                inputs.get("fuel_flow", math.nan), fuel_cmd, fuel is None, settle=settle
+            )
+            r_air = self.monitors["air"].update(
+                inputs.get("air_flow", math.nan), air_cmd, air is None, settle=settle
+            )
             # a frozen reading that disagrees with the model of its commands: stuck, without waiting for
             # the residual's persistence (bit-identical for 3 samples and one residual beyond the limit)
             for ch, q in (("fuel", self.fuel), ("air", self.air)):
@@ -283,7 +311,11 @@ class InputQuality:
                     and (fuel if ch == "fuel" else air) is None
                     and m.age > m.warmup_ticks
                     and abs(m.e) > m.residual_max
-                    and q.identical_run() >= 3
+                    # a reading still at rest one dead-time margin longer than the model expects is a
+                    # late plant, not a frozen transmitter (measured: a 4 s fuel dead time against the
+                    # model's 3 s went to hold at every start from rest)
+                    and q.identical_run() >= 3 + self._margin_ticks[ch]
+                    and m.over >= 1 + self._margin_ticks[ch]
                 ):
                     q.stuck_at = q.history[-1][0]
                     msg = (
@@ -441,6 +473,10 @@ class ResidualMonitor:
         self.alarm_ticks = 0
         self.cmds: deque[float] = deque(maxlen=self.d + persist + 3)
         self.was_still = False
+        self.excursion = False  # the residual is beyond its limit since ...
+        self.excursion_hard = False  # ... a start no model error of the moves explained
+        self.u_ref = 0.0  # the command when the model's level was last right (start, or commands at rest)
+        self.travel = 0.0  # integrating: valve travel k'-free (V s) since then
         self.soft_ticks = 0
         self.advisory: str | None = None
 
@@ -491,6 +527,8 @@ class ResidualMonitor:
         self.alarm = None
         self.cmds.clear()
         self.was_still = False
+        self.excursion = self.excursion_hard = False
+        self.u_ref, self.travel = u, 0.0
         self.soft_ticks = 0
         self.advisory = None
         self.started = True
@@ -506,7 +544,7 @@ class ResidualMonitor:
         for i in range(len(self.ym)):
             self.ym[i] += de
 
-    def update(self, y: float, u: float, adapt: bool) -> str | None:
+    def update(self, y: float, u: float, adapt: bool, settle: bool = True) -> str | None:
         """One fresh sample y (with u the command applied over the period that produced it); the reason
         for an alarm, or None. ``adapt`` False (the channel is BAD for another reason): bias frozen."""
         if not math.isfinite(u):
@@ -518,6 +556,8 @@ class ResidualMonitor:
         # the model follows the applied command whatever the reading is
         self.x = self.Ad @ self.x + self.Bd * (u + self.b_u)
         self.ym.append(float(self.C @ self.x))
+        self.cmds.append(u)
+        self.travel += abs(u + self.b_u) * self.dt
         if not math.isfinite(y):  # the finite check reports it; no residual from this sample
             self.prev_ok = False
             return None
@@ -534,14 +574,16 @@ class ResidualMonitor:
         if adapt and self.prev_ok:
             self.steps.append(e - self.e)
         self.prev_ok = adapt
-        self.cmds.append(u)
         still = self.commands_still()
-        if self.kind == "lag" and adapt and still and not self.was_still:
-            # the commands have just come to rest: whatever residual is left is the model's level error
-            # (a gain or lag error settles into a constant), learnt at once; from here on, any move of the
-            # residual with still commands is the sensor's (hard evidence)
+        if adapt and settle and still and not self.was_still and abs(e) <= self.explainable():
+            # the commands have just come to rest: a residual left that the moves since the level was
+            # last right can explain is the model's level error (a gain or lag error settles into a
+            # constant; on the integrating channel the integral of the gain error over the move), learnt
+            # at once; from here on, any move of the residual with still commands is the sensor's (hard
+            # evidence), and so is a residual no model error of the moves explains
             self._shift(e)
             e = 0.0
+            self.u_ref, self.travel = u, 0.0
         self.was_still = still
         self.e = e
         over = abs(e) > self.residual_max
@@ -568,10 +610,22 @@ class ResidualMonitor:
             )
         else:
             alarm = self._noise()
-        soft = alarm is not None and not still
-        if adapt and (alarm is None or soft) and (not over or soft):
-            # a residual beyond the limit is never learned while it is sensor evidence; model error (soft)
-            # is learned, so a rig that differs from its model settles into it instead of alarming for ever
+        # an excursion is judged when it starts: the loop's own reaction to a sensor fault moves the
+        # commands afterwards and must not make the fault look like model error (measured: a -0.5 L/min
+        # offset passed as soft once the guard had cut the fuel)
+        if (over or alarm is not None) and not self.excursion:
+            self.excursion = True
+            self.excursion_hard = still or abs(e) > self.explainable()
+        elif not over and alarm is None:
+            self.excursion = False
+        soft = alarm is not None and not (self.excursion and self.excursion_hard) and not still
+        soft = soft and abs(e) <= self.explainable()
+
+        if adapt and (alarm is None or soft) and (not over or (soft and self.kind == "lag")):
+            # a residual beyond the limit is never learned while it is sensor evidence; on the lag channel
+            # model error (soft) is learned, so a rig that differs from its model settles into it instead
+            # of alarming for ever (not on the integrating channel: a bias learnt from a large residual
+            # there ramps the model away for good, measured: +45 kg/s after a fuel fault's safe state)
             if self.kind == "integrating":
                 self._shift(self.gamma_l * e)
                 self.e = e - self.gamma_l * e
@@ -589,6 +643,26 @@ class ResidualMonitor:
         if alarm is None and self.soft_ticks == 0:
             self.advisory = None
         return alarm
+
+    def explainable(self) -> float:
+        """The largest residual a model error could make of the recent command moves: the plants the
+        envelope allows for differ in gain by up to MODEL_UNCERTAINTY of the model's, and a dead-time
+        error shifts a move by a tick. Lag: gain x sum |du|; integrating: gain x sum |u| x T (the valve
+        travel). Beyond it the residual is the sensor's, however the commands moved (measured: a fuel
+        reading drifting 3 L/min per tick while the guard cut the command was taken for model error)."""
+        c = list(self.cmds)
+        if not c:
+            return 0.0
+        if self.kind == "lag":
+            # a gain error leaves (g_true - g) x (the move since the model's level was last right)
+            activity = max(abs(x - self.u_ref) for x in c) + sum(
+                abs(b - a) for a, b in zip(c, c[1:], strict=False)
+            )
+        else:
+            # the valve travel since the level was last right (gain error), plus the flow's move over the
+            # dead-time margin's tick (dead-time error)
+            return self.gain * (MODEL_UNCERTAINTY * self.travel + max(abs(x + self.b_u) for x in c[-2:]) * self.dt)
+        return MODEL_UNCERTAINTY * self.gain * activity
 
     def commands_still(self) -> bool:
         """The applied commands did not move over the dead time, the lags and the persistence window."""
