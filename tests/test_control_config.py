@@ -5,7 +5,7 @@ import pytest
 from shsts_rt.configutil import ConfigError
 from shsts_rt.control import CONTROLLER_NAMES, ControlConfig, build_control_config, build_controller
 from shsts_rt.control.config import PAPER_CENTRES, load_control_config
-from shsts_rt.control.limits import cross_limit, fuel_cmd_cap, kg_s_to_lpm
+from shsts_rt.control.limits import cross_limit, fuel_limit_lpm, kg_s_to_lpm
 
 
 def test_paper_defaults():
@@ -69,10 +69,18 @@ def test_cross_limit_selects():
     assert cross_limit(env, 5.2308, 1.0, 5.2308, 1.0) == (5.2308, 1.0, [])
 
 
-def test_fuel_command_cap():
+def test_fuel_limit_is_what_the_air_burns_at_afr_min():
     env = ControlConfig().envelope
-    cap = fuel_cmd_cap(env, 3.0, 5.0, 1.0, 1.553)
-    assert cap == pytest.approx(3.0 + (kg_s_to_lpm(1.0 / 14.0, 0.78) - 5.0) / 1.553)
+    assert fuel_limit_lpm(env, 1.0) == pytest.approx(kg_s_to_lpm(1.0 / 14.0, 0.78))
+    assert fuel_limit_lpm(env, 1.0, afr_min=14.7) == pytest.approx(kg_s_to_lpm(1.0 / 14.7, 0.78))
+    assert fuel_limit_lpm(env, 1.0, afr_min=10.0) == pytest.approx(kg_s_to_lpm(1.0 / 14.0, 0.78))  # never richer
+    assert fuel_limit_lpm(env, -0.2) == 0.0
+
+
+def test_gain_factors_are_validated():
+    with pytest.raises(ConfigError) as ei:
+        build_control_config({"envelope": {"fuel_gain_factors": [1.2, 1.5]}})
+    assert "control.envelope.fuel_gain_factors" in str(ei.value)
 
 
 @pytest.mark.parametrize(

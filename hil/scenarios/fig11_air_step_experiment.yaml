@@ -5,6 +5,12 @@ figure: "Fig. 11"
 title: "experiment: air flow step 0.8 -> 1.0 kg/s, with sensor noise"
 duration_s: 100
 seed: 11
+# The paper's figures are simulations of a controller that knows its plant: they run as after
+# `shsts-rt identify --apply` on this rig, i.e. with the envelope's model uncertainty narrowed to what
+# identification leaves (gain +-5 %, dead time exact). The default, unidentified configuration (gain
+# 0.7-1.5 x, dead time +-1 s) is held to the robustness scenarios (hil/scenarios/robustness/).
+control: {envelope.fuel_gain_factors: [0.95, 1.05], envelope.air_gain_factors: [0.95, 1.05],
+          envelope.fuel_delay_margin_s: 0.0, envelope.air_delay_margin_s: 0.0}
 initial: {fuel_lpm: 1.0, air_kg_s: 0.8}
 setpoints:
   - {t_s: 0, fuel_lpm: 1.0, air_kg_s: 0.8, afr: 14.7}

@@ -12,6 +12,12 @@ duration_s: 100
 seed: 6
 # The paper's Figs 3-8 are noise-free Matlab simulations: exact flowmeter readings (no noise, no quantisation).
 plant: {sensors.noise: false, sensors.fuel_quantum_lpm: 0.0, sensors.air_quantum_kg_s: 0.0}
+# The paper's figures are simulations of a controller that knows its plant: they run as after
+# `shsts-rt identify --apply` on this rig, i.e. with the envelope's model uncertainty narrowed to what
+# identification leaves (gain +-5 %, dead time exact). The default, unidentified configuration (gain
+# 0.7-1.5 x, dead time +-1 s) is held to the robustness scenarios (hil/scenarios/robustness/).
+control: {envelope.fuel_gain_factors: [0.95, 1.05], envelope.air_gain_factors: [0.95, 1.05],
+          envelope.fuel_delay_margin_s: 0.0, envelope.air_delay_margin_s: 0.0}
 initial: {fuel_lpm: 3.4, air_kg_s: 0.65}
 setpoints:
   - {t_s: 0, fuel_lpm: 3.4, air_kg_s: 0.65, afr: 14.7}

@@ -111,7 +111,7 @@ class FuelPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     # robustness filter on the model error (decision, measured with the robustness scenarios: fuel dead
     # time 2 s / 4 s against the model's 3 s overshot 15 % and never settled unfiltered; 2 s: <= 3.4 %)
-    resid_tau_s: float = field(default=3.0, metadata=rng(ge=0, le=600))
+    resid_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
 
 
 @dataclass(frozen=True)

@@ -504,7 +504,7 @@ class RigLoop:
         self._track_air_noise(a_hat_prev=self.air.y_hat if hasattr(self.air, "y_hat") else meas.air_kg_s)
         # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
         # seen before the late reading shows it; only ever tightens the fuel select)
-        air_sel = min(meas.air_kg_s, self._air_lo)
+        air_sel = min(meas.air_kg_s, self._air_bounds.nominal)
         a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])
 
         # 3 demands and reference trajectories
@@ -614,6 +614,7 @@ class RigLoop:
         comps["env.fuel_nom"] = self._fuel_bounds.nominal
         comps["env.air_lo"] = self._air_lo
         comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
+        comps["env.fuel_gain"] = self._fuel_bounds.gain_estimate() or math.nan
         comps["coord.air_noise"] = self._air_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))

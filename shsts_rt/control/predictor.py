@@ -499,6 +499,16 @@ class FlowBounds:
         self._m.extend([float(self.C @ self.x)] * (self.d_hi + 2))
         self._y_prev = y
         self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
+        if self.kind == "lag" and self._g_static is None and u >= self.MIN_LEVEL:
+            # at rest (the bumpless start's own assumption): the reading is the steady flow of u, so the
+            # static gain is known from the first tick; a restart against a running rig keeps its fuel
+            g = y / u
+            if 0.5 * self.prior_lo <= g <= 2.0 * self.prior_hi:
+                self._g_static = g
+                lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
+                hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
+                self.g_ranges = [(min(lo, hi), max(lo, hi))] * len(self.g_ranges)
+                self.g_lo, self.g_hi = min(lo, hi), max(lo, hi)
         self._bias_rates = np.zeros(len(self._bias_rates))
         self.upper = y + self.margin
         self.lower = y - self.margin

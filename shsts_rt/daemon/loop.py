@@ -126,6 +126,7 @@ class ControlLoop:
         self._link_was_up = False
         self._ever_connected = False
         self.last_record: dict[str, Any] = {}
+        self._fuel_gain_learnt: float | None = None  # the controller's estimate of the pump gain
         self.last_inputs: dict[str, float] = {}
         # counters
         self.overruns = 0
@@ -600,6 +601,9 @@ class ControlLoop:
         if out is not None:
             for key, v in out.components.items():
                 rec[f"c_{key}"] = v
+            learnt = out.components.get("env.fuel_gain")
+            if learnt is not None and math.isfinite(learnt) and learnt > 0:
+                self._fuel_gain_learnt = float(learnt)  # for the hold's cap (kept through the hold)
         if rec["lateness_s"] > self.cfg.loop.overrun_fraction * self.wall_period_s:
             self.overruns += 1
             rec["overruns"] = self.overruns
@@ -730,12 +734,12 @@ class ControlLoop:
         if env is not None and air_good is not None:
             # the fuel flow the held command gives (static gain, its upper bound); not the fuel reading,
             # which is often the suspect input in a hold
-            # the controller's own upper bound of the pump gain when it has learnt one (its bounds
-            # narrow to the rig's gain once the record shows it), else the envelope's prior
+            # the pump gain the controller has learnt from the record (a bumpless start already knows it
+            # from the running rig; the head-room between afr_min and the target covers its error), else
+            # the envelope's prior upper bound
             g_hi = self.cfg.control.fuel.model.gain * env.fuel_gain_factors[1]
-            learnt = (self.last_record or {}).get("c_env.fuel_gain_hi")
-            if isinstance(learnt, float) and math.isfinite(learnt) and learnt > 0:
-                g_hi = learnt
+            if self._fuel_gain_learnt is not None:
+                g_hi = self._fuel_gain_learnt
             cap = fuel_limit_lpm(env, air_good) / g_hi
             if fuel > cap:
                 fuel = max(cap, self.cfg.fallback.safe_fuel_cmd_v)

@@ -1,0 +1,81 @@
+"""predictor.FlowBounds: bounds on the actual flow that hold for every plant of the envelope's ranges
+(issue 11), driven here by an exact simulation of a lag / integrating channel with a dead time, no rig."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shsts_rt.control.config import AirModelConfig, FuelModelConfig
+from shsts_rt.control.predictor import FlowBounds, discrete_model
+
+
+def _plant(model, gain_scale: float, delay: int, commands):
+    """Actual and measured flow of a channel whose gain is gain_scale x the model's and whose reading is
+    ``delay`` ticks late; the command of tick k acts over [k, k+1]."""
+    m = type(model)(gain=model.gain * gain_scale, time_constants_s=model.time_constants_s)
+    Ad, Bd, C = discrete_model(m, 1.0)
+    x = np.zeros(len(Bd))
+    actual = [float(C @ x)]
+    for u in commands:
+        x = Ad @ x + Bd * u
+        actual.append(float(C @ x))
+    reading = [actual[max(0, k - delay)] for k in range(len(actual))]
+    return actual, reading
+
+
+@pytest.mark.parametrize("gain_scale", [0.7, 1.0, 1.5])
+@pytest.mark.parametrize("delay", [2, 3, 4])
+def test_fuel_bounds_contain_the_actual_flow_for_every_plant_of_the_range(gain_scale, delay):
+    model = FuelModelConfig(noise_sigma=0.0)
+    rng = np.random.default_rng(delay)
+    commands = np.concatenate([np.linspace(0, 3, 8), np.full(10, 3.0), 3 + rng.uniform(-0.5, 0.5, 30)])
+    actual, reading = _plant(model, gain_scale, delay, commands)
+    b = FlowBounds(model, 1.0, (0.7, 1.5), 1.0)
+    b.reset(0.0, 0.0)
+    u_prev = 0.0
+    for k in range(1, len(commands)):
+        lo, hi = b.update(reading[k], u_prev)
+        assert lo - 1e-9 <= actual[k] <= hi + 1e-9, (k, lo, actual[k], hi)
+        u_prev = commands[k]
+
+
+def test_fuel_bounds_meet_the_reading_once_still_and_learn_the_gain():
+    model = FuelModelConfig(noise_sigma=0.0)
+    commands = [2.0] * 30
+    actual, reading = _plant(model, 1.3, 3, commands)
+    b = FlowBounds(model, 1.0, (0.7, 1.5), 1.0)
+    b.reset(0.0, 0.0)
+    for k in range(1, 30):
+        b.update(reading[k], commands[k - 1])
+    assert b.upper - b.lower == pytest.approx(2 * FlowBounds.REL_MARGIN * reading[-1], rel=1e-6)  # margins only
+    g = b.gain_estimate()
+    assert g is not None and g == pytest.approx(1.3 * model.gain, rel=0.01)
+
+
+def test_a_start_from_rest_assumes_the_highest_gain():
+    """No record yet: the fuel the guard allows is what the 1.5 x pump would give (the rich start of
+    issue 11 on a 2.0 L/min/V pump)."""
+    model = FuelModelConfig(noise_sigma=0.0)
+    b = FlowBounds(model, 1.0, (0.7, 1.5), 1.0)
+    b.reset(0.0, 0.0)
+    b.update(0.0, 0.0)
+    u = b.max_command(3.0)
+    c0c1 = discrete_model(model, 1.0)
+    step = float(c0c1[2] @ c0c1[1]) / model.gain  # unit model's one-tick response
+    assert 1.5 * model.gain * step * u == pytest.approx(3.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("gain_scale", [0.7, 1.3])
+@pytest.mark.parametrize("delay", [1, 2])
+def test_air_lower_bound_holds_while_the_air_is_closed_down(gain_scale, delay):
+    model = AirModelConfig(noise_sigma=0.0)
+    commands = [0.5] * 4 + [0.0] * 6 + [-0.3] * 5 + [0.0] * 10
+    actual, reading = _plant(model, gain_scale, delay, commands)
+    actual = [a + 0.5 for a in actual]  # from a running flow of 0.5 kg/s
+    reading = [r + 0.5 for r in reading]
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    b.reset(0.5, 0.0)
+    for k in range(1, len(commands)):
+        lo, _ = b.update(reading[k], commands[k - 1])
+        assert lo <= actual[k] + 1e-9, (k, lo, actual[k])
