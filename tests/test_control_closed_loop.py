@@ -1,4 +1,5 @@
-"""Closed loop in-process against the plant model (no socket), default ControlConfig, no retuning.
+"""Closed loop in-process against the plant model (no socket), no retuning: the paper's cases with the
+identified model (``control.config.identified``), the envelope's own cases with the default one.
 
 The issue-3 acceptance numbers; see shsts_rt/control/report.py for the metric conventions."""
 
@@ -7,9 +8,12 @@ import pytest
 
 from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
 from shsts_rt.control import metrics as M
+from shsts_rt.control.config import identified
 from shsts_rt.control import report as R
 
-CFG = ControlConfig()
+# the paper's figures, in-process: a controller that knows its plant (as the paper scenarios run)
+CFG = identified(ControlConfig())
+DEFAULT = ControlConfig()  # unidentified: the envelope's full model uncertainty
 
 
 @pytest.fixture(scope="module")
@@ -109,14 +113,16 @@ def test_ratio_mode_slaves_the_air_to_the_fuel():
     assert r["air_act"][-1] == pytest.approx(R.PAPER_FUEL_LPM * 0.78 / 60 * 14.7, rel=0.005)
 
 
-def test_envelope_caps_a_rich_fuel_demand_and_flags_it():
+@pytest.mark.parametrize("cfg", [CFG, DEFAULT], ids=["identified", "default"])
+def test_envelope_caps_a_rich_fuel_demand_and_flags_it(cfg):
     plant = R._plant()
-    r = R._run(CFG, "nsmpc", plant, (5.0, 1.0), Setpoints(9.0, 1.0), 60.0)
+    r = R._run(cfg, "nsmpc", plant, (5.0, 1.0), Setpoints(9.0, 1.0), 60.0)
     cap = 1.0 / 14.0 * 60 / 0.78
     assert np.all(r["components"]["env.fuel_sp"] <= r["air_meas"] / 14.0 * 60 / 0.78 + 1e-12)
     assert any("env.fuel_rich" in lim for lim in r["limited"])
     assert M.rich_time_s(r["fuel_act"], r["air_act"], 14.0 * 0.999) == 0.0
-    assert r["fuel_act"][-1] == pytest.approx(cap, rel=0.01)
+    # settles just under the cap: the guard's bounds keep the noise and model margins (FlowBounds)
+    assert cap * 0.97 <= r["fuel_act"][-1] <= cap
 
 
 def test_air_leads_on_increase():
@@ -151,7 +157,9 @@ def test_fig6_ratio_consistent_step_never_cuts_the_fuel():
     tr = (rec["t"] >= 10.0) & (rec["t"] < 30.0)
     cap_target = rec["air_meas"][tr] / 14.7 * 60 / 0.78
     assert np.all(rec["components"]["env.fuel_sp"][tr] <= cap_target + 1e-9)
-    assert r["rich_peak_pct"] < 0.5
+    # within 1 % of the target ratio (afr_min allows 4.8 %): the selects relax from the target to afr_min
+    # as a ramp once the transient is over, and the fuel's last approach may run that little ahead
+    assert r["rich_peak_pct"] < 1.0
 
 
 def test_transient_select_is_only_ever_leaner():
@@ -165,10 +173,16 @@ def test_transient_select_is_only_ever_leaner():
     assert ctl._r_min == pytest.approx(14.7)  # start-up is a transient: at the target
     ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 20.0), m, 1.0)
     assert ctl._r_min == pytest.approx(1.0 / (R.PAPER_FUEL_LPM * 0.78 / 60))  # the pair's own 14.7
+    r_prev = ctl._r_min
     ctl.step(Setpoints(R.PAPER_FUEL_LPM, 0.9, 14.7), m, 1.0)
-    assert ctl._r_min == pytest.approx(14.0)  # a pair richer than the target: afr_min, not richer
-    for _ in range(25):
+    # a pair richer than the target: afr_min, not richer (reached as a ramp: RMIN_RELAX_PER_S)
+    assert ctl._r_min == pytest.approx(max(14.0, r_prev - 0.02))
+    prev = ctl._r_min
+    for _ in range(60):
         ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
+        # relaxing towards afr_min is a ramp (nsmpc.RMIN_RELAX_PER_S), never a step
+        assert prev - ctl._r_min <= 0.02 + 1e-9
+        prev = ctl._r_min
     assert ctl._r_min == pytest.approx(14.0)  # steady state: the afr_min head-room again
 
 

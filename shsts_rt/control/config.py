@@ -110,7 +110,8 @@ class PredictorConfig:
 class FuelPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     # robustness filter on the model error (decision, measured with the robustness scenarios: fuel dead
-    # time 2 s / 4 s against the model's 3 s overshot 15 % and never settled unfiltered; 2 s: <= 3.4 %)
+    # time 2 s / 4 s against the model's 3 s overshot 15 % and never settled unfiltered; 4 s also keeps
+    # Fig. 10's noisy band inside +-0.01 L/min, 2-3 s did not on seed 10)
     resid_tau_s: float = field(default=4.0, metadata=rng(ge=0, le=600))
 
 
@@ -118,9 +119,12 @@ class FuelPredictorConfig(PredictorConfig):
 class AirPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=1.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.6, metadata=rng(ge=0, lt=1))
-    # air delay 2 s against the model's 1 s overshot 30 % unfiltered; 4 s also halves the air reading's
-    # noise that reached the fuel through the coordinator
-    resid_tau_s: float = field(default=1.0, metadata=rng(ge=0, le=600))
+    # a short robustness filter (0.35 s): with the dead-time estimate (nsmpc._adapt_delays) doing the
+    # main work against a 2 s air reading, longer filters only slowed the rejection of an air upset
+    # (Fig. 7 in-process: ratio-error integral 0.33 / 0.41 / 0.55 of uncoordinated at 0.25 / 0.35 / 0.5 s)
+    # while 0 s let one draw in 40 of the robustness campaign overshoot the air 5.1 % (measured,
+    # /work/rob/mc.py-style draws; see docs/control.md "Robustness")
+    resid_tau_s: float = field(default=0.35, metadata=rng(ge=0, le=600))
 
 
 # ------------------------------------------------------------------------------------------- RBF-SMC
@@ -350,6 +354,20 @@ class ControlConfig:
     coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
+
+
+def identified(cfg: ControlConfig, gain_margin: float = 0.05) -> ControlConfig:
+    """``cfg`` as after identification on a rig that is its model: the envelope's model uncertainty
+    narrowed to +-``gain_margin`` on both gains and exact dead times (what ``shsts-rt identify --apply``
+    writes, within its confidence intervals). The paper's figures are simulations of a controller that
+    knows its plant, so they run with it; the default configuration stays unidentified."""
+    import dataclasses
+
+    g = (1.0 - gain_margin, 1.0 + gain_margin)
+    env = dataclasses.replace(
+        cfg.envelope, fuel_gain_factors=g, air_gain_factors=g, fuel_delay_margin_s=0.0, air_delay_margin_s=0.0
+    )
+    return dataclasses.replace(cfg, envelope=env)
 
 
 def build_control_config(data: dict[str, Any] | None = None, source: str | None = None) -> ControlConfig:

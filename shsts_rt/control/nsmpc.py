@@ -279,6 +279,11 @@ class RigLoop:
         hist.append(r)
         if len(hist) == 3:
             d2 = hist[2] - 2.0 * hist[1] + hist[0]
+            # winsorised at 3 sigma (the estimate's, or the model's while it is smaller): the one-tick
+            # kink an input disturbance makes at its onset is not noise (measured: Fig. 7's onset alone
+            # widened the dead band to 0.7 % for 30 s and the fuel stopped following the air early)
+            clip = 3.0 * math.sqrt(6.0) * max(self._air_noise, self.cfg.air.model.noise_sigma)
+            d2 = max(-clip, min(clip, d2))
             self._air_var = self.NOISE_FILTER * self._air_var + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
             self._air_noise = math.sqrt(self._air_var)
 
@@ -614,7 +619,7 @@ class RigLoop:
         comps["env.fuel_nom"] = self._fuel_bounds.nominal
         comps["env.air_lo"] = self._air_lo
         comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
-        comps["env.fuel_gain"] = self._fuel_bounds.gain_estimate() or math.nan
+        comps["env.fuel_gain"] = self._fuel_bounds.gain_estimate() or 0.0  # 0: not learnt yet
         comps["coord.air_noise"] = self._air_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
