@@ -78,6 +78,9 @@ def main_step(sc: Scenario, channel: str) -> Step | None:
     steps = channel_steps(sc, channel)
     if not steps:
         return None
+    if sc.metrics.step_t_s is not None:  # the scenario names its step (robustness load programmes)
+        at = [s for s in steps if abs(s.t_s - sc.metrics.step_t_s) < 1e-9]
+        return at[0] if at else None
     return max(steps, key=lambda s: abs(s.delta))  # max() keeps the first of equals
 
 
@@ -153,7 +156,106 @@ def channel_metrics(
             out["disturbance_peak_dev"] = float(np.max(np.abs(r[m] - y[m])))
             band = sc.metrics.band_pct / 100.0 * abs(r_d)
             out["disturbance_recovery_s"] = cm.settling_time(t, y, r_d, band, t0=td, t1=end)
+    out.update(limit_cycle_metrics(sc, run, rows, channel))
     return out
+
+
+# --- robustness figures (issue 11 item 2) ---------------------------------------------------------------
+def hold_constant_windows(sc: Scenario, run: RunSpec) -> list[tuple[float, float]]:
+    """[start, end) intervals with nothing scheduled inside: between consecutive setpoint changes,
+    disturbance starts and disturbance ends (and the end of the run)."""
+    dist = sc.disturbances if run.disturbances is None else run.disturbances
+    marks = {0.0, float(sc.duration_s)} | {c.t_s for c in sc.setpoints} | {d.t_s for d in dist}
+    marks |= {d.until_s for d in dist if d.until_s is not None and d.until_s < sc.duration_s}
+    edges = sorted(marks)
+    return [(a, b) for a, b in zip(edges, edges[1:], strict=False) if b > a]
+
+
+def _detrend(t: np.ndarray, y: np.ndarray, degree: int) -> np.ndarray:
+    """``y`` minus its least-squares polynomial of ``degree`` in t (finite samples only)."""
+    x = t - t[0]
+    return y - np.polyval(np.polyfit(x, y, degree), x)
+
+
+def _detrended_half_p2p(t: np.ndarray, y: np.ndarray) -> float | None:
+    """Half the peak-to-peak of ``y`` after removing its least-squares quadratic: the amplitude of what
+    oscillates about a (possibly still creeping) mean. A slow approach to the setpoint (an exponential
+    tail, a PI still integrating after a ramp) is a smooth curve the quadratic takes up; a limit cycle
+    with a period shorter than the window is not."""
+    ok = np.isfinite(y)
+    if ok.sum() < 4:
+        return None
+    res = _detrend(t[ok], y[ok], 2)
+    return float((res.max() - res.min()) / 2.0)
+
+
+def limit_cycle_metrics(
+    sc: Scenario, run: RunSpec, rows: Sequence[Mapping[str, Any]], channel: str
+) -> dict[str, float | None]:
+    """``oscillation_pct``: over the last ``oscillation_window_s`` of every hold-constant window at least
+    1.5 × that long, the largest half peak-to-peak of the (quadratically) detrended *actual* flow, in % of the
+    setpoint (a limit cycle keeps it up however long the window; a settled loop leaves the noise it
+    passes into the actual flow). ``cmd_oscillation_v``: the same on the command (V).
+    ``actual_sigma``: the standard deviation of the linearly detrended actual flow over the final
+    ``steady_window_s`` (the noise the loop passes into the flow; issue 11: ≤ 2 × the PI baseline's)."""
+    t = column(rows, "t_s")
+    act = column(rows, f"actual_{channel}_{UNIT[channel]}")
+    r = column(rows, f"sp_{channel}_{UNIT[channel]}")
+    u = column(rows, f"{channel}_cmd_v")
+    w = sc.metrics.oscillation_window_s
+    osc: float | None = None
+    cmd: float | None = None
+    for a, b in hold_constant_windows(sc, run):
+        if b - a < 1.5 * w - 1e-9:
+            continue
+        m = _window(t, b - w, b)
+        if m.sum() < 4:
+            continue
+        ref = float(np.nanmean(np.abs(r[m])))
+        amp = _detrended_half_p2p(t[m], act[m])
+        if amp is not None and ref > 0:
+            osc = max(osc or 0.0, 100.0 * amp / ref)
+        amp_u = _detrended_half_p2p(t[m], u[m])
+        if amp_u is not None:
+            cmd = max(cmd or 0.0, amp_u)
+    sigma: float | None = None
+    if t.size:
+        m = t >= t[-1] - sc.metrics.steady_window_s + 1e-9
+        ok = m & np.isfinite(act)
+        if ok.sum() >= 3:
+            sigma = float(np.std(_detrend(t[ok], act[ok], 1)))
+    return {"oscillation_pct": osc, "cmd_oscillation_v": cmd, "actual_sigma": sigma}
+
+
+def _entries(states: Sequence[Any], state: str) -> int:
+    """How many times the run *entered* ``state`` (a run that starts in it counts once)."""
+    n = 0
+    prev: Any = None
+    for s in states:
+        if s == state and prev != state:
+            n += 1
+        prev = s
+    return n
+
+
+def robustness_metrics(rows: Sequence[Mapping[str, Any]], afr_min: float) -> dict[str, float | None]:
+    """From the actual flows and the daemon's state column (every run, no option needed):
+    ``rich_ticks`` = ticks with fuel flowing (actual_fuel_kg_s > 0) and actual AFR < ``afr_min``
+    (the same rule as ``rich_time_s``), ``afr_min_actual`` = the lowest actual AFR of the run with fuel
+    flowing, ``hold_entries`` / ``safe_entries`` = entries into the fallback states (fault-free: 0)."""
+    fuel = column(rows, "actual_fuel_kg_s")
+    air = column(rows, "actual_air_kg_s")
+    flowing = np.isfinite(fuel) & np.isfinite(air) & (fuel > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        afr = np.where(flowing, air / np.where(flowing, fuel, 1.0), np.nan)
+    rich = flowing & (afr < afr_min)
+    states = [r.get("state") for r in rows]
+    return {
+        "rich_ticks": float(np.sum(rich)),
+        "afr_min_actual": float(np.nanmin(afr)) if flowing.any() else None,
+        "hold_entries": float(_entries(states, "hold")),
+        "safe_entries": float(_entries(states, "safe")),
+    }
 
 
 def coordination_metrics(
@@ -224,13 +326,17 @@ def run_metrics(
             if sc.metrics.coordination
             else None
         ),
+        "robustness": robustness_metrics(rows, afr_min),
     }
     return out
 
 
 def metric_value(run_metrics_obj: Mapping[str, Any], metric: str) -> float | None:
     head, key = metric.split(".", 1)
-    section = run_metrics_obj["coordination"] if head == "coordination" else run_metrics_obj["channels"][head]
+    if head in ("coordination", "robustness"):
+        section = run_metrics_obj.get(head)
+    else:
+        section = run_metrics_obj["channels"][head]
     if section is None:
         return None
     v = section.get(key)

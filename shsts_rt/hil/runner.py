@@ -91,6 +91,7 @@ class ScenarioResult:
             "wall_s": first.wall_s,
             "channels": first.figures["channels"],
             "coordination": first.figures["coordination"],
+            "robustness": first.figures.get("robustness"),
             "checks": self.checks,
             "runs": {
                 r.run.name: {
@@ -101,6 +102,7 @@ class ScenarioResult:
                     "ticks_per_s": r.ticks / r.wall_s if r.wall_s > 0 else None,
                     "channels": r.figures["channels"],
                     "coordination": r.figures["coordination"],
+                    "robustness": r.figures.get("robustness"),
                     "events": r.events,
                 }
                 for r in self.runs

@@ -71,6 +71,10 @@ CHANNEL_METRIC_KEYS = (
     "tv_input",
     "disturbance_peak_dev",
     "disturbance_recovery_s",
+    # robustness (issue 11): limit cycle and noise transfer, from the actual flows and the commands
+    "oscillation_pct",
+    "cmd_oscillation_v",
+    "actual_sigma",
 )
 COORDINATION_METRIC_KEYS = (
     "ratio_error_peak_pct",
@@ -82,8 +86,18 @@ COORDINATION_METRIC_KEYS = (
     "follow_gain_air",
     "follow_gain_fuel",
 )
-METRIC_KEYS = tuple(f"{c}.{k}" for c in CHANNELS for k in CHANNEL_METRIC_KEYS) + tuple(
-    f"coordination.{k}" for k in COORDINATION_METRIC_KEYS
+#: ``robustness.<key>``: computed for every run (no option needed), from the actual flows and the
+#: daemon's state column (issue 11 item 2).
+ROBUSTNESS_METRIC_KEYS = (
+    "rich_ticks",
+    "afr_min_actual",
+    "hold_entries",
+    "safe_entries",
+)
+METRIC_KEYS = (
+    tuple(f"{c}.{k}" for c in CHANNELS for k in CHANNEL_METRIC_KEYS)
+    + tuple(f"coordination.{k}" for k in COORDINATION_METRIC_KEYS)
+    + tuple(f"robustness.{k}" for k in ROBUSTNESS_METRIC_KEYS)
 )
 
 FAULT_KINDS = ("drop_connections", "silent", "delay", "exception", "restart")
@@ -214,6 +228,13 @@ class MetricOptions:
     # on the raw reading is a noise statistic (3 sigma of 0.003 L/min is 0.9 % of a 1 L/min step), not an
     # overshoot; the accuracy band and the steady-state error stay on the raw reading.
     step_signal: Literal["reading", "noise_free_reading"] = "reading"
+    # The step the step-shape figures measure: the setpoint change at this time (a channel without a
+    # change then has no step figures); default (null) the channel's largest change. Robustness load
+    # programmes start from rest, so their largest change is the start, not the 65 -> 100 % step.
+    step_t_s: float | None = field(default=None, metadata=rng(ge=0))
+    # Limit-cycle figures (oscillation_pct, cmd_oscillation_v): the last oscillation_window_s of every
+    # hold-constant window (no setpoint change, disturbance start or end) at least 1.5 x as long.
+    oscillation_window_s: float = field(default=20.0, metadata=rng(gt=0))
 
 
 @dataclass(frozen=True)
@@ -305,6 +326,10 @@ class Scenario:
                 out.append(
                     (f"checks[{i}].metric", "is a coordination metric: set metrics.coordination: true")
                 )
+        if self.metrics.step_t_s is not None and not any(
+            abs(s.t_s - self.metrics.step_t_s) < 1e-9 for s in self.setpoints
+        ):
+            out.append(("metrics.step_t_s", f"no setpoint change at {self.metrics.step_t_s:g} s"))
         if self.metrics.coordination:
             afr = [s.afr for s in self.setpoints if s.afr is not None]
             if not afr:
