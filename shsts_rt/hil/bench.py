@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import platform
 import sys
@@ -31,7 +32,7 @@ from typing import Any
 
 from ..configutil import ConfigError
 from . import outputs, plots, runner
-from .scenario import Scenario, load_scenario, scenario_paths
+from .scenario import DEFAULT_SCENARIO_DIR, Scenario, load_scenario, scenario_paths
 
 #: Figures shown per scenario in bench.md: (section, key, label, better) with better "low" | "high".
 CHANNEL_FIGURES = (
@@ -54,6 +55,7 @@ COORD_FIGURES = (
 )
 SPEED_SCENARIO = "fig3_fuel_step"
 SPEED_DURATION_S = 300.0
+DEFAULT_SEEDS = 10  # noisy scenarios run over seeds 1..10 (issue 14: at least 10)
 
 
 def controller_names() -> tuple[str, ...]:
@@ -74,8 +76,19 @@ def run_bench(
     plots_on: bool = True,
     speed: bool = True,
     log: Any = None,
+    robustness: Sequence[Scenario] = (),
+    seeds: int = 0,
+    workers: int = 1,
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
-    """Run everything, write every file; returns ``{"results": [...metrics...], "speed": {...}}``."""
+    """Run everything, write every file; returns ``{"results": [...metrics...], "speed": {...}}``.
+
+    ``robustness``: the robustness scenarios (``hil/scenarios/robustness``), run like the paper ones and
+    tabled in their own section. ``seeds`` > 0: every noisy scenario (sensor noise on, paper and
+    robustness) is also run with seeds 1..``seeds`` for every controller (in-process, through the
+    campaign's pool: ``workers`` processes or the Dask cluster at ``scheduler``); pass rates and the
+    spread of every checked figure go into that scenario × controller's bench.json object under
+    ``seeds`` and into bench.md."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -84,7 +97,7 @@ def run_bench(
         say(plots.notice())
     results: list[dict[str, Any]] = []
     t_all = time.perf_counter()
-    for sc in scenarios:
+    for sc in [*scenarios, *robustness]:
         per_controller: dict[str, runner.ScenarioResult] = {}
         for name in controllers:
             res = runner.run_scenario(sc, name)
@@ -109,6 +122,12 @@ def run_bench(
                 labels={n: n for n in traces},
                 title_suffix=f' | all controllers, run "{first.legend}"',
             )
+    seeds_info = None
+    if seeds > 0:
+        noisy = [sc for sc in [*scenarios, *robustness] if is_noisy(sc)]
+        seeds_info = run_seeds(
+            noisy, controllers, seeds, results, workers=workers, scheduler=scheduler, say=say
+        )
     speed_info = measure_speed(scenarios) if speed else None
     doc = {
         "generated_by": "shsts-rt hil bench",
@@ -117,11 +136,221 @@ def run_bench(
         "total_wall_s": time.perf_counter() - t_all,
         "results": results,
         "speed": speed_info,
+        "seeds": seeds_info,
+        "robustness": [sc.name for sc in robustness],
     }
     outputs.write_json(out / "bench.json", results)  # interfaces.md §4: a list of metrics objects
     outputs.write_json(out / "bench_meta.json", {k: v for k, v in doc.items() if k != "results"})
-    (out / "bench.md").write_text(bench_markdown(doc, scenarios, controllers), encoding="utf-8")
+    md = bench_markdown(doc, scenarios, controllers)
+    if robustness:
+        md += robustness_markdown(doc, robustness, controllers)
+    if seeds_info:
+        md += seeds_markdown(doc, [*scenarios, *robustness], controllers)
+    (out / "bench.md").write_text(md, encoding="utf-8")
     return doc
+
+
+# --- noisy scenarios over seeds (issue 14) --------------------------------------------------------------
+def is_noisy(sc: Scenario) -> bool:
+    """Sensor noise on in the scenario's first run (then one seed is one draw of the noise)."""
+    from . import build
+
+    cfg = build.plant_config_for(sc, sc.runs[0])
+    return bool(cfg.sensors.noise) and (cfg.sensors.fuel_sigma_lpm > 0 or cfg.sensors.air_sigma_kg_s > 0)
+
+
+def seed_stats(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Pass rate over the seeds and, per check, its pass rate and the spread (min/median/max) of its
+    value; the runs that could not be run count as failed."""
+    from . import campaign
+
+    n = len(records)
+    ok = sum(1 for r in records if r["passed"])
+    checks: dict[str, Any] = {}
+    for name, cs in campaign.check_stats(records).items():
+        sp = cs["spread"]
+        checks[name] = {
+            "passed": cs["passed"],
+            "runs": cs["runs"],
+            "pass_rate": cs["pass_rate"],
+            "min": sp["min"],
+            "median": sp["median"],
+            "max": sp["max"],
+            "undefined": sp["undefined"],
+            "worst_seed": next((r["seed"] for r in records if r["id"] == cs["worst"]["id"]), None),
+        }
+    return {
+        "seeds": sorted(r["seed"] for r in records),
+        "runs": n,
+        "passed": ok,
+        "pass_rate": ok / n if n else None,
+        "errors": [r["error"] for r in records if r.get("error")],
+        "checks": checks,
+    }
+
+
+def run_seeds(
+    noisy: Sequence[Scenario],
+    controllers: Sequence[str],
+    n_seeds: int,
+    results: list[dict[str, Any]],
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    say: Any = None,
+) -> dict[str, Any]:
+    """Every noisy scenario × controller over seeds 1..n_seeds (in-process, the campaign's pool); the
+    statistics are attached to the matching metrics object of ``results`` under ``seeds``."""
+    from . import campaign
+
+    tasks = [
+        campaign.make_task(sc, ctl, seed)
+        for sc in noisy
+        for ctl in controllers
+        for seed in range(1, n_seeds + 1)
+    ]
+    t0 = time.perf_counter()
+    recs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for rec in campaign.run_tasks(tasks, workers=workers, scheduler=scheduler):
+        recs.setdefault((rec["scenario"], rec["controller"]), []).append(rec)
+    wall = time.perf_counter() - t0
+    for m in results:
+        key = (m["scenario"], m["controller"])
+        if key in recs:
+            m["seeds"] = seed_stats(recs[key])
+    if say is not None:
+        say(
+            f"seeds: {len(tasks)} runs ({len(noisy)} noisy scenarios x {len(controllers)} controllers x "
+            f"{n_seeds} seeds) in {wall:.1f} s"
+        )
+    return {
+        "seeds": list(range(1, n_seeds + 1)),
+        "scenarios": [sc.name for sc in noisy],
+        "runs": len(tasks),
+        "wall_s": wall,
+        "workers": workers if scheduler is None else None,
+        "scheduler": scheduler,
+    }
+
+
+#: Robustness figures tabled per scenario × controller: (section, key, label)
+ROBUSTNESS_FIGURES = (
+    ("robustness", "rich_ticks", "rich ticks"),
+    ("robustness", "afr_min_actual", "min AFR"),
+    ("robustness", "hold_entries", "hold"),
+    ("robustness", "safe_entries", "safe"),
+    ("fuel", "overshoot_pct", "fuel OS %"),
+    ("air", "overshoot_pct", "air OS %"),
+    ("fuel", "settling_time_s", "fuel settle s"),
+    ("air", "settling_time_s", "air settle s"),
+    ("fuel", "oscillation_pct", "fuel osc %"),
+    ("air", "oscillation_pct", "air osc %"),
+    ("fuel", "actual_sigma", "fuel σ L/min"),
+)
+
+
+def robustness_markdown(
+    doc: dict[str, Any], robustness: Sequence[Scenario], controllers: Sequence[str]
+) -> str:
+    by = {(m["scenario"], m["controller"]): m for m in doc["results"]}
+    lines = [
+        "",
+        "# Robustness (issue 11): fault-free plant variations on one load programme",
+        "",
+        "`hil/scenarios/robustness/*.yaml`: start from rest to 65 % load, 65 → 100 % step, ramps down "
+        "and up, simultaneous rich upsets (fuel +0.1 V, air −0.1 V), on one plant variation (or a "
+        "combination) each, with the default sensor noise (2 × where named). Checks: actual AFR never "
+        "below afr_min, no hold / safe entry, overshoot ≤ 5 % and settling ≤ 40 s on the step, no limit "
+        "cycle (≤ 1 %), fuel-flow σ ≤ 2 × the PI reference run. Single seed (the scenario's); the seed "
+        "spread is in the seeds section.",
+        "",
+        "## Pass/fail (checks passed / checks)",
+        "",
+        "| scenario | " + " | ".join(controllers) + " |",
+        "|---|" + "---|" * len(controllers),
+    ]
+    for sc in robustness:
+        cells = []
+        for c in controllers:
+            m = by.get((sc.name, c))
+            if m is None:
+                cells.append("–")
+                continue
+            n_ok = sum(1 for ch in m["checks"] if ch["passed"])
+            cells.append(f"{'**pass**' if m['passed'] else 'fail'} {n_ok}/{len(m['checks'])}")
+        lines.append(f"| {sc.name} | " + " | ".join(cells) + " |")
+    for sc in robustness:
+        lines += ["", f"## {sc.name}: {sc.title}", ""]
+        lines.append("| controller | " + " | ".join(label for _, _, label in ROBUSTNESS_FIGURES) + " |")
+        lines.append("|---|" + "---|" * len(ROBUSTNESS_FIGURES))
+        for c in controllers:
+            m = by.get((sc.name, c))
+            if m is None:
+                continue
+            cells = [_fmt_figure(key, _get_any(m, sec, key)) for sec, key, _ in ROBUSTNESS_FIGURES]
+            lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def seeds_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controllers: Sequence[str]) -> str:
+    info = doc["seeds"]
+    by = {(m["scenario"], m["controller"]): m for m in doc["results"]}
+    seeds = info["seeds"]
+    lines = [
+        "",
+        f"# Seeds: every noisy scenario over seeds {seeds[0]}-{seeds[-1]} (issue 14)",
+        "",
+        "Sensor noise on: one seed is one draw of the flowmeter noise, so a single-seed pass tests the "
+        f"draw. {info['runs']} in-process runs in {info['wall_s']:.1f} s. Per scenario: the pass rate over "
+        "the seeds per controller, then per check its pass count and the spread of its value "
+        "(min / median / max).",
+        "",
+        "| scenario | " + " | ".join(controllers) + " |",
+        "|---|" + "---|" * len(controllers),
+    ]
+    names = [sc.name for sc in scenarios if sc.name in info["scenarios"]]
+    for n in names:
+        cells = []
+        for c in controllers:
+            st = (by.get((n, c)) or {}).get("seeds")
+            cells.append("–" if st is None else f"{st['passed']}/{st['runs']}")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    for n in names:
+        lines += ["", f"## {n} over {len(seeds)} seeds", ""]
+        checks: list[str] = []
+        for c in controllers:
+            st = (by.get((n, c)) or {}).get("seeds") or {}
+            checks += [k for k in st.get("checks", {}) if k not in checks]
+        lines.append("| check | " + " | ".join(controllers) + " |")
+        lines.append("|---|" + "---|" * len(controllers))
+        for k in checks:
+            cells = []
+            for c in controllers:
+                cs = (((by.get((n, c)) or {}).get("seeds") or {}).get("checks") or {}).get(k)
+                if cs is None:
+                    cells.append("–")
+                    continue
+                spread = f"{_fmt(cs['min'])} / {_fmt(cs['median'])} / {_fmt(cs['max'])}"
+                cells.append(f"{cs['passed']}/{cs['runs']} ({spread})")
+            lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt_figure(key: str, v: float | None) -> str:
+    """Counts as integers, a step that never settled as "never", the rest as _fmt."""
+    if v is not None and key in ("rich_ticks", "hold_entries", "safe_entries"):
+        return f"{v:.0f}"
+    if v is not None and key == "settling_time_s" and not math.isfinite(v):
+        return "never"
+    return _fmt(v)
+
+
+def _get_any(m: dict[str, Any], section: str, key: str) -> float | None:
+    if section == "robustness":
+        sec = m.get("robustness") or {}
+        v = sec.get(key)
+        return None if v is None else float(v)
+    return _get(m, section, key)
 
 
 def measure_speed(scenarios: Sequence[Scenario]) -> dict[str, Any] | None:
@@ -354,16 +583,35 @@ def _get(m: dict[str, Any] | None, section: str, key: str) -> float | None:
 
 
 def bench_cli(ns: argparse.Namespace) -> int:
-    """``shsts-rt hil bench --out DIR [--scenarios DIR] [--no-plots]``."""
+    """``shsts-rt hil bench --out DIR [--scenarios DIR] [--robustness DIR | --no-robustness] [--seeds N]
+    [--workers N] [--no-plots]``."""
     try:
         scenarios = [load_scenario(p) for p in scenario_paths(ns.scenarios)]
+        rob_dir = getattr(ns, "robustness", None)
+        if rob_dir is None:  # default: the robustness/ folder beside the paper scenarios, when there
+            rob_dir = (Path(ns.scenarios) if ns.scenarios else DEFAULT_SCENARIO_DIR) / "robustness"
+            rob_dir = rob_dir if rob_dir.is_dir() else None
+        robustness = (
+            []
+            if getattr(ns, "no_robustness", False) or rob_dir is None
+            else [load_scenario(p) for p in scenario_paths(rob_dir)]
+        )
     except ConfigError as exc:
         return exc.report()
     if not scenarios:
         print(f"{ns.scenarios}: no *.yaml scenario files in this folder", file=sys.stderr)
         return 2
+    workers = getattr(ns, "workers", None) or (os.cpu_count() or 1)
     try:
-        doc = run_bench(scenarios, controller_names(), ns.out, plots_on=not ns.no_plots)
+        doc = run_bench(
+            scenarios,
+            controller_names(),
+            ns.out,
+            plots_on=not ns.no_plots,
+            robustness=robustness,
+            seeds=getattr(ns, "seeds", DEFAULT_SEEDS),
+            workers=workers,
+        )
     except (runner.ScenarioRunError, ConfigError) as exc:
         print(str(exc), file=sys.stderr)
         return 1
