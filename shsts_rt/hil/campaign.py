@@ -132,16 +132,38 @@ def resolve_scenario(entry: str, spec_dir: Path) -> Path | None:
 
 
 def load_campaign(path: str | Path) -> Campaign:
-    """Load and validate a campaign spec; raise :class:`ConfigError` listing every problem (with key
-    paths: ``ranges.fuel.gain_scal: no such plant parameter``, ``scenarios[1]: no such scenario``)."""
+    """Load and validate a campaign spec; raise :class:`ConfigError` listing every problem at once, each
+    with its key path (``draws: must be >= 1``, ``ranges.fuel.gain_scal: no numeric plant parameter``,
+    ``scenarios[1]: no such scenario``, ``controllers[0]: unknown controller``)."""
     p = Path(path)
     data = configutil.load_yaml(p)
-    spec = configutil.build(CampaignSpec, {} if data is None else data, source=str(p))
+    raw = {} if data is None else data
     problems: list[Problem] = []
+    spec: CampaignSpec | None = None
+    try:
+        spec = configutil.build(CampaignSpec, raw, source=str(p))
+    except ConfigError as exc:
+        problems += exc.problems
+    scenarios, more = _cross_problems(raw if isinstance(raw, dict) else {}, p.parent)
+    problems += more
+    if problems or spec is None:
+        raise ConfigError(problems, str(p))
+    spec = dataclasses.replace(spec, name=spec.name or p.stem)
+    return Campaign(spec=spec, scenarios=tuple(scenarios), source=str(p))
+
+
+def _str_list(v: Any) -> list[tuple[int, str]]:
+    return [(i, x) for i, x in enumerate(v) if isinstance(x, str)] if isinstance(v, list) else []
+
+
+def _cross_problems(raw: dict[str, Any], spec_dir: Path) -> tuple[list[Scenario], list[Problem]]:
+    """What the dataclass cannot see: controller names, the scenario files, the plant parameters the
+    ranges name (checked on the raw mapping, so they are listed together with the field problems)."""
     from ..control.config import CONTROLLER_NAMES
     from ..plant.config import load_plant_config
 
-    for i, c in enumerate(spec.controllers):
+    problems: list[Problem] = []
+    for i, c in _str_list(raw.get("controllers")):
         if c not in CONTROLLER_NAMES:
             problems.append(
                 Problem(
@@ -149,13 +171,13 @@ def load_campaign(path: str | Path) -> Campaign:
                 )
             )
     scenarios: list[Scenario] = []
-    for i, entry in enumerate(spec.scenarios):
-        sp = resolve_scenario(entry, p.parent)
+    for i, entry in _str_list(raw.get("scenarios")):
+        sp = resolve_scenario(entry, spec_dir)
         if sp is None:
             problems.append(
                 Problem(
                     f"scenarios[{i}]",
-                    f"no such scenario {entry!r} (looked in {p.parent} and {DEFAULT_SCENARIO_DIR})",
+                    f"no such scenario {entry!r} (looked in {spec_dir} and {DEFAULT_SCENARIO_DIR})",
                 )
             )
             continue
@@ -166,34 +188,36 @@ def load_campaign(path: str | Path) -> Campaign:
             continue
         if sc.faults:
             problems.append(Problem(f"scenarios[{i}]", f"{sc.name} has faults: campaigns run in-process"))
+        if sc.name in [s.name for s in scenarios]:
+            problems.append(Problem(f"scenarios[{i}]", f"a second scenario named {sc.name!r}"))
         scenarios.append(sc)
-    names = [s.name for s in scenarios]
-    for i, n in enumerate(names):
-        if names.index(n) != i:
-            problems.append(Problem(f"scenarios[{i}]", f"a second scenario named {n!r}"))
     base = load_plant_config()
-    for key, r in spec.ranges.items():
+    ranges = raw.get("ranges")
+    for key, r in ranges.items() if isinstance(ranges, dict) else []:
         where = f"ranges.{key}"
-        if r.scales:
-            for j, target in enumerate(r.scales):
+        if not isinstance(r, dict):
+            continue  # reported by the dataclass
+        if r.get("scales"):
+            for j, target in _str_list(r.get("scales")):
                 v = _get_path(base, target)
                 if not isinstance(v, int | float) or isinstance(v, bool):
                     problems.append(Problem(f"{where}.scales[{j}]", f"no numeric plant parameter {target!r}"))
             continue
-        if not isinstance(_get_path(base, key), int | float) or isinstance(_get_path(base, key), bool):
+        v = _get_path(base, str(key))
+        if not isinstance(v, int | float) or isinstance(v, bool):
             problems.append(
                 Problem(where, f"no numeric plant parameter {key!r} (give `scales:` for a derived factor)")
             )
             continue
         for bound in ("low", "high"):
+            value = r.get(bound)
+            if not isinstance(value, int | float) or isinstance(value, bool):
+                continue  # reported by the dataclass
             try:
-                configutil.replace_path(base, key, getattr(r, bound))
+                configutil.replace_path(base, str(key), value)
             except ConfigError as exc:
                 problems += [Problem(f"{where}.{bound}", x.message) for x in exc.problems]
-    if problems:
-        raise ConfigError(problems, str(p))
-    spec = dataclasses.replace(spec, name=spec.name or p.stem)
-    return Campaign(spec=spec, scenarios=tuple(scenarios), source=str(p))
+    return scenarios, problems
 
 
 _MISSING = object()

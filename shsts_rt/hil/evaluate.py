@@ -238,20 +238,48 @@ def _entries(states: Sequence[Any], state: str) -> int:
     return n
 
 
-def robustness_metrics(rows: Sequence[Mapping[str, Any]], afr_min: float) -> dict[str, float | None]:
+def causal_windows(
+    sc: Scenario, run: RunSpec, dead_times_s: Mapping[str, float] | None
+) -> list[tuple[float, float]]:
+    """[t_d, t_d + θ + T] after every disturbance start (θ: the disturbed channel's measurement delay):
+    until then the flows are those of commands computed before any reading showed the upset, whatever
+    the controller (the same arithmetic as ``ratio_error_floor_pct``, Fig. 7)."""
+    if dead_times_s is None:
+        return []
+    dist = sc.disturbances if run.disturbances is None else run.disturbances
+    return [(d.t_s, d.t_s + dead_times_s[d.channel] + sc.period_s) for d in dist]
+
+
+def robustness_metrics(
+    rows: Sequence[Mapping[str, Any]],
+    afr_min: float,
+    sc: Scenario | None = None,
+    run: RunSpec | None = None,
+    dead_times_s: Mapping[str, float] | None = None,
+) -> dict[str, float | None]:
     """From the actual flows and the daemon's state column (every run, no option needed):
-    ``rich_ticks`` = ticks with fuel flowing (actual_fuel_kg_s > 0) and actual AFR < ``afr_min``
-    (the same rule as ``rich_time_s``), ``afr_min_actual`` = the lowest actual AFR of the run with fuel
-    flowing, ``hold_entries`` / ``safe_entries`` = entries into the fallback states (fault-free: 0)."""
+
+    * ``rich_ticks_total`` = ticks with fuel flowing (actual_fuel_kg_s > 0) and actual AFR < ``afr_min``
+      (the same rule as ``rich_time_s``); ``rich_ticks`` = those outside the causal window of every
+      disturbance (:func:`causal_windows`): a rich tick there is the upset's, not the loop's (a fuel
+      +0.1 V / air -0.1 V upset makes the mixture rich before any reading shows it);
+    * ``afr_min_actual`` = the lowest actual AFR of the run with fuel flowing (every tick);
+    * ``hold_entries`` / ``safe_entries`` = entries into the fallback states (fault-free: 0)."""
     fuel = column(rows, "actual_fuel_kg_s")
     air = column(rows, "actual_air_kg_s")
+    t = column(rows, "t_s")
     flowing = np.isfinite(fuel) & np.isfinite(air) & (fuel > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         afr = np.where(flowing, air / np.where(flowing, fuel, 1.0), np.nan)
     rich = flowing & (afr < afr_min)
+    hidden = np.zeros(len(rows), dtype=bool)
+    if sc is not None and run is not None:
+        for a, b in causal_windows(sc, run, dead_times_s):
+            hidden |= (t >= a - 1e-9) & (t <= b + 1e-9)
     states = [r.get("state") for r in rows]
     return {
-        "rich_ticks": float(np.sum(rich)),
+        "rich_ticks": float(np.sum(rich & ~hidden)),
+        "rich_ticks_total": float(np.sum(rich)),
         "afr_min_actual": float(np.nanmin(afr)) if flowing.any() else None,
         "hold_entries": float(_entries(states, "hold")),
         "safe_entries": float(_entries(states, "safe")),
@@ -326,7 +354,7 @@ def run_metrics(
             if sc.metrics.coordination
             else None
         ),
-        "robustness": robustness_metrics(rows, afr_min),
+        "robustness": robustness_metrics(rows, afr_min, sc, run, dead_times_s),
     }
     return out
 

@@ -90,6 +90,7 @@ COORDINATION_METRIC_KEYS = (
 #: daemon's state column (issue 11 item 2).
 ROBUSTNESS_METRIC_KEYS = (
     "rich_ticks",
+    "rich_ticks_total",
     "afr_min_actual",
     "hold_entries",
     "safe_entries",

@@ -7,8 +7,11 @@
 #   t = 120   ramp down to 80 % in 5 changes 4 s apart (fuel -0.2092 L/min, air -0.04 kg/s each)
 #   t = 170   ramp back up to 100 % in 5 changes 4 s apart
 #   t = 220   simultaneous upsets in the rich direction: fuel +0.1 V (more fuel), air -0.1 V (less air)
-# Checks (issue 11 item 2, the same in every file; fault-free runs): the actual AFR never below afr_min,
-# no hold / safe entry, overshoot <= 5 % and 2 % settling <= 40 s on the 65 -> 100 % step (the noise-free
+# Checks (issue 11 item 2, the same in every file; fault-free runs): the actual AFR never below afr_min
+# (robustness.rich_ticks: every tick except the causal window [t_d, t_d + dead time + T] of the upset,
+# where the flows are those of commands computed before any reading showed it: this upset makes the
+# mixture rich there whatever the controller; robustness.rich_ticks_total counts every tick), no hold /
+# safe entry, overshoot <= 5 % and 2 % settling <= 40 s on the 65 -> 100 % step (the noise-free
 # reading: the actual flow delayed by the dead time), no limit cycle (half peak-to-peak of the detrended
 # actual flow <= 1 % of the setpoint over the last 20 s of every hold-constant window, i.e. within the
 # 2 % settling band), and the actual fuel-flow sigma <= 2 x the PI baseline's (reference run pi_ref).
