@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     hc.add_argument("--out", required=True)
     hc.add_argument("--workers", type=_positive_int, default=None, help="process pool size (default: CPUs)")
     hc.add_argument("--scheduler", default=None, help="Dask scheduler address (pip install '.[campaign]')")
+    hc.add_argument("--draws", type=_positive_int, default=None, help="override the spec's draws (a prefix)")
+    hc.add_argument("--controllers", default=None, help="override the spec's controllers: a,b,...")
     hc.add_argument("--no-plots", action="store_true")
     hc.set_defaults(handler="shsts_rt.hil.campaign:campaign_cli")
     hs = hsub.add_parser("soak", help="long lockstep run with a random fault schedule")

@@ -832,12 +832,39 @@ def progress_bar(label: str = "campaign", stream: Any = None) -> Progress:
     return show
 
 
+def _overridden(c: Campaign, draws: int | None, controllers: str | None) -> Campaign | None:
+    """``--draws N`` (the first N draws of the spec's stream) and ``--controllers a,b``."""
+    spec = c.spec
+    if draws is not None:
+        spec = dataclasses.replace(spec, draws=draws)
+    if controllers is not None:
+        from ..control.config import CONTROLLER_NAMES
+
+        names = tuple(x.strip() for x in controllers.split(",") if x.strip())
+        unknown = [n for n in names if n not in CONTROLLER_NAMES]
+        if unknown or not names:
+            print(
+                f"--controllers: unknown controller(s) {', '.join(unknown) or '(none given)'} "
+                f"(known: {', '.join(CONTROLLER_NAMES)})",
+                file=sys.stderr,
+            )
+            return None
+        targets = {k: v for k, v in spec.min_pass_rate.items() if k in names}
+        spec = dataclasses.replace(spec, controllers=names, min_pass_rate=targets)
+    return dataclasses.replace(c, spec=spec)
+
+
 def campaign_cli(ns: argparse.Namespace) -> int:
-    """``shsts-rt hil campaign SPEC --out DIR [--workers N] [--scheduler ADDRESS] [--no-plots]``."""
+    """``shsts-rt hil campaign SPEC --out DIR [--workers N] [--scheduler ADDRESS] [--draws N]
+    [--controllers a,b] [--no-plots]``."""
     try:
         c = load_campaign(ns.spec)
     except ConfigError as exc:
         return exc.report()
+    over = _overridden(c, getattr(ns, "draws", None), getattr(ns, "controllers", None))
+    if over is None:
+        return 2
+    c = over
     workers = ns.workers if ns.workers is not None else (os.cpu_count() or 1)
     try:
         doc = run_campaign(
