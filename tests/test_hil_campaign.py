@@ -158,6 +158,12 @@ def test_actual_sigma_is_the_detrended_spread_over_the_steady_window(tmp_path):
     fuel = 4.0 + 0.001 * t + alt  # a ramp under it is removed (detrended)
     r = evaluate.limit_cycle_metrics(sc, sc.runs[0], _rows(100, fuel_lpm=4.0, act_fuel=fuel), "fuel")
     assert r["actual_sigma"] == pytest.approx(0.01, rel=0.02)
+    # ending in safe (fuel cut, sigma 0) is not a quiet loop: undefined
+    states = ["normal"] * 90 + ["safe"] * 10
+    r = evaluate.limit_cycle_metrics(
+        sc, sc.runs[0], _rows(100, fuel_lpm=4.0, act_fuel=fuel, states=states), "fuel"
+    )
+    assert r["actual_sigma"] is None
 
 
 def test_step_t_s_names_the_measured_step_and_is_validated(tmp_path):

@@ -197,7 +197,8 @@ def limit_cycle_metrics(
     setpoint (a limit cycle keeps it up however long the window; a settled loop leaves the noise it
     passes into the actual flow). ``cmd_oscillation_v``: the same on the command (V).
     ``actual_sigma``: the standard deviation of the linearly detrended actual flow over the final
-    ``steady_window_s`` (the noise the loop passes into the flow; issue 11: ≤ 2 × the PI baseline's)."""
+    ``steady_window_s`` (the noise the loop passes into the flow; issue 11: ≤ 2 × the PI baseline's);
+    undefined (None, a check on it fails) when a tick of that window is not in the ``normal`` state."""
     t = column(rows, "t_s")
     act = column(rows, f"actual_{channel}_{UNIT[channel]}")
     r = column(rows, f"sp_{channel}_{UNIT[channel]}")
@@ -219,10 +220,13 @@ def limit_cycle_metrics(
         if amp_u is not None:
             cmd = max(cmd or 0.0, amp_u)
     sigma: float | None = None
+    states = [r.get("state", "normal") for r in rows]
     if t.size:
         m = t >= t[-1] - sc.metrics.steady_window_s + 1e-9
         ok = m & np.isfinite(act)
-        if ok.sum() >= 3:
+        controlling = all(s == "normal" for s, w in zip(states, m, strict=True) if w)
+        # in hold / safe the loop is not controlling (in safe the fuel is cut: sigma 0): undefined
+        if ok.sum() >= 3 and controlling:
             sigma = float(np.std(_detrend(t[ok], act[ok], 1)))
     return {"oscillation_pct": osc, "cmd_oscillation_v": cmd, "actual_sigma": sigma}
 
