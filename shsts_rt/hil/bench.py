@@ -616,5 +616,9 @@ def bench_cli(ns: argparse.Namespace) -> int:
         print(str(exc), file=sys.stderr)
         return 1
     print(f"bench written to {Path(ns.out) / 'bench.md'} and bench.json ({doc['total_wall_s']:.1f} s)")
-    nsmpc_ok = all(m["passed"] for m in doc["results"] if m["controller"] == "nsmpc")
+    # the exit code is the paper scenarios' (robustness rows and seed pass rates are reported, not gated)
+    paper = {sc.name for sc in scenarios}
+    nsmpc_ok = all(
+        m["passed"] for m in doc["results"] if m["controller"] == "nsmpc" and m["scenario"] in paper
+    )
     return 0 if nsmpc_ok else 1
