@@ -437,3 +437,24 @@ def test_bench_runs_noisy_scenarios_over_ten_seeds(tmp_path):
     assert "# Seeds: every noisy scenario over seeds 1-10" in md and "# Robustness" in md
     assert "| quiet |" in md
     assert not math.isnan(doc["seeds"]["wall_s"])
+
+
+def test_progress_bar_on_a_terminal_and_in_a_log():
+    import io
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    tty = Tty()
+    show = campaign.progress_bar("c", stream=tty)
+    for k in range(5):
+        show(k, 4)
+    text = tty.getvalue()
+    assert "\rc [" in text and "4/4 runs" in text and "runs/s" in text and text.endswith("\n")
+    log = io.StringIO()
+    show = campaign.progress_bar("c", stream=log)
+    for k in range(0, 21):
+        show(k, 20)
+    lines = log.getvalue().splitlines()
+    assert lines[0] == "c: 0/20 runs" and lines[-1] == "c: 20/20 runs" and len(lines) == 11  # per 10 %
