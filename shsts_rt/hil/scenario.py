@@ -29,10 +29,12 @@ Schema (units in the key names; every key except ``duration_s`` and ``setpoints`
       - {name: coordinated, label: "with coordinator"}
       - {name: uncoordinated, label: "without", control: {"coordinator.enabled": false}}
     metrics: {steady_window_s: 20, band_pct: 2.0, coordination: true}
+    #   also: step_t_s (the step to measure, default the largest change), oscillation_window_s (20)
     checks:                           # acceptance: metric (dotted, see METRIC_KEYS) against a limit
       - {metric: fuel.overshoot_pct, max: 1.0}
       - {metric: coordination.ratio_error_peak_pct, run: coordinated,
          max_factor_of: {run: uncoordinated, factor: 0.5}}
+      - {metric: robustness.safe_entries, max: 0}     # robustness.*: every run, no option needed
 
 A run's ``controller`` pins that run to one controller whatever ``--controller`` says (a *reference*
 run, e.g. "without predictor" in Fig. 3); runs without it use the scenario's (or the command line's)
