@@ -458,3 +458,36 @@ def test_progress_bar_on_a_terminal_and_in_a_log():
         show(k, 20)
     lines = log.getvalue().splitlines()
     assert lines[0] == "c: 0/20 runs" and lines[-1] == "c: 20/20 runs" and len(lines) == 11  # per 10 %
+
+
+# --- the shipped files ----------------------------------------------------------------------------------
+def test_robustness_scenarios_share_the_programme_and_checks_and_differ_by_the_plant():
+    from shsts_rt.hil.scenario import DEFAULT_SCENARIO_DIR, scenario_paths
+
+    paths = scenario_paths(DEFAULT_SCENARIO_DIR / "robustness")
+    scs = {p.stem: load_scenario(p) for p in paths}
+    assert len(scs) >= 13 and "nominal" in scs
+    ref = scs["nominal"]
+    plants = set()
+    for name, sc in scs.items():
+        for key in ("setpoints", "disturbances", "runs", "metrics", "checks", "initial", "duration_s"):
+            assert getattr(sc, key) == getattr(ref, key), f"{name}.{key} differs from nominal.yaml"
+        assert not sc.faults and bench.is_noisy(sc)  # fault-free, sensor noise on: seeds apply
+        plants.add(tuple(sorted(sc.plant.items())))
+    assert len(plants) == len(scs)  # one variation (or combination) each
+
+
+def test_the_default_campaign_spec_is_valid_and_covers_the_issue_ranges():
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "robustness.yaml")
+    r = c.spec.ranges
+    assert c.spec.draws == 200 and "nsmpc" in c.spec.controllers and "pi" in c.spec.controllers
+    assert (r["fuel.gain_scale"].low, r["fuel.gain_scale"].high) == (0.7, 1.5)
+    assert (r["air.gain_scale"].low, r["air.gain_scale"].high) == (0.7, 1.3)
+    assert (r["fuel.a1_scale"].low, r["fuel.a1_scale"].high) == (0.7, 1.3)
+    assert (r["fuel.delay_s"].low, r["fuel.delay_s"].high) == (2.0, 4.0)
+    assert (r["air.delay_s"].low, r["air.delay_s"].high) == (1.0, 2.0)
+    assert r["noise_scale"].high == 2.0 and set(r["noise_scale"].scales) == {
+        "sensors.fuel_sigma_lpm",
+        "sensors.air_sigma_kg_s",
+    }
+    assert c.spec.min_pass_rate == {"nsmpc": 0.97}
