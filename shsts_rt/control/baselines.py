@@ -8,6 +8,12 @@
 * ``ratio``: classic cross-limited ratio control: the operator sets fuel; the ratio station sets the air
   demand to fuel x AFR; PI loops on the measurements; "air leads on increase, fuel leads on decrease" by
   the selects.
+* Two degrees of freedom (issue 14, "fair baselines"): every PI baseline gets NSMPC's reference
+  trajectories and feed-forward (``baselines.feedforward``, ``baselines.air_ref_tau_s``), so a step
+  setpoint on the integrating air channel does not measure the missing reference filter (~27 % overshoot
+  of the plain PI) instead of the feedback law. ``feedforward: false`` with ``air_ref_tau_s: 0`` gives the
+  plain loops back (docs/control.md "Fair baselines").
+* ``lmpc``: offset-free linear MPC (control/lmpc.py), the strongest peer.
 * ``nsmpc_nopred``: NSMPC with its predictor removed (the law acts on the delayed measurement; Fig. 3),
   same parameters otherwise (built in ``shsts_rt.control.build_controller``).
 
@@ -99,8 +105,14 @@ class PiChannel(PredictedChannel):
 
 
 def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
+    """The two PI channels. Fair baselines (issue 14): by default the air setpoint goes through the same
+    reference trajectory as the NSMPC air channel (``baselines.air_ref_tau_s`` None -> ``air.ref_tau_s``)
+    and the fuel through NSMPC's (``fuel.ref_tau_s``), and RigLoop adds the same feed-forward
+    (``baselines.feedforward``), so the bench compares the feedback laws, not a missing reference filter."""
     b = cfg.baselines
+    air_tau = cfg.air.ref_tau_s if b.air_ref_tau_s is None else b.air_ref_tau_s
+    fuel_tau = cfg.fuel.ref_tau_s if b.feedforward else 0.0
     return (
-        PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor),
-        PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, b.air_ref_tau_s),
+        PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor, fuel_tau),
+        PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, air_tau),
     )

@@ -25,8 +25,8 @@ from ..configutil import rng
 
 PAPER_FUEL_AR = (-1.1159, 0.0826, 0.0237, 0.0068, 0.0019, 0.00086)  # Sec. 4.2, eq 27 sign convention
 PAPER_CENTRES = (-3.0, -1.5, 0.0, 1.5, 3.0)  # printed "[-3, -1.5, 0, 1.53]": a typo for 1.5, 3
-CONTROLLER_NAMES = ("nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio")
-ControllerName = Literal["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio"]
+CONTROLLER_NAMES = ("nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio", "lmpc")
+ControllerName = Literal["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio", "lmpc"]
 
 
 # --------------------------------------------------------------------------------------------- models
@@ -311,7 +311,53 @@ class BaselineConfig:
     """
 
     tau_c_factor: float = field(default=1.0, metadata=rng(gt=0, le=10))
-    air_ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: plain PI (step setpoint)
+    # the air setpoint through this reference trajectory; None: the NSMPC air channel's (air.ref_tau_s),
+    # so the bench compares feedback laws (issue 14 "fair baselines"); 0: plain PI (step setpoint)
+    air_ref_tau_s: float | None = field(default=None, metadata=rng(ge=0, le=600))
+    # two-degree-of-freedom: the same feed-forward as NSMPC (fuel: static inverse of the envelope shift;
+    # air: the reference trajectory's velocity / k'); False: the plain feedback-only loops
+    feedforward: bool = True
+
+
+# ------------------------------------------------------------------------------------------------ lmpc
+@dataclass(frozen=True)
+class LmpcConfig:
+    """Offset-free linear MPC baseline (control/lmpc.py; docs/control.md "Linear MPC baseline").
+
+    Model: the channels' ModelConfig, ZOH-discretised, delay-augmented (a shift register per dead-time
+    sample) and extended by an input-disturbance state per channel (V). Steady-state Kalman filter:
+    measurement noise ``model.noise_sigma``, the disturbance a random walk of ``*_dist_sigma_v`` per tick,
+    the model states ``state_sigma_frac`` x noise_sigma. Cost per predicted tick on the actual
+    (undelayed) flows, each error relative to its setpoint (at least ``*_scale``): ``q_fuel``, ``q_air``
+    tracking, ``q_ratio`` on (air - afr x fuel) / air (only when the setpoints are at the AFR and the
+    coordinator is enabled), the tracked reference being predictive control's trajectory from the
+    estimated actual flow to the setpoint, r(k+j) = sp - exp(-j T / tau) (sp - y_hat(k)), ``*_ref_tau_s``
+    (0: the setpoint); move penalty ``r_*`` on the flow change one move makes relative to the
+    setpoint; the rich limit afr_min x fuel <= air (the guard's R_min, also against last tick's air) as a
+    soft constraint with one slack (``slack_weight``). ``solver``: daqp (default) or osqp.
+    """
+
+    horizon: int = field(default=25, metadata=rng(ge=2, le=200))  # prediction horizon, ticks
+    moves: int = field(default=6, metadata=rng(ge=1, le=50))  # control horizon, moves per channel
+    q_fuel: float = field(default=1.0, metadata=rng(ge=0))
+    q_air: float = field(default=1.0, metadata=rng(ge=0))
+    q_ratio: float = field(default=300.0, metadata=rng(ge=0))
+    r_fuel: float = field(default=0.05, metadata=rng(ge=0))
+    r_air: float = field(default=1.0, metadata=rng(ge=0))
+    fuel_ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: the setpoint itself
+    air_ref_tau_s: float = field(default=1.5, metadata=rng(ge=0, le=600))
+    fuel_scale_lpm: float = field(default=1.0, metadata=rng(gt=0))
+    air_scale_kg_s: float = field(default=0.5, metadata=rng(gt=0))
+    fuel_dist_sigma_v: float = field(default=0.001, metadata=rng(gt=0))
+    air_dist_sigma_v: float = field(default=0.03, metadata=rng(gt=0))
+    state_sigma_frac: float = field(default=0.1, metadata=rng(ge=0))
+    slack_weight: float = field(default=1.0e4, metadata=rng(gt=0))
+    solver: Literal["daqp", "osqp"] = "daqp"
+
+    def check(self) -> list[tuple[str, str]]:
+        if not self.moves <= self.horizon:
+            return [("moves", f"must not exceed horizon ({self.moves} > {self.horizon})")]
+        return []
 
 
 # ------------------------------------------------------------------------------------------- control
@@ -326,6 +372,7 @@ class ControlConfig:
     coordinator: CoordinatorConfig = field(default_factory=CoordinatorConfig)
     envelope: EnvelopeConfig = field(default_factory=EnvelopeConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)
+    lmpc: LmpcConfig = field(default_factory=LmpcConfig)
 
 
 def build_control_config(data: dict[str, Any] | None = None, source: str | None = None) -> ControlConfig:
