@@ -173,7 +173,9 @@ def _solve(
         P = sparse.csc_matrix(np.triu(H))
         Afull = sparse.csc_matrix(np.vstack([np.eye(nz), A]))
         prob = solver.OSQP()
-        prob.setup(P, f, Afull, bl, bu, verbose=False, eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=True)
+        prob.setup(
+            P, f, Afull, bl, bu, verbose=False, eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=True
+        )
         res = prob.solve()
         if res.info.status_val not in (1, 2):  # solved, solved inaccurate
             return None, int(res.info.iter)
