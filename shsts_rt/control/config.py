@@ -341,11 +341,11 @@ class LmpcConfig:
     moves: int = field(default=6, metadata=rng(ge=1, le=50))  # control horizon, moves per channel
     q_fuel: float = field(default=1.0, metadata=rng(ge=0))
     q_air: float = field(default=1.0, metadata=rng(ge=0))
-    q_ratio: float = field(default=300.0, metadata=rng(ge=0))
+    q_ratio: float = field(default=200.0, metadata=rng(ge=0))
     r_fuel: float = field(default=0.05, metadata=rng(ge=0))
-    r_air: float = field(default=1.0, metadata=rng(ge=0))
+    r_air: float = field(default=20.0, metadata=rng(ge=0))
     fuel_ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: the setpoint itself
-    air_ref_tau_s: float = field(default=1.5, metadata=rng(ge=0, le=600))
+    air_ref_tau_s: float = field(default=3.0, metadata=rng(ge=0, le=600))
     fuel_scale_lpm: float = field(default=1.0, metadata=rng(gt=0))
     air_scale_kg_s: float = field(default=0.5, metadata=rng(gt=0))
     fuel_dist_sigma_v: float = field(default=0.001, metadata=rng(gt=0))
