@@ -47,13 +47,12 @@ def build_controller(cfg: ControlConfig | None = None, name: str | None = None) 
             NsmpcChannel("air", cfg.air, dt, predictor="none"),
             coordinated=cfg.coordinator.enabled,
         )
-    ff = cfg.baselines.feedforward  # fair baselines: NSMPC's two-degree-of-freedom structure
-    if name in ("pi", "smith_pi"):
+    if name in ("pi", "smith_pi"):  # the air's trajectory feed-forward is in PiChannel (fair baselines)
         f, a = pi_channels(cfg, smith=name == "smith_pi")
-        return RigLoop(name, cfg, f, a, coordinated=False, feedforward=ff)
+        return RigLoop(name, cfg, f, a, coordinated=False, feedforward=False)
     if name == "ratio":
         f, a = pi_channels(cfg, smith=False)
-        return RigLoop(name, cfg, f, a, coordinated=False, mode="ratio", feedforward=ff)
+        return RigLoop(name, cfg, f, a, coordinated=False, mode="ratio", feedforward=False)
     if name == "lmpc":
         from .lmpc import LinearMpc  # needs the [mpc] extra (daqp); a clear error names it
 

@@ -68,6 +68,7 @@ class PiChannel(PredictedChannel):
         tau_c_factor: float,
         ref_tau_s: float = 0.0,
         ref_delay: int = 0,
+        velocity_ff: bool = False,
     ) -> None:
         super().__init__(name, cfg, dt, "model" if smith else "none", ref_tau_s)
         kc, tau_i = simc_pi(cfg.model, dt, tau_c_factor, predicted=smith)
@@ -81,11 +82,16 @@ class PiChannel(PredictedChannel):
         # integral winds up over every trajectory: 14.6 % overshoot on the 0.8 -> 1.0 kg/s air step,
         # against 24 % for the plain loop on a step setpoint)
         self._refs: deque[float] = deque(maxlen=ref_delay + 1)
+        # NSMPC's air feed-forward (nsmpc.RigLoop, integrating channel): the velocity the reference
+        # trajectory asks for, ref_rate / k'; the PI's velocity-form state u excludes it (track subtracts it)
+        self.velocity_ff = velocity_ff and cfg.model.kind == "integrating"
+        self.ff = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
         super().reset(y, u, sp)
         self.e_prev = None
         self._refs.clear()
+        self.ff = 0.0
 
     def control(
         self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
@@ -100,12 +106,14 @@ class PiChannel(PredictedChannel):
         de = 0.0 if self.e_prev is None else e - self.e_prev
         self.e_prev = e
         if not adapt:
+            self.ff = 0.0
             return self.u
+        self.ff = ref_rate / self.cfg.model.gain if self.velocity_ff else 0.0
         self.u = self.u + self.kc * de + self.ki * dt * e
-        return self.u
+        return self.u + self.ff
 
     def track(self, u: float) -> None:
-        self.u = u  # velocity form: the next increment starts from what was applied
+        self.u = u - self.ff  # velocity form: the next increment starts from what was applied
 
     def components(self) -> dict[str, float]:
         c = {
@@ -114,19 +122,21 @@ class PiChannel(PredictedChannel):
             "e": self.e,
             "kc": self.kc,
             "ki": self.ki,
+            "ff": self.ff,
         }
         c.update(self.predictor.components())
         return c
 
 
 def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
-    """The two PI channels. Fair baselines (issue 14): by default the air setpoint goes through the same
-    reference trajectory as the NSMPC air channel (``baselines.air_ref_tau_s`` None -> ``air.ref_tau_s``)
-    and the fuel through NSMPC's (``fuel.ref_tau_s``), and RigLoop adds the same feed-forward
-    (``baselines.feedforward``), so the bench compares the feedback laws, not a missing reference filter."""
+    """The two PI channels. Fair baselines (issue 14): by default the air setpoint goes through the NSMPC
+    air channel's reference trajectory (``baselines.air_ref_tau_s`` None -> ``air.ref_tau_s``) with its
+    velocity feed-forward (``baselines.feedforward``), so the bench compares the feedback laws, not a
+    missing reference filter. The fuel loop is the plain PI as before (NSMPC's fuel has no trajectory;
+    its static-inverse feed-forward of the envelope's shift was measured on the baselines and not kept:
+    Fig. 6 Smith-PI fuel overshoot 1.18 % against 0, docs/control.md "Fair baselines")."""
     b = cfg.baselines
     air_tau = cfg.air.ref_tau_s if b.air_ref_tau_s is None else b.air_ref_tau_s
-    fuel_tau = cfg.fuel.ref_tau_s if b.feedforward else 0.0
     dt = cfg.period_s
 
     def delay(ch: ChannelConfig, tau: float) -> int:
@@ -138,6 +148,6 @@ def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
         return int(round((ch.model.delay_s + sum(ch.model.time_constants_s) + dt / 2) / dt)) if ff else 0
 
     return (
-        PiChannel("fuel", cfg.fuel, dt, smith, b.tau_c_factor, fuel_tau, delay(cfg.fuel, fuel_tau)),
-        PiChannel("air", cfg.air, dt, smith, b.tau_c_factor, air_tau, delay(cfg.air, air_tau)),
+        PiChannel("fuel", cfg.fuel, dt, smith, b.tau_c_factor),
+        PiChannel("air", cfg.air, dt, smith, b.tau_c_factor, air_tau, delay(cfg.air, air_tau), b.feedforward),
     )

@@ -314,8 +314,8 @@ class BaselineConfig:
     # the air setpoint through this reference trajectory; None: the NSMPC air channel's (air.ref_tau_s),
     # so the bench compares feedback laws (issue 14 "fair baselines"); 0: plain PI (step setpoint)
     air_ref_tau_s: float | None = field(default=None, metadata=rng(ge=0, le=600))
-    # two-degree-of-freedom: the same feed-forward as NSMPC (fuel: static inverse of the envelope shift;
-    # air: the reference trajectory's velocity / k'); False: the plain feedback-only loops
+    # two-degree-of-freedom on the air: NSMPC's feed-forward of the reference trajectory's velocity / k'
+    # (baselines.PiChannel); False: the plain feedback-only loop
     feedforward: bool = True
 
 
