@@ -19,7 +19,10 @@ IO_MODULES = {
     "multiprocessing",
     "time",
 }
-PURE_ALLOWED = ({"numpy", "scipy", "shsts_rt", "yaml"} | set(sys.stdlib_module_names)) - IO_MODULES
+QP_SOLVERS = {"daqp", "osqp"}  # the lmpc baseline's (the [mpc] extra): pure computation, no I/O
+PURE_ALLOWED = ({"numpy", "scipy", "shsts_rt", "yaml"} | QP_SOLVERS | set(sys.stdlib_module_names)) - (
+    IO_MODULES
+)
 PYMODBUS_ALLOWED = {"io", "emulator"}  # the Modbus port and the emulator server
 
 
