@@ -162,8 +162,10 @@ def test_manual_channel_outputs_exactly_and_leaving_manual_is_bumpless():
         assert out.fuel_cmd_v == manual_v and "fuel.manual" in out.limited
         plant.step(out.fuel_cmd_v, out.air_cmd_v, 1.0)
     out = ctl.step(sp, Measurements(*plant.measured()), 1.0)  # back to auto
-    assert abs(out.fuel_cmd_v - manual_v) <= CFG.fuel.rate_v_per_s
-    assert out.fuel_cmd_v > manual_v  # and it heads back to the setpoint
+    # from the held value straight back towards the command that holds the setpoint, never past it: the
+    # filter ran on the applied command all along, so there is no stale state to jump to
+    assert manual_v < out.fuel_cmd_v <= u0[0] + 0.02
+    assert "fuel.manual" not in out.limited
 
 
 def test_track_takes_what_was_really_written():
