@@ -14,18 +14,20 @@ What a control engineer fields today with standard tools, built on the project's
   predicted flows: tracking of each setpoint (relative errors), a move penalty, and, when the setpoints
   are at the AFR and the coordinator is enabled, a penalty on the predicted ratio error, so both flows
   move together. Hard: command range and slew on every move. Soft (one slack, heavy weight): the rich
-  limit R_min x fuel <= air on every predicted tick, against the same tick's air and the tick before's
-  (the rich-command guard below lets the fuel follow the air only one tick late; the plan respects that).
+  limit R_min x fuel <= air on every predicted tick, against the same tick's air and the air the guard lets the fuel burn
+  (the rich-command guard below lets the fuel follow the air only one or two ticks late; the plan
+  respects that).
   Solver: DAQP (dual active set, ``daqp``); OSQP as an option (``lmpc.solver: osqp``). Both in the
   ``[mpc]`` extra; without it ``build_controller(cfg, "lmpc")`` raises ImportError naming the extra.
 * **Safety**, identical to what every RigLoop controller gets (nsmpc.RigLoop): R_min is
   ``envelope.afr_min`` or, for ``coordinator.hold_after_change_s`` after a setpoint change, the
-  leaner setpoint-pair/target ratio (``transient_at_target``); the rich-command guard keeps its own
-  Smith-form estimators of the actual flows, independent of the MPC's filter, and caps the fuel command
+  leaner setpoint-pair/target ratio (``transient_at_target``); the rich-command guard (:class:`RichGuard`)
+  keeps its own estimators of the actual flows, independent of the MPC's filter, and caps the fuel command
   so the fuel one tick ahead stays within what both the present air and the air expected over the next
-  period burn at R_min (``limits.fuel_cmd_cap``, both passes); a cut it asks for is never slowed by the
-  slew limit. The cap is a bound of the QP's first fuel move *and* clips the result after the solve, so a
-  rich command is impossible whatever the solver returns (a failed solve holds the commands).
+  period burn (both passes, and the air command floor where the control package has the robust flow
+  bounds); a cut it asks for is never slowed by the slew limit. The cap is a bound of the QP's first
+  fuel move *and* clips the result after the solve, so a rich command is impossible whatever the solver
+  returns (a failed solve holds the commands).
 * **Contract** (api.py): ``initialise`` puts the model at rest at the present flows and commands (lag:
   the disturbance absorbs the gain error; integrator: w = -u holds the flow still), so with the
   setpoints at the flows the first output equals the present commands; ``manual`` fixes that channel's
@@ -42,9 +44,10 @@ from typing import Any
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
+from . import limits, predictor
 from .api import ControlOutput, InputError, Measurements, Setpoints, require_finite
 from .config import ChannelConfig, ControlConfig, LmpcConfig, ModelConfig
-from .limits import clamp, fuel_cmd_cap, lpm_to_kg_s
+from .limits import clamp, lpm_to_kg_s
 from .predictor import ModelPredictor, discrete_model
 
 MIN_FLOW = 1e-3  # as nsmpc.MIN_FLOW: below this there is no ratio to hold
@@ -186,6 +189,80 @@ def _solve(
     return np.asarray(x, dtype=float), int(info.get("iterations", 0))
 
 
+class RichGuard:
+    """The rig's rich-command guard exactly as nsmpc.RigLoop keeps it, with its own estimators of the
+    actual flows (independent of the MPC's filter, so the MPC cannot weaken it).
+
+    Two implementations of the same contract, whichever the control package has: the robust flow bounds
+    (``predictor.FlowBounds``: an upper bound of the fuel and a lower bound of the air for every plant of
+    ``envelope.*_gain_factors`` / ``*_delay_margin_s``, the guard at ``afr_min``, plus the air command
+    floor) or the Smith-form estimates with ``limits.fuel_cmd_cap`` (the guard at the tick's R_min,
+    capped by the smaller of the air reading and its estimate). ``air_lag`` is how many ticks the fuel
+    trails the actual air under it (the QP plans with it): 1 with the bounds (the air's lower bound now),
+    2 with the reading (1 s late)."""
+
+    def __init__(self, cfg: ControlConfig) -> None:
+        self.cfg = cfg
+        env, dt = cfg.envelope, cfg.period_s
+        bounds = getattr(predictor, "FlowBounds", None)
+        self.robust = bounds is not None and hasattr(env, "fuel_gain_factors")
+        if self.robust:
+            assert bounds is not None
+            e: Any = env
+            self._fb = bounds(cfg.fuel.model, dt, e.fuel_gain_factors, e.fuel_delay_margin_s)
+            self._ab = bounds(cfg.air.model, dt, e.air_gain_factors, e.air_delay_margin_s)
+        else:
+            self._fp = ModelPredictor(cfg.fuel.model, dt)
+            self._ap = ModelPredictor(cfg.air.model, dt, trend_gain=1.0, trend_filter=0.6)
+        self.air_lag = 1 if self.robust else 2
+        self.fuel_hi = 0.0  # the actual fuel flow now the guard assumes (upper bound / estimate), L/min
+        self.air_lo = 0.0  # the actual air flow now the guard lets the fuel burn (lower bound), kg/s
+
+    def reset(self, meas: Measurements, uf: float, ua: float) -> None:
+        if self.robust:
+            self._fb.reset(meas.fuel_lpm, uf)
+            self._ab.reset(meas.air_kg_s, ua)
+            self.fuel_hi, self.air_lo = self._fb.upper, self._ab.lower
+        else:
+            self._fp.reset(meas.fuel_lpm, uf)
+            self._ap.reset(meas.air_kg_s, ua)
+            self.fuel_hi, self.air_lo = meas.fuel_lpm, meas.air_kg_s
+
+    def update(self, meas: Measurements, uf_prev: float, ua_prev: float) -> None:
+        if self.robust:
+            self.fuel_hi = self._fb.update(meas.fuel_lpm, uf_prev)[1]
+            self.air_lo = self._ab.update(meas.air_kg_s, ua_prev)[0]
+        else:
+            self.fuel_hi = self._fp.update(meas.fuel_lpm, uf_prev)
+            self.air_lo = min(meas.air_kg_s, self._ap.update(meas.air_kg_s, ua_prev))
+
+    def _cap(self, uf0: float, air: float, r_min: float) -> float:
+        env = self.cfg.envelope
+        if self.robust:
+            return float(self._fb.max_command(getattr(limits, "fuel_limit_lpm")(env, air)))  # noqa: B009
+        cap_fn = getattr(limits, "fuel_cmd_cap")  # noqa: B009 (either API: see the class doc)
+        return float(cap_fn(env, uf0, self.fuel_hi, air, self.cfg.fuel.model.gain, afr_min=r_min))
+
+    def cap_now(self, uf0: float, r_min: float) -> float:
+        """First pass: the highest fuel command whose flow one period ahead the present air burns."""
+        return self._cap(uf0, self.air_lo, r_min)
+
+    def cap_next(self, uf0: float, ua: float, r_min: float) -> float:
+        """Second pass: ... the air expected over the next period under the command ``ua`` burns."""
+        if self.robust:
+            return self._cap(uf0, float(self._ab.next_lower(ua)), r_min)
+        return self._cap(uf0, self.air_lo + self._ap.next_delta(ua), r_min)
+
+    def air_floor(self, uf: float) -> float:
+        """The lowest air command whose flow one period ahead still burns the fuel ``uf`` makes at
+        afr_min (the bounds' air command floor; -inf without the bounds, as RigLoop had none)."""
+        if not self.robust:
+            return -math.inf
+        env = self.cfg.envelope
+        need = lpm_to_kg_s(max(float(self._fb.next_upper(uf)), 0.0), env.fuel_density_kg_per_l) * env.afr_min
+        return float(self._ab.min_command(need))
+
+
 class LinearMpc:
     """Both channels in one offset-free linear MPC: a RigController (api.py)."""
 
@@ -210,9 +287,7 @@ class LinearMpc:
         Ta = np.zeros((N, nz))
         Tf[:, :M] = self.pred["fuel"][2]
         Ta[:, M : 2 * M] = self.pred["air"][2]
-        Ta_lag = np.zeros((N, nz))  # the air two ticks earlier: y_a(j - 2), j = 1..N (see _qp)
-        Ta_lag[2:] = Ta[:-2]
-        self.Tf, self.Ta, self.Ta_lag = Tf, Ta, Ta_lag
+        self.Tf, self.Ta = Tf, Ta
         self._gram = {"ff": Tf.T @ Tf, "aa": Ta.T @ Ta, "fa": Tf.T @ Ta}
         # range rows: u_prev + cumulative increments within [u_min, u_max], per channel
         L = np.tril(np.ones((M, M)))
@@ -220,13 +295,10 @@ class LinearMpc:
         self.R_range[:M, :M] = L
         self.R_range[M:, M : 2 * M] = L
         self.rho = cfg.envelope.fuel_density_kg_per_l
-        self._guard = ModelPredictor(cfg.fuel.model, dt)
-        self._guard_air = ModelPredictor(cfg.air.model, dt, trend_gain=1.0, trend_filter=0.6)
+        self.guard = RichGuard(cfg)
         self.x = {ch: np.zeros(self.m[ch].nx) for ch in ("fuel", "air")}
         self.u_prev = {"fuel": 0.0, "air": 0.0}
         self.last_out = {"fuel": 0.0, "air": 0.0}
-        self._guard_hat = 0.0
-        self._guard_air_hat = 0.0
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._z_prev: np.ndarray | None = None
@@ -241,10 +313,7 @@ class LinearMpc:
         self.x = {"fuel": self.m["fuel"].rest(yf, fuel_cmd_v), "air": self.m["air"].rest(ya, air_cmd_v)}
         self.u_prev = {"fuel": float(fuel_cmd_v), "air": float(air_cmd_v)}
         self.last_out = dict(self.u_prev)
-        self._guard.reset(meas.fuel_lpm, fuel_cmd_v)
-        self._guard_air.reset(meas.air_kg_s, air_cmd_v)
-        self._guard_hat = meas.fuel_lpm
-        self._guard_air_hat = meas.air_kg_s
+        self.guard.reset(meas, fuel_cmd_v, air_cmd_v)
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
         self._z_prev = None
@@ -300,19 +369,17 @@ class LinearMpc:
             m = self.m[ch]
             xp = m.A @ self.x[ch] + m.B * self.u_prev[ch]
             self.x[ch] = xp + m.K * (_clip(y) - float(m.c_meas @ xp))
-        self._guard_hat = self._guard.update(meas.fuel_lpm, self.u_prev["fuel"])
-        self._guard_air_hat = self._guard_air.update(meas.air_kg_s, self.u_prev["air"])
+        self.guard.update(meas, self.u_prev["fuel"], self.u_prev["air"])
         r_min = self._r_min(sp, dt)
         coord = self._at_ratio(sp) and not manual
 
         # 2 the rich-command guard's first pass: a bound on the first fuel move
         uf0, ua0 = self.u_prev["fuel"], self.u_prev["air"]
-        air_lo = min(meas.air_kg_s, self._guard_air_hat)
+        guard = self.guard
+        air_lo = guard.air_lo
         cap1 = cf.u_max_v
         if env.rich_cmd_guard:
-            cap1 = max(
-                cf.u_min_v, fuel_cmd_cap(env, uf0, self._guard_hat, air_lo, cf.model.gain, afr_min=r_min)
-            )
+            cap1 = max(cf.u_min_v, guard.cap_now(uf0, r_min))
 
         # 3 the QP
         z, iters = self._qp(sp, r_min, coord, manual, cap1, air_lo)
@@ -329,7 +396,23 @@ class LinearMpc:
         if slack > 1e-6:
             limited.append("lmpc.afr_soft")
 
-        # 4 limits: range and slew (exact, whatever the solver's tolerance), the guard's two passes
+        # 4 limits: range and slew (exact, whatever the solver's tolerance), the guard in RigLoop's order:
+        # fuel within the first pass, the air above its floor for that fuel, the fuel within the second
+        # pass for that air
+        if "fuel" in manual:
+            u_f = float(manual["fuel"])
+            limited.append("fuel.manual")
+        else:
+            hi_f = min(cf.u_max_v, uf0 + cf.rate_v_per_s * dt)
+            lo_f = max(cf.u_min_v, uf0 - cf.rate_v_per_s * dt)
+            if u_f > min(hi_f, cap1) - 1e-7 and cap1 < hi_f:
+                limited.append("env.fuel_cmd")
+            elif abs(u_f - uf0) > 1e-7 and (u_f >= hi_f - 1e-7 or u_f <= lo_f + 1e-7):
+                at_hi = u_f >= hi_f - 1e-7
+                slew = (hi_f < cf.u_max_v) if at_hi else (lo_f > cf.u_min_v)
+                limited.append("fuel.rate" if slew else "fuel.range")
+            lo_f = min(lo_f, cap1)  # a cut the guard asks for is never slowed by the slew limit
+            u_f = clamp(u_f, lo_f, min(hi_f, cap1))
         if "air" in manual:
             u_a = float(manual["air"])
             limited.append("air.manual")
@@ -340,26 +423,19 @@ class LinearMpc:
                 at_hi = u_a >= hi_a - 1e-7
                 slew = (hi_a < ca.u_max_v) if at_hi else (lo_a > ca.u_min_v)
                 limited.append("air.rate" if slew else "air.range")
+            if env.rich_cmd_guard and "fuel" not in manual:
+                floor = guard.air_floor(u_f)
+                if floor > lo_a:
+                    lo_a = min(floor, hi_a)
+                    if u_a < lo_a:
+                        limited.append("env.air_cmd")
             u_a = clamp(u_a, lo_a, hi_a)
-        if "fuel" in manual:
-            u_f = float(manual["fuel"])
-            limited.append("fuel.manual")
-        else:
-            hi_f = min(cf.u_max_v, uf0 + cf.rate_v_per_s * dt)
-            lo_f = max(cf.u_min_v, uf0 - cf.rate_v_per_s * dt)
-            cap = cap1
-            if env.rich_cmd_guard:
-                a_next = air_lo + self._guard_air.next_delta(u_a)
-                cap2 = fuel_cmd_cap(env, uf0, self._guard_hat, a_next, cf.model.gain, afr_min=r_min)
-                cap = max(cf.u_min_v, min(cap1, cap2))
-            if u_f > min(hi_f, cap) - 1e-7 and cap < hi_f:
-                limited.append("env.fuel_cmd")
-            elif abs(u_f - uf0) > 1e-7 and (u_f >= hi_f - 1e-7 or u_f <= lo_f + 1e-7):
-                at_hi = u_f >= hi_f - 1e-7
-                slew = (hi_f < cf.u_max_v) if at_hi else (lo_f > cf.u_min_v)
-                limited.append("fuel.rate" if slew else "fuel.range")
-            lo_f = min(lo_f, cap)  # a cut the guard asks for is never slowed by the slew limit
-            u_f = clamp(u_f, lo_f, min(hi_f, cap))
+        if env.rich_cmd_guard and "fuel" not in manual:
+            cap2 = max(cf.u_min_v, guard.cap_next(uf0, u_a, r_min))
+            if u_f > cap2:
+                u_f = cap2
+                if "env.fuel_cmd" not in limited:
+                    limited.append("env.fuel_cmd")
             if u_f < uf0 - cf.rate_v_per_s * dt - 1e-9 and "env.fuel_cmd" not in limited:
                 limited.append("env.fuel_cmd")
         self.u_prev = {"fuel": u_f, "air": u_a}
@@ -377,6 +453,8 @@ class LinearMpc:
             "coord.on": 1.0 if coord else 0.0,
             "env.r_min": r_min,
             "env.fuel_cap_v": cap1,
+            "env.fuel_hi": guard.fuel_hi,
+            "env.air_lo": guard.air_lo,
         }
         comps = {k: (v if math.isfinite(v) else 0.0) for k, v in comps.items()}
         self._last = comps
@@ -438,15 +516,18 @@ class LinearMpc:
                 lo_r[i * M : (i + 1) * M] = -1e6
                 hi_r[i * M : (i + 1) * M] = 1e6
         # soft rich limit on every predicted tick: r_min x fuel_kg(j) - air(j) <= s, and against the air
-        # the guard will let the fuel burn: its first pass caps fuel(j) by the air *reading* at j - 1, the
-        # actual air at j - 2 (1 s late; the reading now for j = 1, the estimated actual air now for j = 2)
+        # the guard will let the fuel burn: the air ``air_lag`` ticks earlier (RichGuard; for j <= lag the
+        # guard's air now, then the estimated actual air now)
         c = r_min * self.rho / 60.0
         es = np.zeros(nz)
         es[-1] = 1.0
         A1 = c * self.Tf - self.Ta - es
         b1 = -(c * pf - pa)
-        pa_lag = np.concatenate([[air_lo, ya_now], pa[:-2]])
-        A2 = c * self.Tf - self.Ta_lag - es
+        lag = self.guard.air_lag
+        pa_lag = np.concatenate([[air_lo], [ya_now] * (lag - 1), pa[:-lag]])
+        Ta_lag = np.zeros_like(self.Ta)
+        Ta_lag[lag:] = self.Ta[:-lag]
+        A2 = c * self.Tf - Ta_lag - es
         b2 = -(c * pf - pa_lag)
         A = np.vstack([self.R_range, A1, A2])
         bu = np.concatenate([ub, hi_r, b1, b2])
