@@ -14,9 +14,9 @@ What a control engineer fields today with standard tools, built on the project's
   predicted flows: tracking of each setpoint (relative errors), a move penalty, and, when the setpoints
   are at the AFR and the coordinator is enabled, a penalty on the predicted ratio error, so both flows
   move together. Hard: command range and slew on every move. Soft (one slack, heavy weight): the rich
-  limit R_min x fuel <= air on every predicted tick, against the same tick's air and the air the guard lets the fuel burn
-  (the rich-command guard below lets the fuel follow the air only one or two ticks late; the plan
-  respects that).
+  limit R_min x fuel <= air on every predicted tick, against the same tick's air and the air the guard
+  lets it burn (the rich-command guard below lets the fuel follow the air only one or two ticks late; the
+  plan respects that).
   Solver: DAQP (dual active set, ``daqp``); OSQP as an option (``lmpc.solver: osqp``). Both in the
   ``[mpc]`` extra; without it ``build_controller(cfg, "lmpc")`` raises ImportError naming the extra.
 * **Safety**, identical to what every RigLoop controller gets (nsmpc.RigLoop): R_min is
@@ -242,6 +242,11 @@ class RichGuard:
             return float(self._fb.max_command(getattr(limits, "fuel_limit_lpm")(env, air)))  # noqa: B009
         cap_fn = getattr(limits, "fuel_cmd_cap")  # noqa: B009 (either API: see the class doc)
         return float(cap_fn(env, uf0, self.fuel_hi, air, self.cfg.fuel.model.gain, afr_min=r_min))
+
+    def r_guard(self, r_min: float) -> float:
+        """The R_min the guard holds the fuel to: afr_min with the bounds (RigLoop: the head-room to the
+        transient's target ratio absorbs the bounds' conservatism), the tick's R_min without."""
+        return self.cfg.envelope.afr_min if self.robust else r_min
 
     def cap_now(self, uf0: float, r_min: float) -> float:
         """First pass: the highest fuel command whose flow one period ahead the present air burns."""
@@ -499,7 +504,7 @@ class LinearMpc:
         ub = np.concatenate([np.full(M, rf), np.full(M, ra), [1e6]])
         ub[0] = min(ub[0], cap1 - uf0)
         lb[0] = min(lb[0], ub[0])
-        sense = np.zeros(nz + 2 * M + 2 * N, dtype=np.int32)
+        sense = np.zeros(nz + 2 * M, dtype=np.int32)  # the soft rows are appended below
         for i, (ch, u0) in enumerate((("fuel", uf0), ("air", ua0))):
             if ch in manual:
                 lb[i * M : (i + 1) * M] = 0.0
@@ -515,23 +520,25 @@ class LinearMpc:
             if ch in manual:
                 lo_r[i * M : (i + 1) * M] = -1e6
                 hi_r[i * M : (i + 1) * M] = 1e6
-        # soft rich limit on every predicted tick: r_min x fuel_kg(j) - air(j) <= s, and against the air
-        # the guard will let the fuel burn: the air ``air_lag`` ticks earlier (RichGuard; for j <= lag the
-        # guard's air now, then the estimated actual air now)
+        # soft rich limit on every predicted tick: r_min x fuel_kg(j) - air(j) <= s, and the guard's limit
+        # against the air it lets the fuel burn: the air ``air_lag`` ticks earlier at the guard's R_min
+        # (RichGuard; for j <= lag the guard's air now, then the estimated actual air now)
         c = r_min * self.rho / 60.0
         es = np.zeros(nz)
         es[-1] = 1.0
-        A1 = c * self.Tf - self.Ta - es
-        b1 = -(c * pf - pa)
+        rows = [c * self.Tf - self.Ta - es]
+        rhs = [-(c * pf - pa)]
+        c = self.guard.r_guard(r_min) * self.rho / 60.0
         lag = self.guard.air_lag
         pa_lag = np.concatenate([[air_lo], [ya_now] * (lag - 1), pa[:-lag]])
         Ta_lag = np.zeros_like(self.Ta)
         Ta_lag[lag:] = self.Ta[:-lag]
-        A2 = c * self.Tf - Ta_lag - es
-        b2 = -(c * pf - pa_lag)
-        A = np.vstack([self.R_range, A1, A2])
-        bu = np.concatenate([ub, hi_r, b1, b2])
-        bl = np.concatenate([lb, lo_r, np.full(2 * N, -1e30)])
+        rows.append(c * self.Tf - Ta_lag - es)
+        rhs.append(-(c * pf - pa_lag))
+        A = np.vstack([self.R_range, *rows])
+        bu = np.concatenate([ub, hi_r, *rhs])
+        bl = np.concatenate([lb, lo_r, np.full(len(rows) * N, -1e30)])
+        sense = np.concatenate([sense, np.zeros(len(bu) - len(sense), dtype=np.int32)])
         if not (np.all(np.isfinite(H)) and np.all(np.isfinite(f)) and np.all(np.isfinite(bu))):
             return None, 0
         z, iters = _solve(self._solver, self.lc.solver, H, f, A, bu, bl, sense)
