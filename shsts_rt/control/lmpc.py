@@ -306,7 +306,6 @@ class LinearMpc:
         self.last_out = {"fuel": 0.0, "air": 0.0}
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
-        self._z_prev: np.ndarray | None = None
         self._last: dict[str, float] = {}
         self.initialised = False
 
@@ -321,7 +320,6 @@ class LinearMpc:
         self.guard.reset(meas, fuel_cmd_v, air_cmd_v)
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
-        self._z_prev = None
         self.initialised = True
 
     def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -391,9 +389,6 @@ class LinearMpc:
         if z is None:
             limited.append("lmpc.qp_fallback")  # hold the commands; the clamps and the guard still act
             z = np.zeros(self.nz)
-            self._z_prev = None
-        else:
-            self._z_prev = z
         M = self.M
         u_f = uf0 + float(z[0])
         u_a = ua0 + float(z[M])
