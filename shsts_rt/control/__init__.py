@@ -47,10 +47,14 @@ def build_controller(cfg: ControlConfig | None = None, name: str | None = None) 
             NsmpcChannel("air", cfg.air, dt, predictor="none"),
             coordinated=cfg.coordinator.enabled,
         )
-    if name in ("pi", "smith_pi"):
+    if name in ("pi", "smith_pi"):  # the air's trajectory feed-forward is in PiChannel (fair baselines)
         f, a = pi_channels(cfg, smith=name == "smith_pi")
         return RigLoop(name, cfg, f, a, coordinated=False, feedforward=False)
     if name == "ratio":
         f, a = pi_channels(cfg, smith=False)
         return RigLoop(name, cfg, f, a, coordinated=False, mode="ratio", feedforward=False)
+    if name == "lmpc":
+        from .lmpc import LinearMpc  # needs the [mpc] extra (daqp); a clear error names it
+
+        return LinearMpc(name, cfg)
     raise ValueError(f"unknown controller {name!r} (choices: {', '.join(CONTROLLER_NAMES)})")

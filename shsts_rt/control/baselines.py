@@ -8,6 +8,12 @@
 * ``ratio``: classic cross-limited ratio control: the operator sets fuel; the ratio station sets the air
   demand to fuel x AFR; PI loops on the measurements; "air leads on increase, fuel leads on decrease" by
   the selects.
+* Two degrees of freedom (issue 14, "fair baselines"): every PI baseline gets NSMPC's reference
+  trajectories and feed-forward (``baselines.feedforward``, ``baselines.air_ref_tau_s``), so a step
+  setpoint on the integrating air channel does not measure the missing reference filter (~27 % overshoot
+  of the plain PI) instead of the feedback law. ``feedforward: false`` with ``air_ref_tau_s: 0`` gives the
+  plain loops back (docs/control.md "Fair baselines").
+* ``lmpc``: offset-free linear MPC (control/lmpc.py), the strongest peer.
 * ``nsmpc_nopred``: NSMPC with its predictor removed (the law acts on the delayed measurement; Fig. 3),
   same parameters otherwise (built in ``shsts_rt.control.build_controller``).
 
@@ -23,6 +29,8 @@ output is then its own anti-windup, and (re)starting from the actuator's value i
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 from .config import ChannelConfig, ControlConfig, ModelConfig
 from .nsmpc import PredictedChannel
@@ -59,6 +67,8 @@ class PiChannel(PredictedChannel):
         smith: bool,
         tau_c_factor: float,
         ref_tau_s: float = 0.0,
+        ref_delay: int = 0,
+        velocity_ff: bool = False,
     ) -> None:
         super().__init__(name, cfg, dt, "model" if smith else "none", ref_tau_s)
         kc, tau_i = simc_pi(cfg.model, dt, tau_c_factor, predicted=smith)
@@ -66,25 +76,44 @@ class PiChannel(PredictedChannel):
         self.ki = -tau_i if tau_i < 0 else (kc / tau_i if tau_i > 0 else 0.0)  # integral gain, V/(unit s)
         self.e_prev: float | None = None
         self.e = 0.0
+        # Two-degree-of-freedom on the delayed measurement (plain PI with a trajectory feed-forward): the
+        # feed-forward moves the flow along the reference now, the reading shows it ref_delay ticks later,
+        # so the feedback compares the reading with the reference as it was then (without the delay the
+        # integral winds up over every trajectory: 14.6 % overshoot on the 0.8 -> 1.0 kg/s air step,
+        # against 24 % for the plain loop on a step setpoint)
+        self._refs: deque[float] = deque(maxlen=ref_delay + 1)
+        # NSMPC's air feed-forward (nsmpc.RigLoop, integrating channel): the velocity the reference
+        # trajectory asks for, ref_rate / k'; the PI's velocity-form state u excludes it (track subtracts it)
+        self.velocity_ff = velocity_ff and cfg.model.kind == "integrating"
+        self.ff = 0.0
 
     def reset(self, y: float, u: float, sp: float) -> None:
         super().reset(y, u, sp)
         self.e_prev = None
+        self._refs.clear()
+        self.ff = 0.0
 
     def control(
         self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
     ) -> float:
+        if self._refs.maxlen and self._refs.maxlen > 1:
+            if not self._refs:
+                self._refs.extend([self.traj.r if self.traj.r is not None else ref] * self._refs.maxlen)
+            self._refs.append(ref)
+            ref = self._refs[0]
         e = ref - self.y_hat
         self.e = e
         de = 0.0 if self.e_prev is None else e - self.e_prev
         self.e_prev = e
         if not adapt:
+            self.ff = 0.0
             return self.u
+        self.ff = ref_rate / self.cfg.model.gain if self.velocity_ff else 0.0
         self.u = self.u + self.kc * de + self.ki * dt * e
-        return self.u
+        return self.u + self.ff
 
     def track(self, u: float) -> None:
-        self.u = u  # velocity form: the next increment starts from what was applied
+        self.u = u - self.ff  # velocity form: the next increment starts from what was applied
 
     def components(self) -> dict[str, float]:
         c = {
@@ -93,14 +122,32 @@ class PiChannel(PredictedChannel):
             "e": self.e,
             "kc": self.kc,
             "ki": self.ki,
+            "ff": self.ff,
         }
         c.update(self.predictor.components())
         return c
 
 
 def pi_channels(cfg: ControlConfig, smith: bool) -> tuple[PiChannel, PiChannel]:
+    """The two PI channels. Fair baselines (issue 14): by default the air setpoint goes through the NSMPC
+    air channel's reference trajectory (``baselines.air_ref_tau_s`` None -> ``air.ref_tau_s``) with its
+    velocity feed-forward (``baselines.feedforward``), so the bench compares the feedback laws, not a
+    missing reference filter. The fuel loop is the plain PI as before (NSMPC's fuel has no trajectory;
+    its static-inverse feed-forward of the envelope's shift was measured on the baselines and not kept:
+    Fig. 6 Smith-PI fuel overshoot 1.18 % against 0, docs/control.md "Fair baselines")."""
     b = cfg.baselines
+    air_tau = cfg.air.ref_tau_s if b.air_ref_tau_s is None else b.air_ref_tau_s
+    dt = cfg.period_s
+
+    def delay(ch: ChannelConfig, tau: float) -> int:
+        # the plain PI on a channel whose trajectory is fed forward (the integrating air) compares the
+        # reading with the reference delayed by SIMC's effective dead time theta = delay + T/2 + lags
+        # (2 ticks on the air: 0.00 % overshoot; the bare 1 s delay left 4.7 %); the Smith PI acts on the
+        # prediction and needs no delay
+        ff = b.feedforward and tau > 0 and ch.model.kind == "integrating" and not smith
+        return int(round((ch.model.delay_s + sum(ch.model.time_constants_s) + dt / 2) / dt)) if ff else 0
+
     return (
-        PiChannel("fuel", cfg.fuel, cfg.period_s, smith, b.tau_c_factor),
-        PiChannel("air", cfg.air, cfg.period_s, smith, b.tau_c_factor, b.air_ref_tau_s),
+        PiChannel("fuel", cfg.fuel, dt, smith, b.tau_c_factor),
+        PiChannel("air", cfg.air, dt, smith, b.tau_c_factor, air_tau, delay(cfg.air, air_tau), b.feedforward),
     )
