@@ -46,8 +46,19 @@ fallback:
   recover_ticks: 2         # good ticks in a row before resuming (bumpless, controller re-initialised)
   safe_fuel_cmd_v: 0.0     # = the PLC's own forced fallback (interfaces.md §1)
   safe_air_cmd_v: 0.0      # 0 V: the air valve holds its position
-  auto_recover: true       # leave the safe state by itself once the inputs are good again
+  # After the safe state fuel stays at 0 V (lockout) until `shsts-rt set resume` (a fuel cut is a flame-out;
+  # re-admitting fuel is a re-light decision). true: leave the safe state by itself once the inputs are
+  # good again, at most max_auto_recoveries per window_s, then lockout. Hold recovers by itself either way.
+  auto_recover: false
+  max_auto_recoveries: 3
+  window_s: 3600.0
   auto_reset_plc_watchdog: false   # a PLC watchdog trip is reset only by `shsts-rt set reset plc`
+                                   #   (that clears the PLC's latch; fuel still needs `set resume`)
+  resume_ramp_lpm_per_s: 0.2   # re-admission: the fuel reference rises from the measured flow at this rate,
+                               #   never above what the measured air burns at control.envelope.afr_min
+  readback_check: true     # read back the holding registers each tick: another writer -> foreign_writer,
+                           #   safe state, lockout (one FC3 per tick more)
+  foreign_quiet_ticks: 5   # resume refused until no foreign write was seen for this many ticks
 limits:
   fuel_slew_v_per_tick: 5.0
   air_slew_v_per_tick: 10.0

@@ -62,8 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     emu.set_defaults(handler="shsts_rt.emulator.server:run_cli")
 
     st = sub.add_parser("set", help="change a setpoint (or mode) of the running daemon")
-    st.add_argument("what", help="fuel | air | afr | mode | reset")
-    st.add_argument("value", help="number (mode: auto | manual; reset: plc)")
+    st.add_argument("what", help="fuel | air | afr | mode | reset | resume")
+    st.add_argument("value", nargs="?", default=None, help="number (mode: auto | manual; reset: plc)")
     st.add_argument("unit", nargs="?", default=None, help="L/min, kg/s, g/s, kg/h (mode: channel)")
     st.add_argument("--voltage", type=float, default=None, help="manual mode: the voltage to hold")
     st.add_argument("--socket", default=None, help="operator socket path")

@@ -106,8 +106,18 @@ class FallbackSection:
     recover_ticks: int = field(default=2, metadata=rng(ge=1))  # good ticks in a row before resuming
     safe_fuel_cmd_v: float = field(default=0.0, metadata=rng(ge=0, le=10))  # = the PLC's forced fallback
     safe_air_cmd_v: float = field(default=0.0, metadata=rng(ge=-10, le=10))  # 0 V: air valve holds
-    auto_recover: bool = True  # leave the safe state by itself once inputs are good again
+    # leave the safe state by itself once inputs are good again (opt-in): at most max_auto_recoveries per
+    # window_s, then lockout until `shsts-rt set resume` (daemon/fallback.py)
+    auto_recover: bool = False
     auto_reset_plc_watchdog: bool = False  # reset a PLC watchdog trip without an operator request
+    max_auto_recoveries: int = field(default=3, metadata=rng(ge=0))
+    window_s: float = field(default=3600.0, metadata=rng(gt=0))
+    # fuel re-admission after resume / auto-recovery: the fuel reference rises from the measured flow at
+    # this rate (never a step), never above what the measured air burns at control.envelope.afr_min
+    resume_ramp_lpm_per_s: float = field(default=0.2, metadata=rng(gt=0))
+    # second master: read back the holding registers each tick (one FC3 before the FC16) and compare
+    readback_check: bool = True
+    foreign_quiet_ticks: int = field(default=5, metadata=rng(ge=1))  # no foreign write this long: resume ok
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,7 @@ from ..registers import (
     RegisterMap,
 )
 from .config import DaemonConfig, SetpointsFile, afr_of, envelope, validate_setpoints
+from .fallback import Decision, Fallback, Verdict
 from .historian import Historian
 from .logsetup import get_logger
 from .notify import Notifier
@@ -110,14 +111,15 @@ class ControlLoop:
         self.quality = InputQuality(cfg.quality, cfg.loop.period_s)
         self._afr_min, self._density = envelope(cfg)
         # state
-        self.state = "start"
+        self.fb = Fallback(cfg.fallback)  # the fallback state machine (daemon/fallback.py)
         self.k = 0  # completed ticks
         self.cmd: tuple[float, float] | None = None  # last written (or adopted) commands, V
         self.heartbeat = 0
         self._need_resync = True
-        self._bad_ticks = 0
-        self._good_ticks = 0
         self._reset_pending = False
+        self._expect_hr: dict[str, float] | None = None  # what this daemon last wrote (read-back check)
+        self._plc_fuel_cut: str | None = None  # set by _adopt_holding: the PLC cut fuel we had not cut
+        self._ramp_ref: float | None = None  # the fuel reference while re-admitting fuel (L/min)
         self._refused: str | None = None  # the reason while the PLC refuses our writes (cleared on accept)
         self._last_good: dict[str, float] = {}  # last GOOD reading per channel (the hold fuel cap)
         self._alarms: dict[str, str] = {}
@@ -133,6 +135,10 @@ class ControlLoop:
         self.reconnects = 0
         self.link_losses = 0
         self.write_failures = 0
+
+    @property
+    def state(self) -> str:
+        return self.fb.state
 
     # ================================================================ operator interface (same loop)
     @property
@@ -256,14 +262,29 @@ class ControlLoop:
         return None
 
     def request_reset(self) -> Reply:
-        """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1."""
+        """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1. It clears the
+        PLC's own latch only; fuel comes back after the daemon's safe state only with ``request_resume``."""
         self._reset_pending = True
-        self._resume_requested = True  # also lets the loop leave its own safe state (auto_recover off)
         # the operator's reset also restarts the residual models (re-learnt from the readings): the way
         # out of a residual alarm that is not a fault any more (see quality.py, relearn)
         self.quality.restart_models()
         self.log.info("plc watchdog reset requested")
         return Reply(True, "accepted: PLC watchdog reset sent with the next tick")
+
+    def request_resume(self) -> Reply:
+        """``shsts-rt set resume``: re-admit fuel after the safe state / lockout. Validated against the
+        last tick (link up, inputs good, PLC not tripped, no foreign writer); executed on the next good
+        tick as a bounded ramp of the fuel reference from the measured flow."""
+        why = self.fb.request_resume()
+        if why is not None:
+            self.log.warning("resume refused", tick=self.k, state=self.state, reason=why)
+            return Reply(False, f"refused: {why}")
+        self.log.warning("resume requested", tick=self.k, state=self.state)
+        return Reply(
+            True,
+            f"accepted: fuel re-admitted with the next tick, ramping at "
+            f"{self.cfg.fallback.resume_ramp_lpm_per_s:g} L/min per s from the measured flow",
+        )
 
     def _persist(self, old_sp: Setpoints | None = None) -> bool:
         if self.persist is None:
@@ -300,6 +321,15 @@ class ControlLoop:
                 "reconnects": self.reconnects,
             },
             "controller": getattr(self.controller, "name", type(self.controller).__name__),
+            "fallback": {
+                "trips": self.fb.trips,
+                "lockouts": self.fb.lockouts,
+                "resumes": self.fb.resumes,
+                "auto_recoveries": self.fb.auto_recoveries,
+                "auto_recoveries_left": self.fb.auto_budget(self.k * self.period_s),
+                "resume_refusal": self.fb.resume_refusal() if self.state in ("safe", "lockout") else None,
+                "fuel_ref_lpm": self._ramp_ref,
+            },
         }
 
     # ================================================================ running
@@ -386,6 +416,8 @@ class ControlLoop:
         inputs: dict[str, float] | None = None
         link_reason: str | None = None
         resynced = False
+        foreign: str | None = None  # another client wrote the command registers (read-back check)
+        self._last_ref = math.nan
 
         # -- 1 read (with at most one bounded connect attempt: strategy A) --------------------------------
         try:
@@ -403,12 +435,16 @@ class ControlLoop:
                     hr = await self.port.read_holding()
                     self._adopt_holding(hr)
                     resynced = True
+                elif self.cfg.fallback.readback_check and self._expect_hr is not None:
+                    # second master: what the PLC holds must be what this daemon wrote last tick
+                    foreign = self._foreign_write(await self.port.read_holding(), inputs)
         except PortError as exc:
             link_reason = exc.reason
         except TimeoutError:
             link_reason = f"PLC I/O exceeded the tick budget of {budget:g} s"
             self.port.close()
         if link_reason is not None:
+            self._expect_hr = None
             if self._link_was_up:
                 self.link_losses += 1
                 self.log.warning("link lost", tick=self.k, reason=link_reason)
@@ -443,6 +479,7 @@ class ControlLoop:
                 self.k > 0
                 and not resynced
                 and self.state != "start"
+                and foreign is None
                 and lag > self.cfg.quality.echo_lag_ticks
             ):
                 alarms["heartbeat_lag"] = f"PLC echoes heartbeat {lag} behind: it is not accepting writes"
@@ -461,56 +498,51 @@ class ControlLoop:
         local = bool(status & STATUS_LOCAL_MANUAL)
         fb = self.cfg.fallback
         cmd: tuple[float, float] | None = None
-        if self.cmd is not None:  # the actuators are known: we may write
-            # a refused FC16 (Modbus exception) is an alarm for that tick; the controller is told what
-            # the PLC really holds (track, below). If refusals persist, a lockstep PLC's cycle stops
-            # (stale -> hold -> safe) and a realtime PLC's watchdog trips (-> safe at once).
-            # 7b: while the PLC refuses our writes (Modbus exception on FC16) the controller would step
-            # against commands that were never applied: the refusal is a reason to hold (not stepped), and
-            # it counts toward the safe state like any other bad tick.
-            if self._refused is not None and link_reason is None:
-                alarms["write_refused"] = self._refused
-            good = meas is not None and not tripped and not local and self._refused is None
-            if self.state == "start":
-                if good:
-                    self._enter_normal(meas, "start")  # type: ignore[arg-type]
-                else:
-                    self._set_state("hold", "bad inputs at start")
-                    self._bad_ticks = 1
-            elif good:
-                self._good_ticks += 1
-                self._bad_ticks = 0
-                if self.state in ("hold", "safe"):
-                    may = self.state == "hold" or fb.auto_recover or self._resume_requested
-                    if may and self._good_ticks >= fb.recover_ticks:
-                        self._enter_normal(meas, "inputs good again")  # type: ignore[arg-type]
+        # a refused FC16 (Modbus exception) is an alarm for that tick; the controller is told what the PLC
+        # really holds (track, below). 7b: while the PLC refuses our writes the controller would step
+        # against commands that were never applied: the refusal is a reason to hold (not stepped), and it
+        # counts toward the safe state like any other bad tick.
+        if self._refused is not None and link_reason is None:
+            alarms["write_refused"] = self._refused
+        if foreign is not None:
+            alarms["foreign_writer"] = foreign
+        if self._plc_fuel_cut is not None:
+            alarms["plc_fuel_cut"] = self._plc_fuel_cut
+        verdict = Verdict(
+            known=self.cmd is not None,  # the actuators are known: we may write
+            link_up=link_reason is None,
+            inputs_good=meas is not None,
+            plc_tripped=tripped,
+            plc_local=local,
+            write_refused=self._refused is not None,
+            foreign_writer=foreign is not None,
+            plc_fuel_cut=self._plc_fuel_cut is not None,
+            reason=self._first_reason(alarms) if alarms else "",
+        )
+        self._plc_fuel_cut = None
+        decision = self.fb.step(verdict, self.k * self.period_s)
+        self._on_decision(decision, meas)
+        if self.fb.foreign_latched:
+            alarms.setdefault("foreign_writer", "another Modbus client wrote the PLC's command registers")
+        if decision.outputs == "control" and meas is not None:
+            try:
+                out = self._step(meas)
+                cmd, limited = self._limit(out, meas)
+            except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
+                alarms["controller_error"] = f"controller failed: {exc}"
+                self.log.error("controller error", tick=self.k, error=repr(exc))
+                self._on_decision(self.fb.controller_failed("controller error"), meas)
+                out = None
+                cmd = None
+        if cmd is None and self.cmd is not None:
+            if self.state in ("safe", "lockout"):
+                cmd = (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
             else:
-                self._good_ticks = 0
-                self._bad_ticks += 1
-                if tripped and self.state != "safe":
-                    self._set_state("safe", "PLC watchdog tripped")
-                elif self.state == "normal":
-                    self._set_state("hold", self._first_reason(alarms))
-                elif self.state == "hold" and self._bad_ticks > fb.hold_ticks and not local:
-                    self._set_state(
-                        "safe", f"still bad after {fb.hold_ticks} held ticks: {self._first_reason(alarms)}"
-                    )
-            if self.state == "normal" and meas is not None:
-                try:
-                    out = self._step(meas)
-                    cmd, limited = self._limit(out, meas)
-                except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
-                    alarms["controller_error"] = f"controller failed: {exc}"
-                    self.log.error("controller error", tick=self.k, error=repr(exc))
-                    self._set_state("hold", "controller error")
-                    self._bad_ticks = 1
-                    self._good_ticks = 0
-                    cmd = None
-            if cmd is None:
-                if self.state == "safe":
-                    cmd = (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
-                else:
-                    cmd = self._hold_commands(limited)
+                cmd = self._hold_commands(limited)
+        if self.state == "lockout":
+            alarms.setdefault(
+                "lockout", "fuel cut until `shsts-rt set resume`: " + (self.fb.resume_refusal() or "ready")
+            )
         if self.state == "hold":
             alarms.setdefault("fallback_hold", "outputs held: " + self._first_reason(alarms))
         elif self.state == "safe":
@@ -538,8 +570,10 @@ class ControlLoop:
                 written = True
                 self.cmd = cmd
                 self._refused = None
+                self._expect_hr = self._image(cmd[0], cmd[1], reset)
             except PlcRefused as exc:
                 self.write_failures += 1
+                self._expect_hr = None
                 alarms["write_refused"] = exc.reason
                 self._refused = exc.reason
                 self.heartbeat = prev_hb
@@ -549,6 +583,7 @@ class ControlLoop:
                 alarms["link_down"] = reason
                 self.heartbeat = prev_hb
                 self._need_resync = True
+                self._expect_hr = None
                 if self._link_was_up:
                     self.link_losses += 1
                     self.log.warning("link lost", tick=self.k, reason=reason)
@@ -597,6 +632,12 @@ class ControlLoop:
         if out is not None:
             for key, v in out.components.items():
                 rec[f"c_{key}"] = v
+        # fallback counters and the fuel reference (appended: the columns before are unchanged)
+        rec["trips"] = self.fb.trips
+        rec["lockouts"] = self.fb.lockouts
+        rec["resumes"] = self.fb.resumes
+        rec["auto_recoveries"] = self.fb.auto_recoveries
+        rec["fuel_ref_lpm"] = self._last_ref
         if rec["lateness_s"] > self.cfg.loop.overrun_fraction * self.wall_period_s:
             self.overruns += 1
             rec["overruns"] = self.overruns
@@ -634,6 +675,14 @@ class ControlLoop:
                 written=[round(v, 6) for v in self.cmd],
                 plc=[round(fuel, 6), round(air, 6)],
             )
+            safe_fuel = self.cfg.fallback.safe_fuel_cmd_v
+            if self.cmd[0] > safe_fuel + 1e-3 and fuel <= safe_fuel + 1e-3:
+                # the PLC restarted (or something else cut fuel): that is a flame-out, and re-admitting
+                # fuel a re-light decision: the safe state, then lockout until resume
+                self._plc_fuel_cut = (
+                    f"the PLC holds fuel {fuel:.3g} V after a reconnect, not the {self.cmd[0]:.3g} V last "
+                    "written: fuel was cut (PLC restart)"
+                )
             if self.state == "normal":  # re-initialise from what the actuators really have
                 self._reinit_pending = True
         self.cmd = (fuel, air)
@@ -647,26 +696,82 @@ class ControlLoop:
         self.quality.reset_reference()
 
     _reinit_pending = False
-    _resume_requested = False
 
-    def _enter_normal(self, meas: Measurements, why: str) -> None:
-        assert self.cmd is not None
-        self.controller.initialise(self.sp, meas, self.cmd[0], self.cmd[1])
-        self._reinit_pending = False
-        self._resume_requested = False
-        self._good_ticks = 0
-        self._bad_ticks = 0
-        self._set_state("normal", why)
+    def _foreign_write(self, hr: dict[str, float], inputs: dict[str, float]) -> str | None:
+        """The holding registers read back (FC3 before this tick's FC16) against what this daemon wrote
+        last tick, and the heartbeat echo ahead of our heartbeat: one sentence if another client wrote."""
+        exp = self.regmap.decode_holding(self.regmap.encode_holding(self._expect_hr or {}))
+        tripped = bool(int(inputs.get("plc_status", 0)) & STATUS_WATCHDOG_TRIPPED)
+        diffs = []
+        if int(hr.get("heartbeat", -1)) != int(exp["heartbeat"]):
+            diffs.append(f"heartbeat {int(hr.get('heartbeat', -1))} (wrote {int(exp['heartbeat'])})")
+        if not tripped:  # a tripped PLC may read back its forced outputs (interfaces.md §1)
+            for name in ("fuel_cmd", "air_cmd"):
+                got, want = hr.get(name, math.nan), exp[name]
+                if not abs(got - want) <= 1e-6 * max(1.0, abs(want)):
+                    diffs.append(f"{name} {got:.4g} V (wrote {want:.4g} V)")
+            if (int(hr.get("command_word", 0)) ^ int(exp["command_word"])) & CMD_REMOTE_ENABLE:
+                diffs.append("command_word remote-enable bit")
+        echo = int(inputs.get("heartbeat_echo", self.heartbeat))
+        ahead = (echo - self.heartbeat) & 0xFFFF
+        if 0 < ahead < 0x8000:
+            diffs.append(f"heartbeat_echo {echo} ahead of the {self.heartbeat} written")
+        if not diffs:
+            return None
+        return "another Modbus client writes the PLC's command registers: read back " + ", ".join(diffs)
+
+    def _on_decision(self, d: Decision, meas: Measurements | None) -> None:
+        """Apply a state change of the fallback machine: log it, re-initialise the controller bumplessly
+        when control resumes, start the fuel re-admission ramp after a safe state."""
+        if d.changed:
+            emit = self.log.warning if d.state in ("hold", "safe", "lockout") or d.ramp else self.log.info
+            emit(
+                "state change",
+                tick=self.k,
+                new=d.state,
+                reason=d.reason,
+                cause=d.event,
+                trips=self.fb.trips,
+                lockouts=self.fb.lockouts,
+                resumes=self.fb.resumes,
+                auto_recoveries=self.fb.auto_recoveries,
+            )
+            self.notifier.status(f"{d.state}: {d.reason}")
+        if d.changed and d.state != "normal":
+            self._ramp_ref = None
+        if d.changed and d.state == "normal" and meas is not None:
+            self._ramp_ref = max(0.0, meas.fuel_lpm) if d.ramp else None
+            assert self.cmd is not None
+            self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
+            self._reinit_pending = False
+
+    def _control_sp(self, meas: Measurements) -> Setpoints:
+        """The setpoints the controller gets: the operator's, except while fuel is being re-admitted after
+        a safe state, when the fuel reference starts at the measured flow and rises at
+        ``fallback.resume_ramp_lpm_per_s``, never above what the measured air burns at afr_min."""
+        if self._ramp_ref is None:
+            return self.sp
+        air_allows = max(0.0, meas.air_kg_s) / self._afr_min * 60.0 / self._density  # L/min
+        target = min(self.sp.fuel_lpm, air_allows)
+        ref = self._ramp_ref = min(self._ramp_ref, target)  # a later rise of the air never steps it
+        if ref >= self.sp.fuel_lpm - 1e-9:
+            self._ramp_ref = None  # the ramp has reached the operator's setpoint: done
+            return self.sp
+        return Setpoints(fuel_lpm=ref, air_kg_s=self.sp.air_kg_s, afr=self.sp.afr)
 
     def _step(self, meas: Measurements) -> ControlOutput:
         if self._reinit_pending:
             assert self.cmd is not None
-            self.controller.initialise(self.sp, meas, self.cmd[0], self.cmd[1])
+            self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
             self._reinit_pending = False
         manual = {
             ch: self.manual_v[ch] for ch in CHANNELS if self.modes[ch] == "manual" and ch in self.manual_v
         }
-        out = self.controller.step(self.sp, meas, self.period_s, manual=manual or None)
+        if self._ramp_ref is not None:
+            self._ramp_ref += self.cfg.fallback.resume_ramp_lpm_per_s * self.period_s
+        sp = self._control_sp(meas)
+        self._last_ref = sp.fuel_lpm
+        out = self.controller.step(sp, meas, self.period_s, manual=manual or None)
         if not (math.isfinite(out.fuel_cmd_v) and math.isfinite(out.air_cmd_v)):
             raise ValueError(f"non-finite command ({out.fuel_cmd_v!r}, {out.air_cmd_v!r})")
         return out
@@ -736,20 +841,11 @@ class ControlLoop:
         a_lo, a_hi = self.regmap.limits("air_cmd")
         return min(max(fuel, f_lo), f_hi), min(max(air, a_lo), a_hi)
 
-    def _set_state(self, state: str, why: str) -> None:
-        if state != self.state:
-            emit = self.log.warning if state in ("hold", "safe") else self.log.info
-            emit("state change", tick=self.k, old=self.state, new=state, reason=why)
-            self.notifier.status(f"{state}: {why}")
-            if state == "safe":
-                self._resume_requested = False  # an earlier request must not release a new safe state
-            self.state = state
-        if state in ("hold", "safe"):
-            self._good_ticks = 0
-
     @staticmethod
     def _first_reason(alarms: dict[str, str]) -> str:
         for key in (
+            "foreign_writer",
+            "plc_fuel_cut",
             "link_down",
             "plc_watchdog_tripped",
             "plc_local",

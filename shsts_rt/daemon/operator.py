@@ -6,7 +6,8 @@ Requests (the daemon parses and validates everything; the CLI only forwards what
 * ``{"cmd": "status"}``
 * ``{"cmd": "set", "what": "fuel"|"air"|"afr", "value": "1.5", "unit": "L/min"}``
 * ``{"cmd": "set", "what": "mode", "value": "manual"|"auto", "unit": "fuel"|"air", "voltage": 2.1}``
-* ``{"cmd": "set", "what": "reset", "value": "plc"}`` (PLC watchdog reset / leave the daemon's safe state)
+* ``{"cmd": "set", "what": "reset", "value": "plc"}`` (PLC watchdog reset: clears the PLC's latch only)
+* ``{"cmd": "set", "what": "resume"}`` (re-admit fuel after the daemon's safe state / lockout; validated)
 
 Replies: ``{"ok": true|false, "message": "..."}`` (``status`` adds ``"status": {...}``). Every accepted
 change is logged and persisted atomically (temp file + fsync + rename + directory fsync) to
@@ -71,7 +72,7 @@ def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float)
         if u == "" or u in MASS_UNITS:
             return v * MASS_UNITS.get(u, 1.0)
         raise ValueError(f"unknown air unit {unit!r} (kg/s, g/s, kg/h)")
-    raise ValueError(f"unknown setpoint {what!r} (fuel, air, afr, mode, reset)")
+    raise ValueError(f"unknown setpoint {what!r} (fuel, air, afr, mode, reset, resume)")
 
 
 # ==================================================================== persistence
@@ -216,6 +217,10 @@ class OperatorServer:
             reply = self.loop.set_mode(channel, str(value).lower(), voltage)
         elif what == "reset":
             reply = self.loop.request_reset()
+        elif what == "resume":
+            if value not in (None, ""):
+                return {"ok": False, "message": f"refused: `set resume` takes no value, got {value!r}"}
+            reply = self.loop.request_resume()
         else:
             _, density = _density(self.loop)
             try:
@@ -309,6 +314,9 @@ def _send(ns: argparse.Namespace, req: dict[str, Any]) -> dict[str, Any] | None:
 def set_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt set fuel 1.5 L/min`` / ``air 1.0 kg/s`` / ``afr 14.7`` / ``mode manual fuel --voltage 2``
     / ``mode auto fuel`` / ``reset plc``. 0 accepted, 2 refused (reason on stderr), 1 no daemon."""
+    if ns.value is None and str(ns.what).lower() != "resume":
+        print(f"shsts-rt set: {ns.what!r} needs a value (e.g. `shsts-rt set fuel 1.5 L/min`)", file=sys.stderr)
+        return 2
     req: dict[str, Any] = {"cmd": "set", "what": ns.what, "value": ns.value, "unit": ns.unit}
     if ns.voltage is not None:
         req["voltage"] = ns.voltage
