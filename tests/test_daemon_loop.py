@@ -101,9 +101,13 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         assert rig.core.holding_values["fuel_cmd"] == rig.cfg.fallback.safe_fuel_cmd_v
         assert rig.core.holding_values["air_cmd"] == rig.cfg.fallback.safe_air_cmd_v
         assert "fuel_bad" in safe[-1]["alarms"] and "fallback_safe" in safe[-1]["alarms"]
-        # recovery: GOOD again -> recover_ticks later back to normal, starting from what is applied
+        # recovery: GOOD again -> lockout (fuel stays cut); the operator's resume -> normal, starting
+        # from what is applied
         rig.core.faults.fuel = None
-        recs = await rig.run(rig.cfg.fallback.recover_ticks + 4)
+        recs = await rig.run(rig.cfg.fallback.recover_ticks + 2)
+        assert recs[-1]["state"] == "lockout"
+        assert rig.loop.request_resume().ok
+        recs = recs + await rig.run(4)
         normal = [r for r in recs if r["state"] == "normal"]
         assert normal, [r["state"] for r in recs]
         first = normal[0]
@@ -187,9 +191,13 @@ async def test_plc_watchdog_trip_goes_safe_and_needs_an_operator_reset(tmp_path)
         assert all(r["state"] == "safe" for r in recs)
         assert "plc_watchdog_tripped" in recs[-1]["alarms"]
         assert rig.core.tripped  # no automatic reset
+        assert not rig.loop.request_resume().ok  # fuel cannot come back while the PLC is tripped
         assert rig.loop.request_reset().ok
         recs = await rig.run(5)
         assert not rig.core.tripped
+        assert recs[-1]["state"] == "lockout"  # the PLC's latch is reset; the daemon's is not
+        assert rig.loop.request_resume().ok
+        recs = await rig.run(2)
         assert recs[-1]["state"] == "normal"
         assert "plc_watchdog_tripped" not in recs[-1]["alarms"]
 
@@ -289,7 +297,12 @@ async def test_long_link_loss_holds_then_goes_safe_and_recovers(tmp_path):
         rig.port.set_down(False)
         recs = await rig.run(5)
         assert recs[0]["written"] and recs[0]["fuel_cmd_v"] == rig.cfg.fallback.safe_fuel_cmd_v
-        assert recs[-1]["state"] == "normal" and rig.loop.reconnects == 1
+        # the link is back, but fuel stays cut until the operator resumes (lockout)
+        assert recs[-1]["state"] == "lockout" and rig.loop.reconnects == 1
+        assert all(r["fuel_cmd_v"] == rig.cfg.fallback.safe_fuel_cmd_v for r in recs)
+        assert rig.loop.request_resume().ok
+        recs = await rig.run(3)
+        assert recs[-1]["state"] == "normal" and rig.loop.fb.resumes == 1
 
 
 async def test_unreachable_plc_at_start_exits_3_when_told_not_to_wait(tmp_path):

@@ -251,13 +251,14 @@ async def test_reset_on_every_request_for_several_ticks_goes_safe_then_recovers(
         proxy.arm("pass")
         rec2, _ = await _ticks(rig, 8)
         fb = rig.cfg.fallback
-        # in safe the returning link first carries the safe commands, then the controller restarts from them
-        # (the recover_ticks-th good tick in a row is the first normal one)
-        n = fb.recover_ticks - 1
-        assert all(r["state"] == "safe" and r["fuel_cmd_v"] == fb.safe_fuel_cmd_v for r in rec2[:n])
+        # in safe the returning link carries the safe commands; fuel stays cut (lockout) until the operator's
+        # resume, then the controller restarts from them
+        assert all(r["state"] == "lockout" and r["fuel_cmd_v"] == fb.safe_fuel_cmd_v for r in rec2)
         assert all(r["written"] for r in rec2)
-        assert rec2[n]["state"] == "normal"
-        assert abs(rec2[n]["fuel_cmd_v"] - fb.safe_fuel_cmd_v) < 0.25 * last["fuel_cmd_v"]
+        assert rig.loop.request_resume().ok
+        rec3, _ = await _ticks(rig, 2)
+        assert rec3[0]["state"] == "normal"
+        assert abs(rec3[0]["fuel_cmd_v"] - fb.safe_fuel_cmd_v) < 0.25 * last["fuel_cmd_v"]
 
 
 # ----------------------------------------------------------------------------- silent peer, delays
@@ -276,6 +277,9 @@ async def test_silent_peer_each_tick_bounded_hold_then_safe_then_recovery(rel_ri
         rig.emu.set_silent(False)
         rec2, _ = await _ticks(rig, 6)
         assert rec2[0]["link"]
+        assert rec2[-1]["state"] == "lockout"  # fuel stays cut until the operator resumes
+        assert rig.loop.request_resume().ok
+        rec2, _ = await _ticks(rig, 2)
         assert rec2[-1]["state"] == "normal"
         assert rig.loop.link_losses >= 1 and log.named("link lost")
         assert last["fuel_cmd_v"] > 1.0  # the loop was really running before the outage
@@ -309,11 +313,12 @@ async def test_write_executed_after_the_client_gave_up_is_adopted(rel_rig):
         await _ticks(rig, 5)
         core, emu = rig.core, rig.emu
         landed = asyncio.Event()
-        orig_read, orig_write = core.read_inputs, core.write_holding
+        # the tick's last read is the FC3 read-back of the holding registers (second-master check)
+        orig_read, orig_write = core.read_holding, core.write_holding
 
         def read_then_slow_write():
             emu.set_delay(2 * rig.cfg.plc.timeout_s)  # the tick's next request, its FC16, will be late
-            core.read_inputs = orig_read
+            core.read_holding = orig_read
             return orig_read()
 
         def write(address, values):
@@ -321,7 +326,7 @@ async def test_write_executed_after_the_client_gave_up_is_adopted(rel_rig):
             landed.set()
             return code
 
-        core.read_inputs = read_then_slow_write
+        core.read_holding = read_then_slow_write
         core.write_holding = write
         (bad,), _ = await _ticks(rig, 1)
         emu.set_delay(0.0)
@@ -465,6 +470,9 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
         fb = rig.cfg.fallback
         assert rec2[0]["written"] and rec2[0]["fuel_cmd_v"] == fb.safe_fuel_cmd_v
         assert rig.core.holding_values["fuel_cmd"] >= 0.0
+        assert rec2[-1]["state"] == "lockout"
+        assert rig.loop.request_resume().ok
+        rec2, _ = await _ticks(rig, 3)
         assert rec2[-1]["state"] == "normal"
         first = next(r for r in rec2 if r["state"] == "normal")
         assert first["fuel_cmd_v"] < 0.5 * recs[-1]["fuel_cmd_v"]  # restarts from the safe state
@@ -472,25 +480,41 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
 
 # ----------------------------------------------------------------------------- PLC restart, watchdog
 async def test_plc_restart_that_loses_its_registers(rel_rig):
+    """A PLC reboot (registers zero: the PLC has cut fuel) costs exactly one safe entry: the daemon adopts
+    the 0 V instead of jumping back, never re-admits fuel by itself (lockout), and after `set resume` fuel
+    returns along the bounded ramp of the fuel reference, back to the setpoint."""
     async with rel_rig() as (rig, _, log):
         recs, _ = await _ticks(rig, 8)
         assert recs[-1]["fuel_cmd_v"] > 3.0
         hb_before = rig.core.holding_values["heartbeat"]
         await rig.emu.restart(keep_state=False)
         assert rig.core.holding_values["fuel_cmd"] == 0.0 and rig.core.holding_values["heartbeat"] == 0
-        rec2, _ = await _ticks(rig, 3)
-        first = next(r for r in rec2 if r["written"])
-        # the daemon adopts what the actuators now have (0 V) instead of jumping back to the old command
-        assert first["fuel_cmd_v"] == pytest.approx(0.0, abs=0.6)
+        rec2, _ = await _ticks(rig, 20)
+        written = [r for r in rec2 if r["written"]]
+        assert written and all(r["fuel_cmd_v"] == 0.0 for r in written)  # never above 0 V before resume
+        assert rig.loop.fb.trips == 1 and rig.loop.fb.lockouts == 1  # exactly one safe entry
+        assert rec2[-1]["state"] == "lockout" and "plc_fuel_cut" in ",".join(r["alarms"] for r in rec2)
         hv = rig.core.holding_values
         assert int(hv["command_word"]) & CMD_REMOTE_ENABLE  # remote enable written again
         assert hv["heartbeat"] > hb_before  # continues after the larger heartbeat: it always moves
         assert log.named("PLC holds other commands than last written")
-        rec3, _ = await _ticks(rig, 60)
+        assert rig.loop.request_resume().ok
+        rec3, _ = await _ticks(rig, 90)
         assert not rig.core.tripped
         assert all(r["state"] == "normal" for r in rec3)
+        rate = rig.cfg.fallback.resume_ramp_lpm_per_s * rig.cfg.loop.period_s
+        refs = [r["fuel_ref_lpm"] for r in rec3]
+        ramp = [x for x in refs if x < REL_FUEL_068 - 1e-9]
+        assert len(ramp) >= REL_FUEL_068 / rate - 2  # a ramp, not a step
+        assert ramp[0] <= rec2[-1]["fuel_lpm"] + rate + 1e-9  # from the measured flow
+        assert all(b - a <= rate + 1e-9 for a, b in zip(refs, refs[1:], strict=False))
+        # the flow follows the reference: it never runs ahead of it by more than the loop's noise
+        assert all(r["fuel_lpm"] <= r["fuel_ref_lpm"] + 0.3 for r in rec3)
         assert abs(rec3[-1]["fuel_lpm"] - REL_FUEL_068) < 0.05 * REL_FUEL_068  # back on the setpoint
-        assert rel_historian_rows(rig)[-1]["k"] == rig.loop.k - 1
+        assert rig.loop.fb.trips == 1 and rig.loop.fb.resumes == 1 and rig.loop.fb.auto_recoveries == 0
+        rows = rel_historian_rows(rig)
+        assert rows[-1]["k"] == rig.loop.k - 1
+        assert (rows[-1]["trips"], rows[-1]["lockouts"], rows[-1]["resumes"]) == (1, 1, 1)
 
 
 @pytest.mark.parametrize("auto_reset", [False, True])
@@ -522,10 +546,15 @@ async def test_plc_watchdog_trip_and_reset(rel_rig, auto_reset):
         if not auto_reset:
             held, _ = await _ticks(rig, 10)
             assert all(r["state"] == "safe" for r in held) and rig.core.tripped  # never resets by itself
+            assert "PLC watchdog is tripped" in rig.loop.request_resume().message  # reset plc first
             assert rig.loop.request_reset().ok
             assert log.named("plc watchdog reset requested")
-        rec2, _ = await _ticks(rig, 6)
+        rec2, _ = await _ticks(rig, 3)
         assert not rig.core.tripped
+        # the PLC's latch is reset (by the operator or automatically); the daemon's own is not
+        assert rec2[-1]["state"] == "lockout" and all(r["fuel_cmd_v"] == 0.0 for r in rec2)
+        assert rig.loop.request_resume().ok
+        rec2 = rec2 + (await _ticks(rig, 3))[0]
         normal = [r for r in rec2 if r["state"] == "normal"]
         assert normal and rec2[-1]["state"] == "normal"
         prev = rec2[rec2.index(normal[0]) - 1]

@@ -81,7 +81,8 @@ async def test_noise_reach(rel_rig, sigma, by):
 async def test_fuel_residual_alarm_stays_while_the_offset_persists_and_relearns_at_zero(rel_rig):
     """In safe the pump is at 0 V, so the true fuel flow is 0 after the dead time: a reading of +1 L/min
     there is a proven offset (stays BAD, stays safe); once it reads 0 again the reading agrees with the model
-    (or, if the model had been corrupted, it is re-learnt at zero) and the loop recovers by itself."""
+    (or, if the model had been corrupted, it is re-learnt at zero): the loop goes to lockout (fuel stays cut)
+    and the operator's `set resume` is accepted from then on."""
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):
         await _drive(rig, spy, 10, fp=False)
@@ -90,8 +91,9 @@ async def test_fuel_residual_alarm_stays_while_the_offset_persists_and_relearns_
         assert [r["state"] for r, _, _ in ticks[-10:]] == ["safe"] * 10
         assert all(r["q_fuel"] == "BAD" for r, _, _ in ticks[-10:])
         rig.core.faults.fuel_offset = 0.0
-        after = await _drive(rig, spy, 40, fp=False)
+        after = await _drive(rig, spy, 40, fp=False, resume=True)
         states = [r["state"] for r, _, _ in after]
+        assert "lockout" in states and all(r["fuel_cmd_v"] == 0.0 for r, _, _ in after[: states.index("normal")])
         assert "normal" in states, states
         first = states.index("normal")
         assert all(s == "normal" for s in states[first:]), states

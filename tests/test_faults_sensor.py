@@ -84,12 +84,17 @@ def _spy():
     return Spy(build_controller(cfg.control, "nsmpc"))
 
 
-async def _drive(rig, spy, n, before_tick: Callable[[int], None] | None = None, fp: bool = True):
-    """n ticks; per tick: (record, controller stepped?, fingerprint after the tick or None)."""
+async def _drive(
+    rig, spy, n, before_tick: Callable[[int], None] | None = None, fp: bool = True, resume: bool = False
+):
+    """n ticks; per tick: (record, controller stepped?, fingerprint after the tick or None). ``resume``: the
+    operator sends `set resume` whenever the daemon sits in lockout (fuel is never re-admitted by itself)."""
     out = []
     for i in range(n):
         if before_tick is not None:
             before_tick(i)
+        if resume and rig.loop.state == "lockout" and rig.loop.fb.resume_refusal() is None:
+            assert rig.loop.request_resume().ok
         steps = len(spy.steps)
         (rec,) = await rig.run(1)
         out.append((rec, len(spy.steps) > steps, fingerprint(spy.inner) if fp else None))
@@ -109,7 +114,7 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     for i in bad_idx:
         rec, stepped, fp = ticks[i]
         assert not stepped, f"controller stepped with a BAD input at tick {rec['k']}"
-        assert rec["state"] in ("hold", "safe")
+        assert rec["state"] in ("hold", "safe", "lockout")
     first = bad_idx[0]
     fp0 = ticks[first - 1][2] if first > 0 else None
     run = []  # the first run of consecutive BAD ticks
@@ -158,7 +163,7 @@ async def _case(rel_rig, ch, inject, clear, n_fault, detect_within, per_tick=Non
             kw.get("alarm") == f"{ch}_bad" for kw in log.named("alarm raised")
         )
         clear(rig.core.faults, ch)
-        rec2 = await _drive(rig, spy, 60, fp=False)
+        rec2 = await _drive(rig, spy, 60, fp=False, resume=True)
         states = [r["state"] for r, _, _ in rec2]
         first_normal = states.index("normal")
         assert first_normal <= rig.cfg.fallback.recover_ticks + 2, states[:10]

@@ -51,6 +51,11 @@ def test_soak_passes_and_writes_the_contract(soak_run):
     assert res["write_violations"] == 0
     assert res["operator_violations"] == 0
     assert set(res["function_codes"]) <= {"3", "4", "16"}
+    # issue 12: with the default configuration fuel is never re-admitted by the daemon itself; every
+    # lockout ended with the (simulated) operator's resume
+    assert res["auto_recoveries"] == 0
+    assert res["trips"] >= 1 and res["lockouts"] >= 1
+    assert res["resumes"] == res["operator_resumes_sent"] >= res["lockouts"] - 1
 
 
 def test_every_fault_class_injected_detected_and_recovered(soak_run):

@@ -470,6 +470,7 @@ class Soak:
         self.stale_accepted = 0
         self.write_violations = 0
         self.operator_violations = 0
+        self.operator_resumes = 0
         self.rich_ticks = 0
         self.rich_by_class: Counter[str] = Counter()  # rich ticks by the fault active (or <= 30 ticks ago)
         self.worst_afr: dict[str, float] = {}  # lowest actual AFR by the same attribution
@@ -758,6 +759,11 @@ class Soak:
                             self._move_setpoint(rig.loop, "fuel")
                         if self.active is not None:
                             self._per_tick(self.active, rig)
+                        elif rig.loop.state == "lockout" and rig.loop.fb.resume_refusal() is None:
+                            # the operator re-admits fuel once the fault is gone (the daemon never does
+                            # by itself with the default configuration: auto_recoveries stays 0)
+                            if rig.loop.request_resume().ok:
+                                self.operator_resumes += 1
                         rig.clock.advance(T)
                         before = rig.core.input_values
                         self._seq0 = self._seq
@@ -788,6 +794,13 @@ class Soak:
                     gc.collect()
                     rss_end = rss_mb()
                     function_codes = dict(proxy.function_codes)
+                    fb = rig.loop.fb
+                    fallback = {
+                        "trips": fb.trips,
+                        "lockouts": fb.lockouts,
+                        "resumes": fb.resumes,
+                        "auto_recoveries": fb.auto_recoveries,
+                    }
                     hist_path = rig.historian.path if rig.historian is not None else None
                     rig.loop.port.close()
         finally:
@@ -830,6 +843,9 @@ class Soak:
             "rich_ticks_by_class": dict(sorted(self.rich_by_class.items())),
             "worst_actual_afr_by_class": {k: round(v, 2) for k, v in sorted(self.worst_afr.items())},
             "log_events": dict(sorted(log.counts.items())),
+            # fallback: entries into safe, lockouts, operator resumes executed, automatic re-admissions
+            **fallback,
+            "operator_resumes_sent": self.operator_resumes,
             "by_class": self._by_class(),
         }
 
