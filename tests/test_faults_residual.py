@@ -93,7 +93,8 @@ async def test_fuel_residual_alarm_stays_while_the_offset_persists_and_relearns_
         rig.core.faults.fuel_offset = 0.0
         after = await _drive(rig, spy, 40, fp=False, resume=True)
         states = [r["state"] for r, _, _ in after]
-        assert "lockout" in states and all(r["fuel_cmd_v"] == 0.0 for r, _, _ in after[: states.index("normal")])
+        cut = after[: states.index("normal")]
+        assert "lockout" in states and all(r["fuel_cmd_v"] == 0.0 for r, _, _ in cut)
         assert "normal" in states, states
         first = states.index("normal")
         assert all(s == "normal" for s in states[first:]), states

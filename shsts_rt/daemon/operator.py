@@ -315,7 +315,7 @@ def set_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt set fuel 1.5 L/min`` / ``air 1.0 kg/s`` / ``afr 14.7`` / ``mode manual fuel --voltage 2``
     / ``mode auto fuel`` / ``reset plc``. 0 accepted, 2 refused (reason on stderr), 1 no daemon."""
     if ns.value is None and str(ns.what).lower() != "resume":
-        print(f"shsts-rt set: {ns.what!r} needs a value (e.g. `shsts-rt set fuel 1.5 L/min`)", file=sys.stderr)
+        print(f"shsts-rt set: {ns.what!r} needs a value (e.g. `set fuel 1.5 L/min`)", file=sys.stderr)
         return 2
     req: dict[str, Any] = {"cmd": "set", "what": ns.what, "value": ns.value, "unit": ns.unit}
     if ns.voltage is not None:

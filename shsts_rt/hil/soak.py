@@ -759,11 +759,14 @@ class Soak:
                             self._move_setpoint(rig.loop, "fuel")
                         if self.active is not None:
                             self._per_tick(self.active, rig)
-                        elif rig.loop.state == "lockout" and rig.loop.fb.resume_refusal() is None:
+                        elif (
+                            rig.loop.state == "lockout"
+                            and rig.loop.fb.resume_refusal() is None
+                            and rig.loop.request_resume().ok
+                        ):
                             # the operator re-admits fuel once the fault is gone (the daemon never does
                             # by itself with the default configuration: auto_recoveries stays 0)
-                            if rig.loop.request_resume().ok:
-                                self.operator_resumes += 1
+                            self.operator_resumes += 1
                         rig.clock.advance(T)
                         before = rig.core.input_values
                         self._seq0 = self._seq
