@@ -32,8 +32,8 @@ lockout   the fault that caused the safe state is gone             only an accep
                                                                    (ramp). Faults during lockout keep it
 ========= ======================================================== ======================================
 
-``auto_recover`` (default off) is bounded: at most ``max_auto_recoveries`` per ``window_s`` seconds (of
-loop time); once used up, the next safe state ends in lockout. A resume is validated against the last
+``auto_recover`` (default off; never after a foreign writer) is bounded: at most ``max_auto_recoveries``
+per ``window_s`` seconds (of loop time); once used up, the next safe state ends in lockout. A resume is validated against the last
 verdict (:meth:`Fallback.resume_refusal`): link up, inputs good, PLC not tripped, not in local, and no
 foreign writer seen for ``foreign_quiet_ticks`` ticks.
 
@@ -168,6 +168,8 @@ class Fallback:
     def step(self, v: Verdict, t: float) -> Decision:
         """One tick: the new state and what the outputs must be. ``t``: loop time in seconds."""
         self.last = v
+        if self.resume_pending and not v.good:
+            self.resume_pending = False  # a resume is for the next tick only: a new fault drops it
         if v.foreign_writer:
             self._ticks_since_foreign = 0
         elif self._ticks_since_foreign is not None:
@@ -212,7 +214,7 @@ class Fallback:
                 return self._stay()
             if self.resume_pending:
                 return self._readmit("operator resume", "resume")
-            if self.auto_budget(t) > 0:
+            if self.auto_budget(t) > 0 and not self.foreign_latched:  # a second master: always lockout
                 if self.good_ticks >= self.cfg.recover_ticks:
                     self._auto_times.append(t)
                     return self._readmit("inputs good again (automatic recovery)", "auto_recovery")

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -120,6 +121,7 @@ class ControlLoop:
         self._expect_hr: dict[str, float] | None = None  # what this daemon last wrote (read-back check)
         self._plc_fuel_cut: str | None = None  # set by _adopt_holding: the PLC cut fuel we had not cut
         self._ramp_ref: float | None = None  # the fuel reference while re-admitting fuel (L/min)
+        self._rng = random.Random()  # heartbeat strides after a foreign write (see _foreign_write)
         self._refused: str | None = None  # the reason while the PLC refuses our writes (cleared on accept)
         self._last_good: dict[str, float] = {}  # last GOOD reading per channel (the hold fuel cap)
         self._alarms: dict[str, str] = {}
@@ -718,6 +720,10 @@ class ControlLoop:
             diffs.append(f"heartbeat_echo {echo} ahead of the {self.heartbeat} written")
         if not diffs:
             return None
+        # Two masters that both count +1 from the same base write identical images and could not tell each
+        # other's writes from their own: jump our heartbeat by a random stride so the next read-back differs
+        # again (the PLC only needs the heartbeat to change).
+        self.heartbeat = (int(hr.get("heartbeat", 0)) + self._rng.randint(2, 0x3FFF)) & 0xFFFF
         return "another Modbus client writes the PLC's command registers: read back " + ", ".join(diffs)
 
     def _on_decision(self, d: Decision, meas: Measurements | None) -> None:
