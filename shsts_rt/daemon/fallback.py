@@ -33,9 +33,9 @@ lockout   the fault that caused the safe state is gone             only an accep
 ========= ======================================================== ======================================
 
 ``auto_recover`` (default off; never after a foreign writer) is bounded: at most ``max_auto_recoveries``
-per ``window_s`` seconds (of loop time); once used up, the next safe state ends in lockout. A resume is validated against the last
-verdict (:meth:`Fallback.resume_refusal`): link up, inputs good, PLC not tripped, not in local, and no
-foreign writer seen for ``foreign_quiet_ticks`` ticks.
+per ``window_s`` seconds (of loop time); once used up, the next safe state ends in lockout. A resume is
+validated against the last verdict (:meth:`Fallback.resume_refusal`): link up, inputs good, PLC not
+tripped, not in local, and no foreign writer seen for ``foreign_quiet_ticks`` ticks.
 
 Counters: ``trips`` (entries into safe), ``lockouts`` (entries into lockout), ``resumes`` (operator
 re-admissions executed), ``auto_recoveries``.
