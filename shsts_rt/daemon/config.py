@@ -230,11 +230,13 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
 def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
     """Rules across sections (their fields are already valid)."""
     out: list[tuple[str, str]] = []
-    if cfg.plc.timeout_s * 3 >= cfg.loop.period_s * cfg.loop.tick_budget:
+    n = 4 if cfg.fallback.readback_check else 3  # connect + FC4 (+ FC3 read-back) + FC16
+    if cfg.plc.timeout_s * n >= cfg.loop.period_s * cfg.loop.tick_budget:
+        what = "connect + read + read-back + write" if n == 4 else "connect + read + write"
         out.append(
             (
                 "plc.timeout_s",
-                f"connect + read + write (3 x {cfg.plc.timeout_s:g} s) must fit in the tick budget "
+                f"{what} ({n} x {cfg.plc.timeout_s:g} s) must fit in the tick budget "
                 f"({cfg.loop.tick_budget:g} x {cfg.loop.period_s:g} s)",
             )
         )

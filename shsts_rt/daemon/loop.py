@@ -9,19 +9,25 @@ counts them in ``skipped`` and the event in ``overruns``. All PLC I/O of one tic
 ``dt`` passed to the controller is always the configured ``loop.period_s`` (``--wall-period`` changes only
 the wall-clock pacing of lockstep runs).
 
-Fallback state machine (``state``):
+Fallback: the pure state machine of :mod:`shsts_rt.daemon.fallback` (start / normal / hold / safe /
+lockout). Each tick condenses what it saw into a ``Verdict`` (inputs GOOD, link up, PLC tripped or local,
+write refused, a foreign writer, a fuel cut by the PLC); the ``Decision`` says what the outputs are:
 
-* ``start``: no link yet, or the holding registers (what the actuators have) not read yet. Nothing is
-  written, because nothing is known about the actuators.
+* ``start``: nothing is written, because nothing is known about the actuators.
 * ``normal``: the controller steps every tick.
-* ``hold``: an input is BAD, the link is down, the PLC reports local mode, or the controller failed. The
-  controller is not called (adaptation and predictor history frozen, api.py), the last written commands
-  are held (the heartbeat still moves: the daemon is alive and commanding) for ``fallback.hold_ticks``.
-* ``safe``: then the configured safe commands are written (default fuel 0 V, air 0 V, the same as the
-  PLC's own forced fallback, so the two never disagree). A PLC watchdog trip goes here at once.
-* recovery: after ``fallback.recover_ticks`` GOOD ticks in a row (and, from ``safe``, only if
-  ``fallback.auto_recover``), ``controller.initialise(sp, meas, *commands_now)`` makes the next output equal
-  what the actuators have: bumpless.
+* ``hold``: the controller is not called (adaptation and predictor history frozen, api.py), fuel held
+  (capped by the last GOOD air), air 0 V, for ``fallback.hold_ticks``; recovers by itself (bumpless).
+* ``safe``: the configured safe commands (default fuel 0 V, air 0 V, the same as the PLC's own forced
+  fallback, so the two never disagree). A PLC watchdog trip, a foreign writer or a fuel cut by the PLC
+  (a PLC restart that lost its registers) go here at once.
+* ``lockout``: the fault is gone but fuel stays cut until ``shsts-rt set resume`` (:meth:`request_resume`),
+  or, with ``fallback.auto_recover``, at most ``max_auto_recoveries`` per ``window_s``. Re-admission is
+  a ramp of the fuel reference from the measured flow (``fallback.resume_ramp_lpm_per_s``), capped by
+  what the measured air burns at afr_min; the controller is re-initialised from the applied commands.
+
+Second master: each tick (when ``fallback.readback_check``) the holding registers are read back (FC3
+before the FC16) and compared with what this daemon wrote last tick; a difference, or a heartbeat echo
+ahead of ours, raises ``foreign_writer``.
 
 After every (re)connect the holding registers are read back and adopted as "what the actuators have"
 (a rebooted PLC may hold other values than the daemon last wrote), and the heartbeat continues from the
