@@ -70,8 +70,10 @@ operator:
   fuel_range_lpm: [0.0, 15.0]
   air_range_kg_s: [0.0, 2.0]
   afr_max: 80.0            # leanest accepted setpoint pair / AFR target (rich side: control.envelope.afr_min)
-  max_fuel_step_lpm: 2.0   # per change
+  max_fuel_step_lpm: 2.0   # per change (a step of exactly the limit is accepted: rounding is tolerated)
   max_air_step_kg_s: 0.5
+  max_fuel_rate_lpm_per_min: 4.0   # and as a rate: the changes accepted over the last 60 s (loop time) add up
+  max_air_rate_kg_s_per_min: 1.0   #   to at most this (five quick `set`s cannot walk fuel 5 L/min up)
   max_manual_step_v: 2.0   # manual voltage against the present command
 historian:
   enabled: true

@@ -141,6 +141,9 @@ class OperatorSection:
     afr_max: float = field(default=80.0, metadata=rng(gt=0))  # leanest accepted setpoint pair / target
     max_fuel_step_lpm: float = field(default=2.0, metadata=rng(gt=0))  # per change
     max_air_step_kg_s: float = field(default=0.5, metadata=rng(gt=0))
+    # and as a rate: the sum of the accepted changes over the last 60 s of loop time (k x period_s)
+    max_fuel_rate_lpm_per_min: float = field(default=4.0, metadata=rng(gt=0))
+    max_air_rate_kg_s_per_min: float = field(default=1.0, metadata=rng(gt=0))
     max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
 
     def check(self) -> list[tuple[str, str]]:

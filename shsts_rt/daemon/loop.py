@@ -44,6 +44,7 @@ import asyncio
 import math
 import random
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -128,6 +129,7 @@ class ControlLoop:
         self._plc_fuel_cut: str | None = None  # set by _adopt_holding: the PLC cut fuel we had not cut
         self._ramp_ref: float | None = None  # the fuel reference while re-admitting fuel (L/min)
         self._rng = random.Random()  # heartbeat strides after a foreign write (see _foreign_write)
+        self._sp_changes: deque[tuple[float, float, float]] = deque()  # (loop time, |d fuel|, |d air|)
         self._refused: str | None = None  # the reason while the PLC refuses our writes (cleared on accept)
         self._last_good: dict[str, float] = {}  # last GOOD reading per channel (the hold fuel cap)
         self._alarms: dict[str, str] = {}
@@ -181,16 +183,32 @@ class ControlLoop:
         )
         problems = validate_setpoints(self.cfg, new.fuel_lpm, new.air_kg_s, new.afr)
         op = self.cfg.operator
+        now = self.k * self.period_s  # loop time: what the plant sees, also in fast lockstep runs
+        d_fuel = new.fuel_lpm - self.sp.fuel_lpm
+        d_air = new.air_kg_s - self.sp.air_kg_s
         if check_steps and not problems:
-            if abs(new.fuel_lpm - self.sp.fuel_lpm) > op.max_fuel_step_lpm:
+            while self._sp_changes and now - self._sp_changes[0][0] >= 60.0:
+                self._sp_changes.popleft()
+            moved_fuel = sum(f for _, f, _ in self._sp_changes)
+            moved_air = sum(a for _, _, a in self._sp_changes)
+            if _exceeds(abs(d_fuel), op.max_fuel_step_lpm):
                 problems.append(
-                    f"fuel step {new.fuel_lpm - self.sp.fuel_lpm:+g} L/min exceeds the allowed "
+                    f"fuel step {d_fuel:+g} L/min exceeds the allowed "
                     f"{op.max_fuel_step_lpm:g} L/min per change"
                 )
-            if abs(new.air_kg_s - self.sp.air_kg_s) > op.max_air_step_kg_s:
+            elif _exceeds(moved_fuel + abs(d_fuel), op.max_fuel_rate_lpm_per_min):
                 problems.append(
-                    f"air step {new.air_kg_s - self.sp.air_kg_s:+g} kg/s exceeds the allowed "
-                    f"{op.max_air_step_kg_s:g} kg/s per change"
+                    f"fuel step {d_fuel:+g} L/min after {moved_fuel:g} L/min of changes in the last 60 s "
+                    f"exceeds the allowed {op.max_fuel_rate_lpm_per_min:g} L/min per minute"
+                )
+            if _exceeds(abs(d_air), op.max_air_step_kg_s):
+                problems.append(
+                    f"air step {d_air:+g} kg/s exceeds the allowed {op.max_air_step_kg_s:g} kg/s per change"
+                )
+            elif _exceeds(moved_air + abs(d_air), op.max_air_rate_kg_s_per_min):
+                problems.append(
+                    f"air step {d_air:+g} kg/s after {moved_air:g} kg/s of changes in the last 60 s "
+                    f"exceeds the allowed {op.max_air_rate_kg_s_per_min:g} kg/s per minute"
                 )
         if problems:
             msg = "refused: " + "; ".join(problems)
@@ -200,6 +218,8 @@ class ControlLoop:
         self.sp = new
         if not self._persist(old_sp=old):
             return Reply(False, "refused: the setpoints could not be saved, nothing changed")
+        if check_steps and (d_fuel or d_air):
+            self._sp_changes.append((now, abs(d_fuel), abs(d_air)))
         msg = f"accepted: fuel {new.fuel_lpm:g} L/min, air {new.air_kg_s:g} kg/s, AFR target {new.afr:g}"
         self.log.info("setpoint accepted", source=source, old=_sp_dict(old), new=_sp_dict(new))
         return Reply(True, msg)
@@ -876,6 +896,11 @@ class ControlLoop:
         for key in self._alarms.keys() - alarms.keys():
             self.log.info("alarm cleared", alarm=key, tick=self.k)
         self._alarms = dict(alarms)
+
+
+def _exceeds(value: float, limit: float) -> bool:
+    """value > limit, tolerating float rounding (5.2308 - 3.2308 = 2.0000000000000004 is at a 2.0 limit)."""
+    return value > limit + 1e-9 * max(1.0, abs(limit))
 
 
 def _sp_dict(sp: Setpoints) -> dict[str, float]:
