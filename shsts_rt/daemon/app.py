@@ -18,6 +18,8 @@ import contextlib
 import gc
 import os
 import signal
+import sqlite3
+import stat
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -91,6 +93,10 @@ async def run_daemon(
     """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port)."""
     log = logsetup.get_logger()
     regmap = RegisterMap.from_file(cfg.plc_map_path())
+    bad_dir = prepare_state_dir(state_dir)
+    if bad_dir is not None:
+        print(f"shsts-rt run: {bad_dir}", file=sys.stderr)
+        return EXIT_CONFIG
     store = SetpointStore(state_dir / SETPOINTS_NAME, seed=DEFAULT_SETPOINTS)
     try:
         sp = store.load()
@@ -138,7 +144,12 @@ async def run_daemon(
                 return EXIT_UNREACHABLE
         historian = None
         if cfg.historian.enabled:
-            historian = Historian(state_dir / cfg.historian.file, cfg.historian.synchronous)
+            hist_path = state_dir / cfg.historian.file
+            try:
+                historian = Historian(hist_path, cfg.historian.synchronous)
+            except (sqlite3.Error, OSError) as exc:
+                print(f"shsts-rt run: historian {hist_path} cannot be opened ({exc})", file=sys.stderr)
+                return EXIT_CONFIG
             stack.callback(historian.close)
         on_tick = None if quiet else (lambda rec: print(tick_line(rec), flush=True))
         loop = ControlLoop(
@@ -200,6 +211,33 @@ async def run_daemon(
     return EXIT_OK
 
 
+STATE_DIR_MODE = 0o750
+
+
+def prepare_state_dir(state_dir: Path) -> str | None:
+    """Create the state directory if missing, set it to 0750 whatever the umask, and prove it writable
+    (an exclusive probe file); one sentence naming the directory if it is not usable, else None."""
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True, mode=STATE_DIR_MODE)
+    except OSError as exc:
+        return f"cannot create state directory {state_dir} ({exc.strerror or exc})"
+    if not state_dir.is_dir():
+        return f"state directory {state_dir} is not a directory"
+    try:
+        if stat.S_IMODE(state_dir.stat().st_mode) != STATE_DIR_MODE:
+            os.chmod(state_dir, STATE_DIR_MODE)
+    except OSError as exc:
+        return f"cannot set state directory {state_dir} to mode 0750 ({exc.strerror or exc})"
+    probe = state_dir / f".probe.{os.getpid()}.tmp"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"state directory {state_dir} is not writable ({exc.strerror or exc})"
+    return None
+
+
 def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
     """operator.socket if set, else $RUNTIME_DIRECTORY/shsts-rt.sock (systemd), else
     <state_dir>/shsts-rt.sock."""
@@ -212,9 +250,12 @@ def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
 
 
 def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
-    """SIGHUP: apply an edited setpoints.yaml, or refuse it and keep (and rewrite) the old setpoints."""
+    """SIGHUP: apply an edited setpoints.yaml, or refuse it and keep (and rewrite) the old setpoints.
+
+    Never raises: an unreadable, binary or invalid file, or a read-only state directory, leaves the
+    setpoints in force, logs why, and keeps the refused file as ``setpoints.yaml.rejected`` where it can."""
     try:
-        text = store.path.read_text(encoding="utf-8")
+        text = store.path.read_bytes()
     except OSError as exc:
         loop.log.error("setpoints reload failed", file=str(store.path), error=str(exc))
         return False
@@ -230,9 +271,13 @@ def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
     except ConfigError as exc:
         ok, msg = False, "refused: " + "; ".join(exc.lines())
     if not ok:
-        kept = store.save_rejected(text)
-        store.save(loop.setpoints_file())
-        loop.log.error("setpoints reload refused", reason=msg, rejected_copy=str(kept))
+        kept: str | None = None
+        try:
+            kept = str(store.save_rejected(text))
+            store.save(loop.setpoints_file())
+        except OSError as exc:
+            loop.log.error("setpoints file not restored", file=str(store.path), error=str(exc))
+        loop.log.error("setpoints reload refused", reason=msg, rejected_copy=kept)
         return False
     loop.log.info("setpoints reloaded", file=str(store.path))
     return True
@@ -245,10 +290,9 @@ def run_cli(ns: argparse.Namespace) -> int:
         return exc.report()
     logsetup.configure(cfg.log.format, cfg.log.level)
     state_dir = Path(ns.state_dir) if ns.state_dir else cfg.state_path()
-    try:
-        state_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"shsts-rt run: cannot create state directory {state_dir}: {exc.strerror}", file=sys.stderr)
+    bad_dir = prepare_state_dir(state_dir)
+    if bad_dir is not None:
+        print(f"shsts-rt run: {bad_dir}", file=sys.stderr)
         return EXIT_CONFIG
     try:
         return asyncio.run(

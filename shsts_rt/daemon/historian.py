@@ -14,15 +14,20 @@ survives a power cut at the price of an fsync per tick.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
+import os
 import sqlite3
+import stat
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from .config import HISTORIAN_NAME, resolve_state_dir
+
+FILE_MODE = 0o640  # owner read/write, the operators' group read, nothing for others
 
 
 def _sql_type(v: Any) -> str:
@@ -47,12 +52,23 @@ class Historian:
     def __init__(self, path: str | Path, synchronous: str = "NORMAL") -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.path.exists():  # created 0640 whatever the umask, never through a planted symlink
+            os.close(os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, FILE_MODE))
         self.db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
         self.db.execute("PRAGMA journal_mode=WAL")
+        self._restrict()
         self.db.execute(f"PRAGMA synchronous={'FULL' if synchronous == 'FULL' else 'NORMAL'}")
         self.db.execute("CREATE TABLE IF NOT EXISTS ticks (id INTEGER PRIMARY KEY AUTOINCREMENT)")
         self._columns = self._existing_columns()
         self.rows = 0
+
+    def _restrict(self) -> None:
+        """The database and its WAL / shared-memory files: 0640 (SQLite copies the mode; older files may
+        be wider)."""
+        for p in (self.path, Path(f"{self.path}-wal"), Path(f"{self.path}-shm")):
+            with contextlib.suppress(OSError):
+                if stat.S_IMODE(p.stat().st_mode) != FILE_MODE:
+                    os.chmod(p, FILE_MODE)
 
     def _existing_columns(self) -> set[str]:
         return {r[1] for r in self.db.execute("PRAGMA table_info(ticks)")}
@@ -68,6 +84,8 @@ class Historian:
         marks = ", ".join("?" for _ in keys)
         self.db.execute(f"INSERT INTO ticks ({cols}) VALUES ({marks})", [_value(row[k]) for k in keys])
         self.rows += 1
+        if self.rows == 1:
+            self._restrict()  # the WAL file exists from the first write on
 
     def close(self) -> None:
         self.db.close()

@@ -25,6 +25,7 @@ import contextlib
 import json
 import math
 import os
+import secrets
 import socket
 import sys
 from pathlib import Path
@@ -33,11 +34,13 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from .. import configutil
+from ..configutil import ConfigError, Problem
 from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, resolve_state_dir
 
 if TYPE_CHECKING:
     from .loop import ControlLoop
 
+FILE_MODE = 0o640  # setpoints and the historian: owner read/write, the operators' group read
 MASS_UNITS = {"kg/s": 1.0, "g/s": 1e-3, "kg/h": 1.0 / 3600.0, "kg/min": 1.0 / 60.0}
 FUEL_VOLUME_UNITS = {"l/min": 1.0, "l/h": 1.0 / 60.0, "lpm": 1.0}
 # the fields each request may carry; any other field is refused (naming it) and nothing is executed
@@ -84,15 +87,23 @@ class SetpointStore:
         self.seed = Path(seed) if seed is not None else None
 
     def load(self) -> SetpointsFile:
-        """The state file if present, else the seed; ConfigError (with key paths) if invalid."""
+        """The state file if present, else the seed; ConfigError (with key paths, or one sentence for a
+        file that is not text) if invalid."""
         src = self.path if self.path.exists() or self.seed is None else self.seed
+        try:
+            raw = src.read_bytes()
+        except OSError as exc:
+            raise ConfigError([Problem("", f"cannot read file ({exc.strerror or exc})")], str(src)) from None
+        bad = _not_text(raw)
+        if bad:
+            raise ConfigError([Problem("", bad)], str(src))
         return configutil.load(SetpointsFile, src)
 
     def save(self, sp: SetpointsFile) -> None:
         self._write(self.path, configutil.to_dict(sp))
 
-    def save_rejected(self, text: str) -> Path:
-        """Keep an operator's refused edit beside the file (nothing typed is lost)."""
+    def save_rejected(self, text: str | bytes) -> Path:
+        """Keep an operator's refused edit beside the file (nothing typed is lost), byte for byte."""
         p = self.path.with_name(self.path.name + ".rejected")
         self._write_text(p, text)
         return p
@@ -103,19 +114,54 @@ class SetpointStore:
         self._write_text(path, text)
 
     @staticmethod
-    def _write_text(path: Path, text: str) -> None:
+    def _write_text(path: Path, text: str | bytes) -> None:
+        """Atomic write: a fresh temp file in the same directory, created exclusively (O_EXCL) without
+        following a symlink (O_NOFOLLOW) and mode 0640 whatever the umask, fsync, rename, directory fsync.
+        A planted ``.<name>.*.tmp`` symlink is never written through; the rename replaces a symlink at
+        ``path`` itself rather than its target."""
+        data = text.encode("utf-8") if isinstance(text, str) else text
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+        for _ in range(16):
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+            try:
+                fd = os.open(tmp, flags, FILE_MODE)
+                break
+            except FileExistsError:
+                continue
+        else:  # pragma: no cover - 16 random names taken
+            raise FileExistsError(f"no free temporary file name beside {path}")
+        try:
+            try:
+                os.fchmod(fd, FILE_MODE)
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view) :]
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+
+
+def _not_text(raw: bytes) -> str | None:
+    """One sentence if ``raw`` is not UTF-8 text (a binary or corrupted setpoints file), else None."""
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return f"is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): not a setpoints file"
+    nul = raw.find(b"\0")
+    if nul >= 0:
+        return f"is binary data (a NUL byte at offset {nul}): not a setpoints file"
+    return None
 
 
 # ==================================================================== server (inside the daemon)
@@ -148,8 +194,12 @@ class OperatorServer:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._server.wait_closed(), 0.5)
             self._server = None
-        with contextlib.suppress(FileNotFoundError):
+        try:
             self.path.unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as exc:  # a read-only directory, a path replaced: the stop must still succeed
+            self.loop.log.warning("operator socket not removed", socket=str(self.path), error=str(exc))
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         try:
