@@ -75,6 +75,8 @@ operator:
   max_fuel_rate_lpm_per_min: 4.0   # and as a rate: the changes accepted over the last 60 s (loop time) add up
   max_air_rate_kg_s_per_min: 1.0   #   to at most this (five quick `set`s cannot walk fuel 5 L/min up)
   max_manual_step_v: 2.0   # manual voltage against the present command
+  max_connections: 16      # operator connections at once; one more gets a one-line refusal and is closed
+  request_timeout_s: 5.0   # per request: reading it and writing the reply (a client that never reads is dropped)
 historian:
   enabled: true
   file: historian.sqlite   # in the state directory

@@ -42,7 +42,7 @@ from .config import (
 from .historian import Historian
 from .loop import ControlLoop
 from .notify import Notifier
-from .operator import OperatorServer, SetpointStore
+from .operator import OperatorServer, SetpointStore, install_exception_handler
 
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_UNREACHABLE = 0, 1, 2, 3
 
@@ -176,6 +176,8 @@ async def run_daemon(
             print(f"shsts-rt run: operator socket {sock_path}: {exc}", file=sys.stderr)
             return EXIT_ERROR
         stack.push_async_callback(server.close)
+        stack.callback(aloop.set_exception_handler, aloop.get_exception_handler())
+        install_exception_handler(aloop, log)  # EMFILE on accept: logged once, no traceback
 
         def on_hup() -> None:
             reload_setpoints(loop, store)

@@ -145,6 +145,8 @@ class OperatorSection:
     max_fuel_rate_lpm_per_min: float = field(default=4.0, metadata=rng(gt=0))
     max_air_rate_kg_s_per_min: float = field(default=1.0, metadata=rng(gt=0))
     max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
+    max_connections: int = field(default=16, metadata=rng(ge=1, le=1024))  # more: a one-line refusal
+    request_timeout_s: float = field(default=5.0, metadata=rng(gt=0, le=300))  # read request / write reply
 
     def check(self) -> list[tuple[str, str]]:
         out = _range_problems("fuel_range_lpm", self.fuel_range_lpm)

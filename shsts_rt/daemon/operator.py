@@ -168,12 +168,26 @@ def _not_text(raw: bytes) -> str | None:
 class OperatorServer:
     """The daemon side: runs on the control loop's event loop, so requests and ticks never race."""
 
-    def __init__(self, loop: ControlLoop, path: str | Path, mode: int = 0o660) -> None:
+    def __init__(
+        self,
+        loop: ControlLoop,
+        path: str | Path,
+        mode: int = 0o660,
+        max_connections: int | None = None,
+        timeout_s: float | None = None,
+    ) -> None:
         self.loop = loop
         self.path = Path(path)
         self.mode = mode
+        op = getattr(getattr(loop, "cfg", None), "operator", None)
+        self.max_connections: int = max_connections or int(getattr(op, "max_connections", 16))
+        self.timeout_s: float = timeout_s or float(getattr(op, "request_timeout_s", 5.0))
         self._server: asyncio.AbstractServer | None = None
         self.requests = 0
+        self.active = 0  # connections being served now
+        self.refused = 0  # connections refused over the cap
+        self.timeouts = 0  # connections dropped on a read or write timeout
+        self._refusing = 0  # over-cap connections waiting for their refusal
 
     async def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -202,23 +216,65 @@ class OperatorServer:
             self.loop.log.warning("operator socket not removed", socket=str(self.path), error=str(exc))
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.active >= self.max_connections:  # over the cap: a one-line refusal, then closed
+            await self._refuse(reader, writer)
+            return
+        self.active += 1
         try:
             while True:
                 try:
-                    line = await asyncio.wait_for(reader.readline(), 10.0)
-                except (TimeoutError, ValueError, ConnectionError):
+                    line = await asyncio.wait_for(reader.readline(), self.timeout_s)
+                except TimeoutError:
+                    self.timeouts += 1
+                    break
+                except (ValueError, ConnectionError):
                     break
                 if not line:
                     break
                 reply = self.handle_line(line)
                 writer.write((json.dumps(reply, default=_json_default) + "\n").encode())
-                await writer.drain()
+                try:  # a client that never reads cannot hold the connection (or the reply) for good
+                    await asyncio.wait_for(writer.drain(), self.timeout_s)
+                except TimeoutError:
+                    self.timeouts += 1
+                    break
         except ConnectionError:
             pass
         finally:
-            writer.close()
+            self.active -= 1
+            if writer.transport.get_write_buffer_size():
+                writer.transport.abort()  # an unread reply is dropped, not kept in memory
+            else:
+                writer.close()
             with contextlib.suppress(Exception):
-                await writer.wait_closed()
+                await asyncio.wait_for(writer.wait_closed(), 0.1)
+
+    async def _refuse(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """Over the cap. The client's request is read first (briefly), so the refusal reaches it instead of
+        a reset; beyond 4 x the cap of such connections at once they are dropped at once (a flood)."""
+        self.refused += 1
+        if self.refused == 1 or self.refused % 1000 == 0:
+            self.loop.log.warning(
+                "operator connection refused", limit=self.max_connections, refused_total=self.refused
+            )
+        if self._refusing >= 4 * self.max_connections:
+            writer.transport.abort()
+            return
+        self._refusing += 1
+        try:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(reader.readline(), min(0.2, self.timeout_s))
+            msg = {
+                "ok": False,
+                "message": f"refused: {self.max_connections} operator connections are already open, "
+                "try again later",
+            }
+            with contextlib.suppress(Exception):
+                writer.write((json.dumps(msg) + "\n").encode())
+                await asyncio.wait_for(writer.drain(), min(0.2, self.timeout_s))
+        finally:
+            self._refusing -= 1
+            writer.close()
 
     def handle_line(self, line: bytes) -> dict[str, Any]:
         self.requests += 1
@@ -285,6 +341,33 @@ class OperatorServer:
             else:
                 reply = self.loop.set_setpoints(afr=v)
         return reply.as_dict()
+
+
+ACCEPT_OUT_OF_RESOURCES = "socket.accept() out of system resource"
+
+
+def install_exception_handler(aloop: asyncio.AbstractEventLoop, log: Any, quiet_s: float = 60.0) -> None:
+    """Out of file descriptors (EMFILE/ENFILE) on accept: asyncio stops accepting and retries after a
+    back-off by itself; its default handler would print a traceback each time. Log it once, then at most
+    once per ``quiet_s`` with the count, without a traceback; everything else goes to the default."""
+    state = {"last": -math.inf, "count": 0}
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        exc = context.get("exception")
+        if context.get("message") == ACCEPT_OUT_OF_RESOURCES and isinstance(exc, OSError):
+            state["count"] += 1
+            now = loop.time()
+            if now - state["last"] >= quiet_s:
+                state["last"] = now
+                log.error(
+                    "operator socket out of file descriptors: not accepting for a while",
+                    error=exc.strerror or str(exc),
+                    times=state["count"],
+                )
+            return
+        loop.default_exception_handler(context)
+
+    aloop.set_exception_handler(handler)
 
 
 def _density(loop: ControlLoop) -> tuple[float, float]:
