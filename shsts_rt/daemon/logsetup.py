@@ -92,3 +92,98 @@ class RecordingLog:
 
     def bind(self, **kw: Any) -> RecordingLog:
         return self
+
+
+class Deduplicator:
+    """Wraps the daemon's logger: a message that repeats (every tick, or flapping raised / cleared) is
+    logged the first time and on every change, then held back; once ``window_s`` has passed since it was
+    last written, the next occurrence (or :meth:`flush`, called every tick) writes one
+    ``"<event> (repeated N times in 60 s)"`` line with the count instead of N lines.
+
+    A message is the same when its level, event and fields match, ignoring the fields in ``VOLATILE``
+    (tick numbers, counters, timings). ``EXEMPT`` events (state changes, operator resumes) always pass.
+    ``now``: the loop's time in seconds (loop time, so lockstep runs and tests are deterministic)."""
+
+    VOLATILE = frozenset(
+        {
+            "tick",
+            "k",
+            "late_s",
+            "skipped",
+            "reconnects",
+            "trips",
+            "lockouts",
+            "resumes",
+            "auto_recoveries",
+            "refused_total",
+            "times",
+            "old",
+            "new",
+            "requested",
+        }
+    )
+    EXEMPT = frozenset({"state change", "resume requested", "daemon started", "stopped"})
+
+    def __init__(self, log: Any, now: Callable[[], float], window_s: float = 60.0) -> None:
+        self.inner = log
+        self.now = now
+        self.window_s = window_s
+        # key -> [time last written, suppressed count, level, event, fields of the last occurrence]
+        self._seen: dict[tuple[Any, ...], list[Any]] = {}
+        self.suppressed = 0
+
+    def _key(self, level: str, event: str, kw: dict[str, Any]) -> tuple[Any, ...]:
+        return (level, event, tuple(sorted((k, repr(v)) for k, v in kw.items() if k not in self.VOLATILE)))
+
+    def _emit(self, level: str, event: str, **kw: Any) -> None:
+        if event in self.EXEMPT:
+            getattr(self.inner, level)(event, **kw)
+            return
+        key = self._key(level, event, kw)
+        t = self.now()
+        entry = self._seen.get(key)
+        if entry is None:
+            if len(self._seen) > 1000:  # bounded memory: forget the oldest
+                self._seen.pop(next(iter(self._seen)))
+            self._seen[key] = [t, 0, level, event, kw]
+            getattr(self.inner, level)(event, **kw)
+            return
+        if t - entry[0] < self.window_s:
+            entry[1] += 1
+            entry[4] = kw
+            self.suppressed += 1
+            return
+        self._summary(entry, t)
+        entry[0], entry[1], entry[4] = t, 0, kw
+        getattr(self.inner, level)(event, **kw)
+
+    def _summary(self, entry: list[Any], t: float) -> None:
+        if entry[1]:
+            getattr(self.inner, entry[2])(
+                f"{entry[3]} (repeated {entry[1]} times in {self.window_s:g} s)",
+                repeated=entry[1],
+                **entry[4],
+            )
+
+    def flush(self) -> None:
+        """Write the summaries whose window has passed (called once per tick)."""
+        t = self.now()
+        for key, entry in list(self._seen.items()):
+            if t - entry[0] >= self.window_s:
+                self._summary(entry, t)
+                del self._seen[key]
+
+    def debug(self, event: str, **kw: Any) -> None:
+        self._emit("debug", event, **kw)
+
+    def info(self, event: str, **kw: Any) -> None:
+        self._emit("info", event, **kw)
+
+    def warning(self, event: str, **kw: Any) -> None:
+        self._emit("warning", event, **kw)
+
+    def error(self, event: str, **kw: Any) -> None:
+        self._emit("error", event, **kw)
+
+    def __getattr__(self, name: str) -> Any:  # bind(), named(), events ... of the wrapped logger
+        return getattr(self.inner, name)

@@ -65,7 +65,7 @@ from ..registers import (
 from .config import DaemonConfig, SetpointsFile, afr_of, envelope, validate_setpoints
 from .fallback import Decision, Fallback, Verdict
 from .historian import Historian
-from .logsetup import get_logger
+from .logsetup import Deduplicator, get_logger
 from .notify import Notifier
 from .quality import InputQuality
 
@@ -108,7 +108,8 @@ class ControlLoop:
         self.on_tick = on_tick
         self.persist = persist
         self.notifier = notifier or Notifier("")
-        self.log = log or get_logger()
+        # repeated messages (every tick, or a flapping alarm) are summarised: logsetup.Deduplicator
+        self.log = Deduplicator(log or get_logger(), now=lambda: self.k * self.period_s)
         self.regmap = regmap or RegisterMap.from_file(cfg.plc_map_path())
         self.period_s = cfg.loop.period_s
         self.wall_period_s = wall_period_s or cfg.loop.period_s
@@ -682,6 +683,7 @@ class ControlLoop:
             except Exception as exc:  # e.g. a closed stdout (`run | head`): the loop must go on
                 self.on_tick = None
                 self.log.error("per-tick output disabled", error=repr(exc))
+        self.log.flush()  # summaries of repeated messages whose 60 s window has passed
         self.notifier.watchdog()  # the tick completed its whole sequence: the loop is alive
         return rec
 
