@@ -81,6 +81,11 @@ historian:
   enabled: true
   file: historian.sqlite   # in the state directory
   synchronous: NORMAL      # NORMAL survives a crash / SIGKILL; FULL also a power cut (fsync per tick)
+  retention_days: 30       # rows older than this are pruned (about 34 MB a day at 1 Hz); 0 = keep all
+  prune_interval_s: 3600   # pruning runs this often, in a thread on its own connection (never in the tick)
+  max_size_mb: 0           # a cap on the database size (reached: like a full disk); 0 = no cap
+  # a full disk (or the cap): one `historian` alarm, control goes on, rows queued (up to an hour) and the
+  # write retried with a back-off; on recovery the queue is written and the WAL checkpointed (TRUNCATE)
 log:
   format: auto             # auto: JSON lines under systemd, readable console otherwise
   level: info

@@ -146,7 +146,9 @@ async def run_daemon(
         if cfg.historian.enabled:
             hist_path = state_dir / cfg.historian.file
             try:
-                historian = Historian(hist_path, cfg.historian.synchronous)
+                historian = Historian(
+                    hist_path, cfg.historian.synchronous, max_size_mb=cfg.historian.max_size_mb
+                )
             except (sqlite3.Error, OSError) as exc:
                 print(f"shsts-rt run: historian {hist_path} cannot be opened ({exc})", file=sys.stderr)
                 return EXIT_CONFIG
@@ -205,15 +207,38 @@ async def run_daemon(
         # a generation-2 pass over it cost 11-25 ms of one tick (docs/timing.md); the tick itself makes
         # little cyclic garbage.
         gc.freeze()
+        pruner = None
+        if historian is not None and cfg.historian.retention_days > 0:
+            pruner = aloop.create_task(retention(historian, cfg.historian, log))
         try:
             await loop.run(ticks)
         finally:
+            if pruner is not None:
+                pruner.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await pruner
             await loop.shutdown()
             notifier.close()
     return EXIT_OK
 
 
 STATE_DIR_MODE = 0o750
+
+
+async def retention(historian: Historian, section: Any, log: Any) -> None:
+    """Prune historian rows older than ``historian.retention_days``: at start, then every
+    ``prune_interval_s``; in a worker thread on its own connection, never inside a tick."""
+    import time
+
+    while True:
+        cutoff = time.time() - section.retention_days * 86400.0
+        try:
+            n = await asyncio.to_thread(historian.prune, cutoff)
+            if n:
+                log.info("historian pruned", rows=n, retention_days=section.retention_days)
+        except (sqlite3.Error, OSError) as exc:
+            log.warning("historian pruning failed", error=str(exc))
+        await asyncio.sleep(section.prune_interval_s)
 
 
 def prepare_state_dir(state_dir: Path) -> str | None:

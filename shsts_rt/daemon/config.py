@@ -161,6 +161,9 @@ class HistorianSection:
     enabled: bool = True
     file: str = HISTORIAN_NAME  # relative to the state directory
     synchronous: Literal["NORMAL", "FULL"] = "NORMAL"  # NORMAL: survives SIGKILL; FULL: also power loss
+    retention_days: float = field(default=30.0, metadata=rng(ge=0))  # older rows pruned; 0 = keep all
+    prune_interval_s: float = field(default=3600.0, metadata=rng(gt=0))  # pruning runs this often (thread)
+    max_size_mb: float = field(default=0.0, metadata=rng(ge=0))  # database size cap; 0 = none (disk)
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ import os
 import sqlite3
 import stat
 import sys
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -49,18 +50,56 @@ def _value(v: Any) -> Any:
 
 
 class Historian:
-    def __init__(self, path: str | Path, synchronous: str = "NORMAL") -> None:
+    """One row per tick. A failed write (disk full, a size cap reached, the database locked by a pruner)
+    never raises into the loop: the row is queued (bounded: ``queue_max`` rows, oldest dropped and counted
+    in ``dropped``), ``fault`` holds the reason (the loop raises one ``historian`` alarm while it is set),
+    and the write is retried with a back-off of 1, 2, 4 ... up to ``backoff_max`` ticks. The first write
+    that succeeds flushes the queue in one transaction, clears ``fault`` and checkpoints the WAL with
+    TRUNCATE, so the database does not keep the disk full. ``max_size_mb`` caps the database
+    (``PRAGMA max_page_count``; 0: no cap); ``prune`` (retention) runs on its own connection, outside the
+    tick."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        synchronous: str = "NORMAL",
+        *,
+        max_size_mb: float = 0.0,
+        queue_max: int = 3600,
+        backoff_max: int = 60,
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if not self.path.exists():  # created 0640 whatever the umask, never through a planted symlink
             os.close(os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, FILE_MODE))
-        self.db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False)
+        # a short busy timeout: a tick never waits long on the pruner's lock (the row is queued instead)
+        self.db = sqlite3.connect(str(self.path), isolation_level=None, check_same_thread=False, timeout=0.05)
         self.db.execute("PRAGMA journal_mode=WAL")
         self._restrict()
         self.db.execute(f"PRAGMA synchronous={'FULL' if synchronous == 'FULL' else 'NORMAL'}")
+        self.db.execute(f"PRAGMA journal_size_limit={4 << 20}")  # the WAL shrinks back after checkpoints
         self.db.execute("CREATE TABLE IF NOT EXISTS ticks (id INTEGER PRIMARY KEY AUTOINCREMENT)")
+        self.max_size_mb = max_size_mb
+        if max_size_mb > 0:
+            self.set_max_size_mb(max_size_mb)
         self._columns = self._existing_columns()
         self.rows = 0
+        self.fault: str | None = None
+        self.failures = 0  # failed write attempts
+        self.dropped = 0  # rows lost because the queue was full
+        self.recoveries = 0  # times a fault cleared (queue flushed, WAL truncated)
+        self.pruned = 0  # rows removed by retention
+        self.queue_max = queue_max
+        self.backoff_max = backoff_max
+        self._queue: deque[dict[str, Any]] = deque()
+        self._wait = 0  # record calls to skip before the next attempt
+        self._backoff = 1
+
+    def set_max_size_mb(self, mb: float) -> None:
+        page = int(self.db.execute("PRAGMA page_size").fetchone()[0])
+        pages = max(8, int(mb * (1 << 20) / page)) if mb > 0 else 1073741823
+        self.db.execute(f"PRAGMA max_page_count={pages}")
+        self.max_size_mb = mb
 
     def _restrict(self) -> None:
         """The database and its WAL / shared-memory files: 0640 (SQLite copies the mode; older files may
@@ -73,8 +112,30 @@ class Historian:
     def _existing_columns(self) -> set[str]:
         return {r[1] for r in self.db.execute("PRAGMA table_info(ticks)")}
 
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
     def record(self, row: dict[str, Any]) -> None:
-        """Insert one tick (its own committed transaction)."""
+        """Insert one tick (its own committed transaction), or queue it while the database cannot take it."""
+        if self._queue or self._wait:
+            self._enqueue(row)
+            if self._wait:
+                self._wait -= 1
+                return
+            self._try_flush()
+            return
+        try:
+            self._insert(row)
+        except (sqlite3.Error, OSError) as exc:
+            self._enqueue(row)
+            self._failed(exc)
+            return
+        self.rows += 1
+        if self.rows == 1:
+            self._restrict()  # the WAL file exists from the first write on
+
+    def _insert(self, row: dict[str, Any]) -> None:
         for key, v in row.items():
             if key not in self._columns:
                 self.db.execute(f'ALTER TABLE ticks ADD COLUMN "{key}" {_sql_type(v)}')
@@ -83,11 +144,65 @@ class Historian:
         cols = ", ".join(f'"{k}"' for k in keys)
         marks = ", ".join("?" for _ in keys)
         self.db.execute(f"INSERT INTO ticks ({cols}) VALUES ({marks})", [_value(row[k]) for k in keys])
-        self.rows += 1
-        if self.rows == 1:
-            self._restrict()  # the WAL file exists from the first write on
+
+    def _enqueue(self, row: dict[str, Any]) -> None:
+        self._queue.append(row)
+        while len(self._queue) > self.queue_max:
+            self._queue.popleft()
+            self.dropped += 1
+
+    def _failed(self, exc: BaseException) -> None:
+        self.failures += 1
+        self.fault = f"historian write failed ({exc}); {len(self._queue)} rows queued, retrying"
+        self._wait = self._backoff - 1
+        self._backoff = min(self._backoff * 2, self.backoff_max)
+        with contextlib.suppress(sqlite3.Error):
+            self.db.execute("ROLLBACK")
+
+    def _try_flush(self) -> None:
+        try:
+            self.db.execute("BEGIN")
+            for row in self._queue:
+                self._insert(row)
+            self.db.execute("COMMIT")
+        except (sqlite3.Error, OSError) as exc:
+            self._columns = self._existing_columns()  # an ALTER may have been rolled back
+            self._failed(exc)
+            return
+        self.rows += len(self._queue)
+        self._queue.clear()
+        self._wait, self._backoff = 0, 1
+        self.fault = None
+        self.recoveries += 1
+        with contextlib.suppress(sqlite3.Error):  # give the space back: the WAL must not refill the disk
+            self.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+
+    def prune(self, older_than: float, batch: int = 2000) -> int:
+        """Retention: delete rows with ``time`` before ``older_than`` (unix s), in small batches on a
+        connection of its own (run it in a thread: ``asyncio.to_thread``), then checkpoint. Returns the
+        number of rows removed."""
+        removed = 0
+        db = sqlite3.connect(str(self.path), isolation_level=None, timeout=1.0)
+        try:
+            while True:
+                cur = db.execute(
+                    "DELETE FROM ticks WHERE id IN (SELECT id FROM ticks WHERE time < ? ORDER BY id LIMIT ?)",
+                    (older_than, batch),
+                )
+                removed += cur.rowcount
+                if cur.rowcount < batch:
+                    break
+            if removed:
+                db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        finally:
+            db.close()
+        self.pruned += removed
+        return removed
 
     def close(self) -> None:
+        if self._queue:
+            self._wait = 0
+            self._try_flush()  # last chance for the queued rows
         self.db.close()
 
 

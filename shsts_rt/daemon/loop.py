@@ -350,6 +350,14 @@ class ControlLoop:
                 "reconnects": self.reconnects,
             },
             "controller": getattr(self.controller, "name", type(self.controller).__name__),
+            "historian": None
+            if self.historian is None
+            else {
+                "fault": getattr(self.historian, "fault", None),
+                "pending": getattr(self.historian, "pending", 0),
+                "dropped": getattr(self.historian, "dropped", 0),
+                "pruned": getattr(self.historian, "pruned", 0),
+            },
             "fallback": {
                 "trips": self.fb.trips,
                 "lockouts": self.fb.lockouts,
@@ -623,6 +631,9 @@ class ControlLoop:
             self.controller.track(*self.cmd)  # what the PLC really holds now (anti-windup)
 
         # -- 8 record ------------------------------------------------------------------------------------
+        hist_fault = getattr(self.historian, "fault", None)
+        if hist_fault:  # one alarm while the historian cannot write (it queues and retries by itself)
+            alarms["historian"] = hist_fault
         self._update_alarms(alarms)
         t_end = self.clock.now()
         rec: dict[str, Any] = {
