@@ -41,11 +41,11 @@ async def test_size_capped_database_full_one_alarm_control_goes_on_nothing_lost(
         assert hist.failures <= 12, hist.failures  # retried with a back-off (1, 2, 4 ... 60 ticks)
         wal_full = os.path.getsize(f"{hist.path}-wal")
         hist.set_max_size_mb(0)  # space returns
-        for n in range(1, 70):
+        waited = 0
+        while not hist.recoveries and waited < 70:
             await rig.run(1)
-            if hist.recoveries:
-                break
-        assert n <= 61  # the back-off never exceeds 60 ticks
+            waited += 1
+        assert waited <= 61  # the back-off never exceeds 60 ticks
         assert hist.fault is None and hist.pending == 0 and hist.recoveries == 1
         assert os.path.getsize(f"{hist.path}-wal") == 0 < wal_full  # checkpoint(TRUNCATE) on recovery
         await rig.run(2)
