@@ -7,8 +7,9 @@ in-process and over TCP.
 PLC rules (decisions where interfaces.md leaves room are marked *):
 
 * Range checks: a write that would put a holding value outside its [min, max] (``config/plc.yaml``), or a
-  non-finite float, is rejected with Modbus exception 3 and nothing is stored, stepped or echoed. A write
-  outside the holding block gets exception 2.
+  non-finite float, is rejected with Modbus exception 3 and nothing is stored, stepped or echoed; so is a
+  write that covers only one word of a float32 (a PLC with typed tags refuses it). A write outside the
+  holding block gets exception 2.
 * Outputs to the plant, in priority order: watchdog tripped -> fuel 0 V, air 0 V (valve holds);
   *local/manual (``local_manual``, status bit 3) -> the outputs held from the moment local was selected,
   remote writes are stored but not applied; *remote not enabled (``command_word`` bit 0 clear) ->
@@ -115,6 +116,7 @@ class PlcCore:
         self._last_readings = self.plant.measured()
         self._ir = [0] * self.regmap.input_count
         self.trips = 0  # how many times the watchdog tripped (diagnostics)
+        self.partial_writes = 0  # writes refused for covering one word of a float32 (exception 3)
 
     def reboot(self) -> None:
         """PLC restart: registers read zero, watchdog disarmed, cycle counter restarts; the plant keeps
@@ -157,6 +159,12 @@ class PlcCore:
         off = address - self.regmap.holding_start
         if off < 0 or off + len(values) > self.regmap.holding_count or not values:
             return ILLEGAL_ADDRESS
+        end = address + len(values)
+        for spec in self.regmap.holdings.values():  # a typed PLC tag is written whole or not at all
+            covered = min(end, spec.address + spec.width) - max(address, spec.address)
+            if 0 < covered < spec.width:
+                self.partial_writes += 1
+                return ILLEGAL_VALUE
         image = list(self._hr)
         image[off : off + len(values)] = [int(v) & 0xFFFF for v in values]
         new = self.regmap.decode_holding(image)

@@ -36,6 +36,47 @@ from ..configutil import ConfigError
 from .plc import PlcCore
 
 log = logging.getLogger("shsts_rt.emulator")
+# pymodbus reports a malformed frame at ERROR with a hex dump of the last frames appended (an attacker's
+# garbage would fill stderr): such records are counted and logged here at debug level, first line only.
+MALFORMED_FRAME = (
+    "Invalid Modbus protocol id",
+    "Very short frame",
+    "Short frame",
+    "request ask for",
+    "Unable to decode",
+    "unexpected data",
+    "Frame check failed",
+    "requested device id does not exist",
+)
+
+
+class _PymodbusLogFilter(logging.Filter):
+    """On the ``pymodbus.logging`` logger: malformed frames counted (``malformed``) and re-logged at debug
+    without the frame dump; pymodbus' other records also go to debug (the daemon and the emulator report
+    link and request problems themselves)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.malformed = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        first = record.getMessage().split("\n", 1)[0]
+        if any(p in first for p in MALFORMED_FRAME):
+            self.malformed += 1
+            log.debug("malformed Modbus frame ignored (%d so far): %s", self.malformed, first[:200])
+        else:
+            log.debug("pymodbus: %s", first[:200])
+        return False
+
+
+PYMODBUS_FILTER = _PymodbusLogFilter()
+
+
+def _install_pymodbus_filter() -> None:
+    pm_log = logging.getLogger("pymodbus.logging")
+    if PYMODBUS_FILTER not in pm_log.filters:
+        pm_log.addFilter(PYMODBUS_FILTER)
+    pm_log.setLevel(logging.ERROR)  # frame errors must reach the filter to be counted
 ALLOWED_FUNCTIONS = (3, 4, 16)
 _ANY_FC = -1  # key in the exception table: every function code
 _ALL = object()  # sentinel: set_exception called with one argument
@@ -64,6 +105,13 @@ class Emulator:
         self._delay_s = 0.0
         self._exceptions: dict[int, int] = {}
         self.requests = 0  # requests answered or swallowed (diagnostics / benchmarks)
+        self._malformed0 = PYMODBUS_FILTER.malformed
+
+    @property
+    def malformed_frames(self) -> int:
+        """Malformed frames pymodbus rejected since this emulator was made (counted process-wide: with two
+        emulators in one process each sees the other's too)."""
+        return PYMODBUS_FILTER.malformed - self._malformed0
 
     # -- lifecycle -----------------------------------------------------------------------------------------
     def _device(self) -> SimDevice:
@@ -75,9 +123,7 @@ class Emulator:
 
     async def start(self) -> None:
         """Listen on (host, port); port 0 binds an ephemeral port, then ``self.port`` is the real one."""
-        pm_log = logging.getLogger("pymodbus.logging")  # pymodbus-3.16.md §3.7: no WARNING noise
-        if pm_log.getEffectiveLevel() < logging.ERROR:
-            pm_log.setLevel(logging.ERROR)
+        _install_pymodbus_filter()  # pymodbus-3.16.md §3.7: no WARNING noise, no frame dumps on stderr
         server = ModbusTcpServer(self._device(), address=(self.host, self.port))
         await server.serve_forever(background=True)
         self._server = server
