@@ -204,3 +204,47 @@ async def test_readback_sees_a_single_foreign_write_between_two_ticks(rel_rig):
         assert "foreign_writer" in rec["alarms"] and rec["state"] == "safe"
         assert rec["fuel_cmd_v"] == 0.0 and rig.core.holding_values["fuel_cmd"] == 0.0
         assert "fuel_cmd 2 V" in rig.loop.status()["alarms"]["foreign_writer"]
+
+
+async def test_the_lockout_survives_a_restart_of_the_daemon(rel_rig, tmp_path):
+    marker = tmp_path / "lockout"
+    async with rel_rig(lockout_path=marker) as (rig, _, log):
+        await _ticks(rig, 5)
+        assert not marker.exists()
+        rig.core.faults.fuel = "nan"
+        await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
+        assert rig.loop.state == "safe" and marker.exists()
+        rig.core.faults.fuel = None
+        await _ticks(rig, 3)
+        assert rig.loop.state == "lockout"
+        # the daemon dies here and is restarted (systemd Restart=): a new loop on the same state directory
+        rig.loop.port.close()
+        log2 = RecordingLog()
+        port2 = ModbusPort(rig.core.regmap, "127.0.0.1", rig.emu.port, timeout_s=rig.cfg.plc.timeout_s)
+        loop2 = ControlLoop(
+            rig.cfg,
+            port2,
+            build_controller(rig.cfg.control, "nsmpc"),
+            rig.clock,
+            setpoints=rig.store.load(),
+            regmap=rig.core.regmap,
+            log=log2,
+            lockout_path=marker,
+        )
+        fuels = _spy_writes(rig.core)
+        try:
+            recs = []
+            for _ in range(10):
+                rig.clock.advance(1.0)
+                recs.append(await loop2.tick())
+            assert all(r["state"] == "lockout" for r in recs)
+            assert fuels and all(f == 0.0 for f in fuels)  # no fuel by itself after the restart
+            assert log2.named(
+                "lockout kept from before the restart: fuel stays cut until `shsts-rt set resume`"
+            )
+            assert loop2.request_resume().ok
+            rig.clock.advance(1.0)
+            assert (await loop2.tick())["state"] == "normal"
+            assert not marker.exists()
+        finally:
+            port2.close()

@@ -167,6 +167,7 @@ async def run_daemon(
             regmap=regmap,
             wall_period_s=wall_period_s,
             log=log,
+            lockout_path=state_dir / LOCKOUT_NAME,
         )
         if loop_out is not None:
             loop_out.append(loop)
@@ -223,6 +224,7 @@ async def run_daemon(
 
 
 STATE_DIR_MODE = 0o750
+LOCKOUT_NAME = "lockout"  # present while fuel is cut by the daemon's safe state (survives a restart)
 
 
 async def retention(historian: Historian, section: Any, log: Any) -> None:

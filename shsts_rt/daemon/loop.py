@@ -47,6 +47,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from ..clock import Clock
@@ -99,6 +100,7 @@ class ControlLoop:
         regmap: RegisterMap | None = None,
         wall_period_s: float | None = None,
         log: Any = None,
+        lockout_path: Path | None = None,
     ) -> None:
         self.cfg = cfg
         self.port = port
@@ -120,8 +122,18 @@ class ControlLoop:
         self.quality = InputQuality(cfg.quality, cfg.loop.period_s)
         self._afr_min, self._density = envelope(cfg)
         # state
-        self.fb = Fallback(cfg.fallback)  # the fallback state machine (daemon/fallback.py)
         self.k = 0  # completed ticks
+        self.fb = Fallback(cfg.fallback)  # the fallback state machine (daemon/fallback.py)
+        # the lockout survives a restart of the daemon (a crash, systemd's Restart=): a marker file in the
+        # state directory, written on every safe entry and removed when fuel is re-admitted
+        self.lockout_path = lockout_path
+        if lockout_path is not None and lockout_path.exists():
+            self.fb = Fallback(cfg.fallback, state="lockout")
+            self.fb.lockouts = 1
+            self.log.warning(
+                "lockout kept from before the restart: fuel stays cut until `shsts-rt set resume`",
+                marker=str(lockout_path),
+            )
         self.cmd: tuple[float, float] | None = None  # last written (or adopted) commands, V
         self.heartbeat = 0
         self._need_resync = True
@@ -784,11 +796,29 @@ class ControlLoop:
             self.notifier.status(f"{d.state}: {d.reason}")
         if d.changed and d.state != "normal":
             self._ramp_ref = None
+        if d.changed and d.state == "safe":
+            self._mark_lockout(f"{d.reason} (tick {self.k})")
+        if d.ramp:
+            self._mark_lockout(None)
         if d.changed and d.state == "normal" and meas is not None:
             self._ramp_ref = max(0.0, meas.fuel_lpm) if d.ramp else None
             assert self.cmd is not None
             self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
             self._reinit_pending = False
+
+    def _mark_lockout(self, reason: str | None) -> None:
+        """Write (or with None remove) the lockout marker; best effort, a failure is logged."""
+        if self.lockout_path is None:
+            return
+        try:
+            if reason is None:
+                self.lockout_path.unlink(missing_ok=True)
+            else:
+                from .operator import SetpointStore
+
+                SetpointStore._write_text(self.lockout_path, f"safe state entered: {reason}\n")
+        except OSError as exc:
+            self.log.error("lockout marker not updated", marker=str(self.lockout_path), error=str(exc))
 
     def _control_sp(self, meas: Measurements) -> Setpoints:
         """The setpoints the controller gets: the operator's, except while fuel is being re-admitted after
