@@ -56,6 +56,9 @@ def test_soak_passes_and_writes_the_contract(soak_run):
     assert res["auto_recoveries"] == 0
     assert res["trips"] >= 1 and res["lockouts"] >= 1
     assert res["resumes"] == res["operator_resumes_sent"] >= res["lockouts"] - 1
+    # a full disk loses no record (queued and written on recovery); the flood was refused by the cap
+    assert res["historian_failures"] >= 1 and res["historian_dropped"] == 0
+    assert res["operator_connections_refused"] > 0
 
 
 def test_every_fault_class_injected_detected_and_recovered(soak_run):

@@ -42,6 +42,13 @@ nan                       NaN or +inf reading
 out_of_range              a reading beyond the flowmeter span
 noise_burst               large Gaussian noise on a reading for a few ticks
 bad_operator_command      malformed / out-of-range operator requests to the operator handler
+plc_restart_warm          the emulator restarts keeping its registers (connections drop, nothing lost)
+plc_outage_cold           the emulator is gone for 4-8 ticks (hold, then the safe state), then comes back
+                          rebooted (registers zero): lockout until the soak's operator sends `set resume`
+second_writer             a second daemon (its own ControlLoop and ModbusPort) runs against the same PLC
+                          for 3-8 ticks: foreign_writer, safe, lockout; resumed once it has gone
+operator_flood            300 idle connections to the real operator socket (the cap refuses them)
+disk_full                 the historian's database is capped at its present size for 3-40 ticks
 ========================  =====================================================================
 
 ``DIR/soak.json`` keys (issue 6): ``ticks``, ``faults_injected`` (by class), ``crashes``,
@@ -352,6 +359,12 @@ FAULT_CLASSES = (
     "out_of_range",
     "noise_burst",
     "bad_operator_command",
+    # issue 12
+    "plc_restart_warm",
+    "plc_outage_cold",
+    "second_writer",
+    "operator_flood",
+    "disk_full",
 )
 SOAK_TIMEOUT_S = 0.05
 FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
@@ -471,6 +484,11 @@ class Soak:
         self.write_violations = 0
         self.operator_violations = 0
         self.operator_resumes = 0
+        self._second: Any = None  # the second daemon of a second_writer injection
+        self._second_log: Any = None
+        self._server: Any = None  # the real operator socket (operator_flood)
+        self._flood_conns: list[Any] = []
+        self._refused0 = 0
         self.rich_ticks = 0
         self.rich_by_class: Counter[str] = Counter()  # rich ticks by the fault active (or <= 30 ticks ago)
         self.worst_afr: dict[str, float] = {}  # lowest actual AFR by the same attribution
@@ -594,6 +612,26 @@ class Soak:
             if self._bad_operator(rig):  # every request refused, nothing changed: detected at once
                 inj.detect_tick = self.k
             dur = 0
+        elif cls == "plc_restart_warm":
+            await emu.restart(keep_state=True)
+            dur = 0
+        elif cls == "plc_outage_cold":
+            await emu.stop()
+            dur = r.randint(loop.cfg.fallback.hold_ticks + 1, loop.cfg.fallback.hold_ticks + 5)
+        elif cls == "second_writer":
+            self._second = self._second_daemon(rig)
+            dur = r.randint(3, 8)
+        elif cls == "operator_flood":
+            await self._flood(300)
+            if self._server is not None and self._server.refused > self._refused0:
+                inj.detect_tick = self.k  # refused by the cap: seen at once
+            dur = r.randint(2, 5)
+        elif cls == "disk_full":
+            hist = rig.historian
+            pages = int(hist.db.execute("PRAGMA page_count").fetchone()[0])
+            page = int(hist.db.execute("PRAGMA page_size").fetchone()[0])
+            hist.set_max_size_mb(pages * page / (1 << 20))
+            dur = r.randint(3, 40)
         p["channel"] = ch
         p["ticks"] = dur
         return inj
@@ -616,6 +654,19 @@ class Soak:
             emu.set_exception(16, None)
         elif cls == "watchdog_trip":
             loop.request_reset()  # the operator's reset: the daemon never resets a trip by itself
+        elif cls == "plc_outage_cold":
+            core.reboot()
+            await emu.start()
+        elif cls == "second_writer":
+            if self._second is not None:
+                self._second.port.close()
+                self._second = None
+        elif cls == "operator_flood":
+            for _, w in self._flood_conns:
+                w.close()
+            self._flood_conns.clear()
+        elif cls == "disk_full":
+            rig.historian.set_max_size_mb(0)
         elif cls in ("stuck", "nan"):
             setattr(core.faults, ch, None)
         elif cls in ("drift", "offset", "out_of_range", "noise_burst", "spike"):
@@ -631,6 +682,36 @@ class Soak:
             setattr(rig.core.faults, f"{ch}_offset", inj.params["rate"] * n)
         elif inj.cls == "noise_burst":
             setattr(rig.core.faults, f"{ch}_offset", self.rng.gauss(0.0, inj.params["sigma"]))
+
+    def _second_daemon(self, rig: Any) -> Any:
+        """A second daemon on the same PLC (straight to the emulator, not through the proxy)."""
+        from ..clock import FakeClock
+        from ..control import build_controller
+        from ..daemon.loop import ControlLoop
+        from ..io.modbus import ModbusPort
+
+        cfg = rig.loop.cfg
+        port = ModbusPort(rig.core.regmap, "127.0.0.1", rig.emu.port, timeout_s=SOAK_TIMEOUT_S)
+        return ControlLoop(
+            cfg,
+            port,
+            build_controller(cfg.control, "nsmpc"),
+            FakeClock(0.0),
+            setpoints=rig.store.load(),
+            regmap=rig.core.regmap,
+            log=self._second_log,
+        )
+
+    async def _flood(self, n: int) -> None:
+        if self._server is None:
+            return
+        self._refused0 = self._server.refused
+        for _ in range(n):
+            try:
+                self._flood_conns.append(await asyncio.open_unix_connection(str(self._server.path)))
+            except OSError:
+                break
+        await asyncio.sleep(0)
 
     def _move_setpoint(self, loop: Any, ch: str, big: bool = False) -> None:
         """A valid operator setpoint change on the ratio line (AFR 14.7), so commands move."""
@@ -721,7 +802,7 @@ class Soak:
         afr_min, density = envelope(cfg)
         state = self.out / "state"
         # a fresh start in a reused DIR: the old historian and setpoints would change the run
-        for pattern in ("historian.sqlite*", "setpoints.yaml*", "unused.sock"):
+        for pattern in ("historian.sqlite*", "setpoints.yaml*", "unused.sock", "lockout"):
             for old in state.glob(pattern) if state.exists() else ():
                 old.unlink()
         log = SoakLog(self.out / "soak.log")
@@ -733,6 +814,16 @@ class Soak:
                 state, settle=(FUEL_068, 1.0), cfg=cfg, log=log, plant_seed=self.seed
             ) as rig:
                 rig.loop.on_tick = None  # keep nothing in memory: the historian is the record
+                from ..daemon.operator import OperatorServer
+
+                self._second_log = SoakLog(self.out / "soak_second_writer.log")
+                sock = self.out / "op.sock"
+                self._server = OperatorServer(rig.loop, sock, 0o660)
+                try:
+                    await self._server.start()
+                except OSError as exc:  # e.g. a --out path too long for a Unix socket: no flood class
+                    log.warning("operator socket not started, operator_flood is a no-op", error=str(exc))
+                    self._server = OperatorServer(rig.loop, sock, 0o660)
                 self._instrument(rig.core)
                 self._mark_historian(rig)
                 async with FaultProxy(rig.emu.port) as proxy:
@@ -759,6 +850,10 @@ class Soak:
                             self._move_setpoint(rig.loop, "fuel")
                         if self.active is not None:
                             self._per_tick(self.active, rig)
+                            if self._second is not None:  # the second master ticks too
+                                self._second.clock.advance(T)
+                                with contextlib.suppress(Exception):
+                                    await self._second.tick()
                         elif (
                             rig.loop.state == "lockout"
                             and rig.loop.fb.resume_refusal() is None
@@ -794,6 +889,15 @@ class Soak:
                             )
                     if self.active is not None:
                         await self._clear(self.active, rig, proxy)
+                    await self._server.close()
+                    self._second_log.close()
+                    hist = rig.historian
+                    historian_stats = {
+                        "historian_failures": hist.failures if hist is not None else 0,
+                        "historian_dropped": hist.dropped if hist is not None else 0,
+                        "historian_recoveries": hist.recoveries if hist is not None else 0,
+                        "operator_connections_refused": self._server.refused,
+                    }
                     gc.collect()
                     rss_end = rss_mb()
                     function_codes = dict(proxy.function_codes)
@@ -849,6 +953,7 @@ class Soak:
             # fallback: entries into safe, lockouts, operator resumes executed, automatic re-admissions
             **fallback,
             "operator_resumes_sent": self.operator_resumes,
+            **historian_stats,
             "by_class": self._by_class(),
         }
 
