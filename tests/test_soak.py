@@ -27,6 +27,9 @@ ISSUE_KEYS = {
 # samples faster than the plausible rate) are seen in part; drift and offset inside the flowmeter span not
 # at all (see tests/test_faults_sensor.py, the xfail tests)
 PARTLY = {"stuck", "noise_burst"}
+# disk_full caps the database at its present page count: the rows first fill the free space left in its
+# last pages, so the first failed write (and the alarm) comes a few ticks after the injection
+SLOW = {"disk_full": 10}
 DETECTABLE = set(FAULT_CLASSES) - {"drift", "offset"} - PARTLY
 
 
@@ -70,7 +73,7 @@ def test_every_fault_class_injected_detected_and_recovered(soak_run):
         assert c["recovered"] == c["injected"], (cls, c)
         if cls in DETECTABLE:
             assert c["detected"] == c["injected"], (cls, c)
-            assert c["detect_ticks_max"] <= 1, (cls, c)
+            assert c["detect_ticks_max"] <= SLOW.get(cls, 1), (cls, c)
         elif cls in PARTLY and c["detected"]:
             assert c["detect_ticks_max"] <= 8, (cls, c)
         assert c["recover_ticks_max"] is not None and c["recover_ticks_max"] <= 8, (cls, c)
