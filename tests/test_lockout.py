@@ -4,6 +4,7 @@ and a second master on the same PLC (foreign_writer)."""
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 
 import pytest
@@ -248,3 +249,45 @@ async def test_the_lockout_survives_a_restart_of_the_daemon(rel_rig, tmp_path):
             assert not marker.exists()
         finally:
             port2.close()
+
+
+async def test_a_glitch_during_the_ramp_does_not_skip_the_rest_of_it(rel_rig):
+    async with rel_rig() as (rig, _, log):
+        await _ticks(rig, 5)
+        rig.core.faults.fuel = "nan"
+        await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
+        rig.core.faults.fuel = None
+        await _ticks(rig, 3)
+        assert rig.loop.request_resume().ok
+        ramp = await _ticks(rig, 8)
+        rig.core.faults.fuel_spike = 30.0  # one implausible sample: hold for a tick or two
+        glitch = await _ticks(rig, 6)
+        assert any(r["state"] == "hold" for r in glitch) and glitch[-1]["state"] == "normal"
+        rate = rig.cfg.fallback.resume_ramp_lpm_per_s * rig.cfg.loop.period_s
+        refs = [r["fuel_ref_lpm"] for r in ramp + glitch if r["state"] == "normal"]
+        assert all(b - a <= rate + 1e-9 for a, b in zip(refs, refs[1:], strict=False)), refs
+        assert refs[-1] < REL_FUEL_068 - 1.0  # still ramping, not back at the setpoint in one step
+
+
+async def test_set_resume_from_the_command_line(rel_rig, tmp_path, capsys):
+    from shsts_rt.cli import main
+
+    async with rel_rig() as (rig, _, log):
+        server = OperatorServer(rig.loop, tmp_path / "op.sock")
+        await server.start()
+        try:
+            await _ticks(rig, 3)
+            rc = await asyncio.to_thread(main, ["set", "resume", "--socket", str(server.path)])
+            assert rc == 2 and "nothing to resume" in capsys.readouterr().err
+            rig.core.faults.fuel = "nan"
+            await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
+            rig.core.faults.fuel = None
+            await _ticks(rig, 3)
+            rc = await asyncio.to_thread(main, ["set", "resume", "--socket", str(server.path)])
+            assert rc == 0 and capsys.readouterr().out.startswith("accepted")
+            (rec,) = await _ticks(rig, 1)
+            assert rec["state"] == "normal"
+            assert await asyncio.to_thread(main, ["set", "fuel", "--socket", str(server.path)]) == 2
+            assert "needs a value" in capsys.readouterr().err
+        finally:
+            await server.close()

@@ -794,14 +794,15 @@ class ControlLoop:
                 auto_recoveries=self.fb.auto_recoveries,
             )
             self.notifier.status(f"{d.state}: {d.reason}")
-        if d.changed and d.state != "normal":
-            self._ramp_ref = None
+        if d.changed and d.state in ("safe", "lockout"):
+            self._ramp_ref = None  # (a hold keeps the ramp: fuel held, then the ramp goes on from there)
         if d.changed and d.state == "safe":
             self._mark_lockout(f"{d.reason} (tick {self.k})")
         if d.ramp:
             self._mark_lockout(None)
         if d.changed and d.state == "normal" and meas is not None:
-            self._ramp_ref = max(0.0, meas.fuel_lpm) if d.ramp else None
+            if d.ramp:
+                self._ramp_ref = max(0.0, meas.fuel_lpm)
             assert self.cmd is not None
             self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
             self._reinit_pending = False
