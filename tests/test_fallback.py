@@ -157,3 +157,29 @@ def test_controller_failure_holds():
     assert d.state == "hold" and d.outputs == "hold"
     states = [fb.step(V["G"], 0.0).state for _ in range(2)]
     assert states == ["hold", "normal"]
+
+
+def test_check_config_validates_the_new_keys(tmp_path):
+    from shsts_rt.daemon.config import check_file
+
+    p = tmp_path / "bad.yaml"
+    p.write_text(
+        "fallback: {max_auto_recoveries: -1, window_s: 0, resume_ramp_lpm_per_s: 0, foreign_quiet_ticks: 0}\n"
+        "operator: {max_connections: 0, request_timeout_s: -1, max_fuel_rate_lpm_per_min: 0}\n"
+        "historian: {retention_days: -3, max_size_mb: -1}\n"
+    )
+    kind, lines = check_file(p)
+    text = "\n".join(lines)
+    for key in (
+        "fallback.max_auto_recoveries",
+        "fallback.window_s",
+        "fallback.resume_ramp_lpm_per_s",
+        "fallback.foreign_quiet_ticks",
+        "operator.max_connections",
+        "operator.request_timeout_s",
+        "operator.max_fuel_rate_lpm_per_min",
+        "historian.retention_days",
+        "historian.max_size_mb",
+    ):
+        assert key in text, (key, text)
+    assert kind == "daemon"
