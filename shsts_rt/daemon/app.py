@@ -2,9 +2,11 @@
 historian -> signals -> sd_notify) and run it; tear down in reverse order (AsyncExitStack).
 
 Signals: SIGTERM / SIGINT stop the loop after the current tick, write the safe commands once, send
-``STOPPING=1`` and exit 0 (bounded: well inside 2 s). SIGHUP re-reads ``setpoints.yaml``: a valid edit is
-applied like an operator ``set`` (same bounds, AFR and step limits); a bad one is refused, logged, kept
-as ``setpoints.yaml.rejected`` and the file is rewritten with the setpoints still in force.
+``STOPPING=1`` and exit 0 (bounded: well inside 2 s). SIGHUP re-reads the daemon configuration
+(:func:`reload_config`: validated; applied live where that is bumpless, the rest kept and named until a
+restart), then ``setpoints.yaml``: a valid edit is applied like an operator ``set`` (same bounds, AFR,
+step and rate limits); a bad one is refused, logged, kept as ``setpoints.yaml.rejected`` and the file is
+rewritten with the setpoints still in force.
 
 Exit codes (interfaces.md §3): 0 clean stop; 2 bad configuration or setpoints; 3 PLC unreachable at start
 when ``plc.wait_at_start`` is false; 1 anything else.
@@ -183,6 +185,8 @@ async def run_daemon(
         install_exception_handler(aloop, log)  # EMFILE on accept: logged once, no traceback
 
         def on_hup() -> None:
+            if cfg.source:
+                reload_config(loop, cfg.source, server)  # first: stricter limits apply to the setpoints
             reload_setpoints(loop, store)
 
         for sig, handler in (
@@ -276,6 +280,54 @@ def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
     if runtime:
         return Path(runtime.split(":")[0]) / SOCKET_NAME
     return state_dir / SOCKET_NAME
+
+
+# sections (or keys) that a running daemon cannot take over: they stay as started, named in the log
+RESTART_ONLY = ("plc", "loop", "quality", "control", "state_dir")
+RESTART_ONLY_KEYS = {"operator": ("socket", "socket_mode"), "historian": ("enabled", "file", "synchronous")}
+
+
+def reload_config(loop: ControlLoop, path: str | Path, server: OperatorServer | None = None) -> bool:
+    """SIGHUP: re-read the daemon configuration. Invalid: refused, the running one kept, the problems
+    logged. Valid: fallback, limits, the operator limits, historian retention / size cap and log are
+    applied at once (bumpless: nothing there moves an output); what cannot change while running (PLC
+    address, period, quality models, controllers, state dir, socket, historian file) is kept and named
+    in the log until a restart."""
+    import dataclasses
+
+    try:
+        new = load_daemon_config(path)
+    except ConfigError as exc:
+        loop.log.error("daemon configuration reload refused", file=str(path), reason="; ".join(exc.lines()))
+        return False
+    old = loop.cfg
+    kept = [name for name in RESTART_ONLY if getattr(new, name) != getattr(old, name)]
+    sections: dict[str, Any] = {}
+    for name in ("fallback", "limits", "operator", "historian", "log"):
+        sec_new, sec_old = getattr(new, name), getattr(old, name)
+        fixed = RESTART_ONLY_KEYS.get(name, ())
+        for key in fixed:
+            if getattr(sec_new, key) != getattr(sec_old, key):
+                kept.append(f"{name}.{key}")
+        sections[name] = dataclasses.replace(sec_new, **{k: getattr(sec_old, k) for k in fixed})
+    applied = [name for name, sec in sections.items() if sec != getattr(old, name)]
+    cfg = dataclasses.replace(old, **sections)
+    loop.cfg = cfg
+    loop.fb.cfg = cfg.fallback
+    if loop.historian is not None and cfg.historian.max_size_mb != old.historian.max_size_mb:
+        loop.historian.set_max_size_mb(cfg.historian.max_size_mb)
+    if server is not None:
+        server.max_connections = cfg.operator.max_connections
+        server.timeout_s = cfg.operator.request_timeout_s
+    if cfg.log != old.log:
+        logsetup.configure(cfg.log.format, cfg.log.level)
+    loop.log.info(
+        "daemon configuration reloaded",
+        file=str(path),
+        applied=",".join(applied) or "nothing changed",
+        kept_until_restart=",".join(kept) or "none",
+    )
+    return True
 
 
 def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
