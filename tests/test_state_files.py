@@ -200,3 +200,12 @@ async def test_sighup_in_a_read_only_state_dir_keeps_the_setpoints(tmp_path):
             assert reload_setpoints(rig.loop, rig.store) is False
         assert rig.loop.setpoints == before
         assert log.named("setpoints file not restored") and log.named("setpoints reload refused")
+
+
+async def test_an_unreadable_historian_at_start_exits_2_with_one_sentence(tmp_path, capfd):
+    state = tmp_path / "state"
+    state.mkdir()
+    (state / "historian.sqlite").write_bytes(b"this is not an SQLite database, just junk" * 100)
+    assert await _run(state) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "historian.sqlite" in err[0] and "Traceback" not in err[0], err

@@ -116,6 +116,18 @@ async def run_daemon(
     notifier = Notifier()
     aloop = asyncio.get_running_loop()
     async with contextlib.AsyncExitStack() as stack:
+        # the state files first: a bad historian is a configuration error (exit 2), before any connection
+        historian = None
+        if cfg.historian.enabled:
+            hist_path = state_dir / cfg.historian.file
+            try:
+                historian = Historian(
+                    hist_path, cfg.historian.synchronous, max_size_mb=cfg.historian.max_size_mb
+                )
+            except (sqlite3.Error, OSError) as exc:
+                print(f"shsts-rt run: historian {hist_path} cannot be opened ({exc})", file=sys.stderr)
+                return EXIT_CONFIG
+            stack.callback(historian.close)
         host, tcp_port = plc or (cfg.plc.host, cfg.plc.port)
         if emulator and port is None:
             from ..emulator.plc import PlcCore
@@ -144,17 +156,6 @@ async def run_daemon(
                     file=sys.stderr,
                 )
                 return EXIT_UNREACHABLE
-        historian = None
-        if cfg.historian.enabled:
-            hist_path = state_dir / cfg.historian.file
-            try:
-                historian = Historian(
-                    hist_path, cfg.historian.synchronous, max_size_mb=cfg.historian.max_size_mb
-                )
-            except (sqlite3.Error, OSError) as exc:
-                print(f"shsts-rt run: historian {hist_path} cannot be opened ({exc})", file=sys.stderr)
-                return EXIT_CONFIG
-            stack.callback(historian.close)
         on_tick = None if quiet else (lambda rec: print(tick_line(rec), flush=True))
         loop = ControlLoop(
             cfg,
