@@ -291,3 +291,23 @@ async def test_set_resume_from_the_command_line(rel_rig, tmp_path, capsys):
             assert "needs a value" in capsys.readouterr().err
         finally:
             await server.close()
+
+
+async def test_a_manual_fuel_voltage_is_not_reapplied_as_a_step_after_resume(rel_rig):
+    async with rel_rig() as (rig, _, log):
+        recs = await _ticks(rig, 5)
+        assert rig.loop.set_mode("fuel", "manual").ok  # manual at the present ~3.4 V
+        v = rig.loop.manual_v["fuel"]
+        assert v > 3.0
+        rig.core.faults.fuel = "nan"
+        await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
+        rig.core.faults.fuel = None
+        lock = await _ticks(rig, 3)
+        assert lock[-1]["state"] == "lockout" and all(r["fuel_cmd_v"] == 0.0 for r in lock)
+        assert rig.loop.request_resume().ok
+        after = await _ticks(rig, 3)
+        assert all(r["fuel_cmd_v"] == 0.0 for r in after)  # manual restarts from the pump's 0 V
+        assert rig.loop.manual_v["fuel"] == 0.0 and recs
+        assert rig.loop.set_mode("fuel", "manual", 1.5).ok  # the operator raises it, step-limited
+        (rec,) = await _ticks(rig, 1)
+        assert rec["fuel_cmd_v"] == pytest.approx(1.5)

@@ -803,6 +803,11 @@ class ControlLoop:
         if d.changed and d.state == "normal" and meas is not None:
             if d.ramp:
                 self._ramp_ref = max(0.0, meas.fuel_lpm)
+                if self.modes["fuel"] == "manual" and self.cmd is not None:
+                    # a manual fuel voltage set before (or during) the lockout is not re-applied as a
+                    # step: manual restarts from what the pump has (0 V); the operator raises it again
+                    self.manual_v["fuel"] = self.cmd[0]
+                    self.log.warning("manual fuel restarts from the safe command", voltage=self.cmd[0])
             assert self.cmd is not None
             self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
             self._reinit_pending = False
