@@ -77,6 +77,8 @@ def _install_pymodbus_filter() -> None:
     if PYMODBUS_FILTER not in pm_log.filters:
         pm_log.addFilter(PYMODBUS_FILTER)
     pm_log.setLevel(logging.ERROR)  # frame errors must reach the filter to be counted
+
+
 ALLOWED_FUNCTIONS = (3, 4, 16)
 _ANY_FC = -1  # key in the exception table: every function code
 _ALL = object()  # sentinel: set_exception called with one argument
