@@ -42,8 +42,19 @@ fallback:
   recover_ticks: 2         # good ticks in a row before resuming (bumpless, controller re-initialised)
   safe_fuel_cmd_v: 0.0     # = the PLC's own forced fallback (interfaces.md §1)
   safe_air_cmd_v: 0.0      # 0 V: the air valve holds its position
-  auto_recover: true       # leave the safe state by itself once the inputs are good again
+  # After the safe state fuel stays at 0 V (lockout) until `shsts-rt set resume` (a fuel cut is a flame-out;
+  # re-admitting fuel is a re-light decision). true: leave the safe state by itself once the inputs are
+  # good again, at most max_auto_recoveries per window_s, then lockout. Hold recovers by itself either way.
+  auto_recover: false
+  max_auto_recoveries: 3
+  window_s: 3600.0
   auto_reset_plc_watchdog: false   # a PLC watchdog trip is reset only by `shsts-rt set reset plc`
+                                   #   (that clears the PLC's latch; fuel still needs `set resume`)
+  resume_ramp_lpm_per_s: 0.2   # re-admission: the fuel reference rises from the measured flow at this rate,
+                               #   never above what the measured air burns at control.envelope.afr_min
+  readback_check: true     # read back the holding registers each tick: another writer -> foreign_writer,
+                           #   safe state, lockout (one FC3 per tick more)
+  foreign_quiet_ticks: 5   # resume refused until no foreign write was seen for this many ticks
 limits:
   fuel_slew_v_per_tick: 5.0
   air_slew_v_per_tick: 10.0
@@ -55,13 +66,22 @@ operator:
   fuel_range_lpm: [0.0, 15.0]
   air_range_kg_s: [0.0, 2.0]
   afr_max: 80.0            # leanest accepted setpoint pair / AFR target (rich side: control.envelope.afr_min)
-  max_fuel_step_lpm: 2.0   # per change
+  max_fuel_step_lpm: 2.0   # per change (a step of exactly the limit is accepted: rounding is tolerated)
   max_air_step_kg_s: 0.5
+  max_fuel_rate_lpm_per_min: 4.0   # and as a rate: the changes accepted over the last 60 s (loop time) add up
+  max_air_rate_kg_s_per_min: 1.0   #   to at most this (five quick `set`s cannot walk fuel 5 L/min up)
   max_manual_step_v: 2.0   # manual voltage against the present command
+  max_connections: 16      # operator connections at once; one more gets a one-line refusal and is closed
+  request_timeout_s: 5.0   # per request: reading it and writing the reply (a client that never reads is dropped)
 historian:
   enabled: true
   file: historian.sqlite   # in the state directory
   synchronous: NORMAL      # NORMAL survives a crash / SIGKILL; FULL also a power cut (fsync per tick)
+  retention_days: 30       # rows older than this are pruned (about 34 MB a day at 1 Hz); 0 = keep all
+  prune_interval_s: 3600   # pruning runs this often, in a thread on its own connection (never in the tick)
+  max_size_mb: 0           # a cap on the database size (reached: like a full disk); 0 = no cap
+  # a full disk (or the cap): one `historian` alarm, control goes on, rows queued (up to an hour) and the
+  # write retried with a back-off; on recovery the queue is written and the WAL checkpointed (TRUNCATE)
 log:
   format: auto             # auto: JSON lines under systemd, readable console otherwise
   level: info

@@ -27,6 +27,9 @@ ISSUE_KEYS = {
 # samples faster than the plausible rate) are seen in part; drift and offset inside the flowmeter span not
 # at all (see tests/test_faults_sensor.py, the xfail tests)
 PARTLY = {"stuck", "noise_burst"}
+# disk_full caps the database at its present page count: the rows first fill the free space left in its
+# last pages, so the first failed write (and the alarm) comes a few ticks after the injection
+SLOW = {"disk_full": 10}
 DETECTABLE = set(FAULT_CLASSES) - {"drift", "offset"} - PARTLY
 
 
@@ -51,6 +54,14 @@ def test_soak_passes_and_writes_the_contract(soak_run):
     assert res["write_violations"] == 0
     assert res["operator_violations"] == 0
     assert set(res["function_codes"]) <= {"3", "4", "16"}
+    # issue 12: with the default configuration fuel is never re-admitted by the daemon itself; every
+    # lockout ended with the (simulated) operator's resume
+    assert res["auto_recoveries"] == 0
+    assert res["trips"] >= 1 and res["lockouts"] >= 1
+    assert res["resumes"] == res["operator_resumes_sent"] >= res["lockouts"] - 1
+    # a full disk loses no record (queued and written on recovery); the flood was refused by the cap
+    assert res["historian_failures"] >= 1 and res["historian_dropped"] == 0
+    assert res["operator_connections_refused"] > 0
 
 
 def test_every_fault_class_injected_detected_and_recovered(soak_run):
@@ -62,7 +73,7 @@ def test_every_fault_class_injected_detected_and_recovered(soak_run):
         assert c["recovered"] == c["injected"], (cls, c)
         if cls in DETECTABLE:
             assert c["detected"] == c["injected"], (cls, c)
-            assert c["detect_ticks_max"] <= 1, (cls, c)
+            assert c["detect_ticks_max"] <= SLOW.get(cls, 1), (cls, c)
         elif cls in PARTLY and c["detected"]:
             assert c["detect_ticks_max"] <= 8, (cls, c)
         assert c["recover_ticks_max"] is not None and c["recover_ticks_max"] <= 8, (cls, c)

@@ -2,9 +2,11 @@
 historian -> signals -> sd_notify) and run it; tear down in reverse order (AsyncExitStack).
 
 Signals: SIGTERM / SIGINT stop the loop after the current tick, write the safe commands once, send
-``STOPPING=1`` and exit 0 (bounded: well inside 2 s). SIGHUP re-reads ``setpoints.yaml``: a valid edit is
-applied like an operator ``set`` (same bounds, AFR and step limits); a bad one is refused, logged, kept
-as ``setpoints.yaml.rejected`` and the file is rewritten with the setpoints still in force.
+``STOPPING=1`` and exit 0 (bounded: well inside 2 s). SIGHUP re-reads the daemon configuration
+(:func:`reload_config`: validated; applied live where that is bumpless, the rest kept and named until a
+restart), then ``setpoints.yaml``: a valid edit is applied like an operator ``set`` (same bounds, AFR,
+step and rate limits); a bad one is refused, logged, kept as ``setpoints.yaml.rejected`` and the file is
+rewritten with the setpoints still in force.
 
 Exit codes (interfaces.md §3): 0 clean stop; 2 bad configuration or setpoints; 3 PLC unreachable at start
 when ``plc.wait_at_start`` is false; 1 anything else.
@@ -18,6 +20,8 @@ import contextlib
 import gc
 import os
 import signal
+import sqlite3
+import stat
 import sys
 from pathlib import Path
 from typing import Any, Literal
@@ -40,7 +44,7 @@ from .config import (
 from .historian import Historian
 from .loop import ControlLoop
 from .notify import Notifier
-from .operator import OperatorServer, SetpointStore
+from .operator import OperatorServer, SetpointStore, install_exception_handler
 
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_UNREACHABLE = 0, 1, 2, 3
 
@@ -91,6 +95,10 @@ async def run_daemon(
     """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port)."""
     log = logsetup.get_logger()
     regmap = RegisterMap.from_file(cfg.plc_map_path())
+    bad_dir = prepare_state_dir(state_dir)
+    if bad_dir is not None:
+        print(f"shsts-rt run: {bad_dir}", file=sys.stderr)
+        return EXIT_CONFIG
     store = SetpointStore(state_dir / SETPOINTS_NAME, seed=DEFAULT_SETPOINTS)
     try:
         sp = store.load()
@@ -108,6 +116,18 @@ async def run_daemon(
     notifier = Notifier()
     aloop = asyncio.get_running_loop()
     async with contextlib.AsyncExitStack() as stack:
+        # the state files first: a bad historian is a configuration error (exit 2), before any connection
+        historian = None
+        if cfg.historian.enabled:
+            hist_path = state_dir / cfg.historian.file
+            try:
+                historian = Historian(
+                    hist_path, cfg.historian.synchronous, max_size_mb=cfg.historian.max_size_mb
+                )
+            except (sqlite3.Error, OSError) as exc:
+                print(f"shsts-rt run: historian {hist_path} cannot be opened ({exc})", file=sys.stderr)
+                return EXIT_CONFIG
+            stack.callback(historian.close)
         host, tcp_port = plc or (cfg.plc.host, cfg.plc.port)
         if emulator and port is None:
             from ..emulator.plc import PlcCore
@@ -136,10 +156,6 @@ async def run_daemon(
                     file=sys.stderr,
                 )
                 return EXIT_UNREACHABLE
-        historian = None
-        if cfg.historian.enabled:
-            historian = Historian(state_dir / cfg.historian.file, cfg.historian.synchronous)
-            stack.callback(historian.close)
         on_tick = None if quiet else (lambda rec: print(tick_line(rec), flush=True))
         loop = ControlLoop(
             cfg,
@@ -154,6 +170,7 @@ async def run_daemon(
             regmap=regmap,
             wall_period_s=wall_period_s,
             log=log,
+            lockout_path=state_dir / LOCKOUT_NAME,
         )
         if loop_out is not None:
             loop_out.append(loop)
@@ -165,8 +182,12 @@ async def run_daemon(
             print(f"shsts-rt run: operator socket {sock_path}: {exc}", file=sys.stderr)
             return EXIT_ERROR
         stack.push_async_callback(server.close)
+        stack.callback(aloop.set_exception_handler, aloop.get_exception_handler())
+        install_exception_handler(aloop, log)  # EMFILE on accept: logged once, no traceback
 
         def on_hup() -> None:
+            if cfg.source:
+                reload_config(loop, cfg.source, server)  # first: stricter limits apply to the setpoints
             reload_setpoints(loop, store)
 
         for sig, handler in (
@@ -192,12 +213,63 @@ async def run_daemon(
         # a generation-2 pass over it cost 11-25 ms of one tick (docs/timing.md); the tick itself makes
         # little cyclic garbage.
         gc.freeze()
+        pruner = None
+        if historian is not None and cfg.historian.retention_days > 0:
+            pruner = aloop.create_task(retention(historian, cfg.historian, log))
         try:
             await loop.run(ticks)
         finally:
+            if pruner is not None:
+                pruner.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await pruner
             await loop.shutdown()
             notifier.close()
     return EXIT_OK
+
+
+STATE_DIR_MODE = 0o750
+LOCKOUT_NAME = "lockout"  # present while fuel is cut by the daemon's safe state (survives a restart)
+
+
+async def retention(historian: Historian, section: Any, log: Any) -> None:
+    """Prune historian rows older than ``historian.retention_days``: at start, then every
+    ``prune_interval_s``; in a worker thread on its own connection, never inside a tick."""
+    import time
+
+    while True:
+        cutoff = time.time() - section.retention_days * 86400.0
+        try:
+            n = await asyncio.to_thread(historian.prune, cutoff)
+            if n:
+                log.info("historian pruned", rows=n, retention_days=section.retention_days)
+        except (sqlite3.Error, OSError) as exc:
+            log.warning("historian pruning failed", error=str(exc))
+        await asyncio.sleep(section.prune_interval_s)
+
+
+def prepare_state_dir(state_dir: Path) -> str | None:
+    """Create the state directory if missing, set it to 0750 whatever the umask, and prove it writable
+    (an exclusive probe file); one sentence naming the directory if it is not usable, else None."""
+    try:
+        state_dir.mkdir(parents=True, exist_ok=True, mode=STATE_DIR_MODE)
+    except OSError as exc:
+        return f"cannot create state directory {state_dir} ({exc.strerror or exc})"
+    if not state_dir.is_dir():
+        return f"state directory {state_dir} is not a directory"
+    try:
+        if stat.S_IMODE(state_dir.stat().st_mode) != STATE_DIR_MODE:
+            os.chmod(state_dir, STATE_DIR_MODE)
+    except OSError as exc:
+        return f"cannot set state directory {state_dir} to mode 0750 ({exc.strerror or exc})"
+    probe = state_dir / f".probe.{os.getpid()}.tmp"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return f"state directory {state_dir} is not writable ({exc.strerror or exc})"
+    return None
 
 
 def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
@@ -211,10 +283,61 @@ def socket_path(cfg: DaemonConfig, state_dir: Path) -> Path:
     return state_dir / SOCKET_NAME
 
 
-def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
-    """SIGHUP: apply an edited setpoints.yaml, or refuse it and keep (and rewrite) the old setpoints."""
+# sections (or keys) that a running daemon cannot take over: they stay as started, named in the log
+RESTART_ONLY = ("plc", "loop", "quality", "control", "state_dir")
+RESTART_ONLY_KEYS = {"operator": ("socket", "socket_mode"), "historian": ("enabled", "file", "synchronous")}
+
+
+def reload_config(loop: ControlLoop, path: str | Path, server: OperatorServer | None = None) -> bool:
+    """SIGHUP: re-read the daemon configuration. Invalid: refused, the running one kept, the problems
+    logged. Valid: fallback, limits, the operator limits, historian retention / size cap and log are
+    applied at once (bumpless: nothing there moves an output); what cannot change while running (PLC
+    address, period, quality models, controllers, state dir, socket, historian file) is kept and named
+    in the log until a restart."""
+    import dataclasses
+
     try:
-        text = store.path.read_text(encoding="utf-8")
+        new = load_daemon_config(path)
+    except ConfigError as exc:
+        loop.log.error("daemon configuration reload refused", file=str(path), reason="; ".join(exc.lines()))
+        return False
+    old = loop.cfg
+    kept = [name for name in RESTART_ONLY if getattr(new, name) != getattr(old, name)]
+    sections: dict[str, Any] = {}
+    for name in ("fallback", "limits", "operator", "historian", "log"):
+        sec_new, sec_old = getattr(new, name), getattr(old, name)
+        fixed = RESTART_ONLY_KEYS.get(name, ())
+        for key in fixed:
+            if getattr(sec_new, key) != getattr(sec_old, key):
+                kept.append(f"{name}.{key}")
+        sections[name] = dataclasses.replace(sec_new, **{k: getattr(sec_old, k) for k in fixed})
+    applied = [name for name, sec in sections.items() if sec != getattr(old, name)]
+    cfg = dataclasses.replace(old, **sections)
+    loop.cfg = cfg
+    loop.fb.cfg = cfg.fallback
+    if loop.historian is not None and cfg.historian.max_size_mb != old.historian.max_size_mb:
+        loop.historian.set_max_size_mb(cfg.historian.max_size_mb)
+    if server is not None:
+        server.max_connections = cfg.operator.max_connections
+        server.timeout_s = cfg.operator.request_timeout_s
+    if cfg.log != old.log:
+        logsetup.configure(cfg.log.format, cfg.log.level)
+    loop.log.info(
+        "daemon configuration reloaded",
+        file=str(path),
+        applied=",".join(applied) or "nothing changed",
+        kept_until_restart=",".join(kept) or "none",
+    )
+    return True
+
+
+def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
+    """SIGHUP: apply an edited setpoints.yaml, or refuse it and keep (and rewrite) the old setpoints.
+
+    Never raises: an unreadable, binary or invalid file, or a read-only state directory, leaves the
+    setpoints in force, logs why, and keeps the refused file as ``setpoints.yaml.rejected`` where it can."""
+    try:
+        text = store.path.read_bytes()
     except OSError as exc:
         loop.log.error("setpoints reload failed", file=str(store.path), error=str(exc))
         return False
@@ -230,9 +353,13 @@ def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
     except ConfigError as exc:
         ok, msg = False, "refused: " + "; ".join(exc.lines())
     if not ok:
-        kept = store.save_rejected(text)
-        store.save(loop.setpoints_file())
-        loop.log.error("setpoints reload refused", reason=msg, rejected_copy=str(kept))
+        kept: str | None = None
+        try:
+            kept = str(store.save_rejected(text))
+            store.save(loop.setpoints_file())
+        except OSError as exc:
+            loop.log.error("setpoints file not restored", file=str(store.path), error=str(exc))
+        loop.log.error("setpoints reload refused", reason=msg, rejected_copy=kept)
         return False
     loop.log.info("setpoints reloaded", file=str(store.path))
     return True
@@ -245,10 +372,9 @@ def run_cli(ns: argparse.Namespace) -> int:
         return exc.report()
     logsetup.configure(cfg.log.format, cfg.log.level)
     state_dir = Path(ns.state_dir) if ns.state_dir else cfg.state_path()
-    try:
-        state_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"shsts-rt run: cannot create state directory {state_dir}: {exc.strerror}", file=sys.stderr)
+    bad_dir = prepare_state_dir(state_dir)
+    if bad_dir is not None:
+        print(f"shsts-rt run: {bad_dir}", file=sys.stderr)
         return EXIT_CONFIG
     try:
         return asyncio.run(

@@ -109,8 +109,18 @@ class FallbackSection:
     recover_ticks: int = field(default=2, metadata=rng(ge=1))  # good ticks in a row before resuming
     safe_fuel_cmd_v: float = field(default=0.0, metadata=rng(ge=0, le=10))  # = the PLC's forced fallback
     safe_air_cmd_v: float = field(default=0.0, metadata=rng(ge=-10, le=10))  # 0 V: air valve holds
-    auto_recover: bool = True  # leave the safe state by itself once inputs are good again
+    # leave the safe state by itself once inputs are good again (opt-in): at most max_auto_recoveries per
+    # window_s, then lockout until `shsts-rt set resume` (daemon/fallback.py)
+    auto_recover: bool = False
     auto_reset_plc_watchdog: bool = False  # reset a PLC watchdog trip without an operator request
+    max_auto_recoveries: int = field(default=3, metadata=rng(ge=0))
+    window_s: float = field(default=3600.0, metadata=rng(gt=0))
+    # fuel re-admission after resume / auto-recovery: the fuel reference rises from the measured flow at
+    # this rate (never a step), never above what the measured air burns at control.envelope.afr_min
+    resume_ramp_lpm_per_s: float = field(default=0.2, metadata=rng(gt=0))
+    # second master: read back the holding registers each tick (one FC3 before the FC16) and compare
+    readback_check: bool = True
+    foreign_quiet_ticks: int = field(default=5, metadata=rng(ge=1))  # no foreign write this long: resume ok
 
 
 @dataclass(frozen=True)
@@ -134,7 +144,12 @@ class OperatorSection:
     afr_max: float = field(default=80.0, metadata=rng(gt=0))  # leanest accepted setpoint pair / target
     max_fuel_step_lpm: float = field(default=2.0, metadata=rng(gt=0))  # per change
     max_air_step_kg_s: float = field(default=0.5, metadata=rng(gt=0))
+    # and as a rate: the sum of the accepted changes over the last 60 s of loop time (k x period_s)
+    max_fuel_rate_lpm_per_min: float = field(default=4.0, metadata=rng(gt=0))
+    max_air_rate_kg_s_per_min: float = field(default=1.0, metadata=rng(gt=0))
     max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
+    max_connections: int = field(default=16, metadata=rng(ge=1, le=1024))  # more: a one-line refusal
+    request_timeout_s: float = field(default=5.0, metadata=rng(gt=0, le=300))  # read request / write reply
 
     def check(self) -> list[tuple[str, str]]:
         out = _range_problems("fuel_range_lpm", self.fuel_range_lpm)
@@ -149,6 +164,9 @@ class HistorianSection:
     enabled: bool = True
     file: str = HISTORIAN_NAME  # relative to the state directory
     synchronous: Literal["NORMAL", "FULL"] = "NORMAL"  # NORMAL: survives SIGKILL; FULL: also power loss
+    retention_days: float = field(default=30.0, metadata=rng(ge=0))  # older rows pruned; 0 = keep all
+    prune_interval_s: float = field(default=3600.0, metadata=rng(gt=0))  # pruning runs this often (thread)
+    max_size_mb: float = field(default=0.0, metadata=rng(ge=0))  # database size cap; 0 = none (disk)
 
 
 @dataclass(frozen=True)
@@ -223,11 +241,13 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
 def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
     """Rules across sections (their fields are already valid)."""
     out: list[tuple[str, str]] = []
-    if cfg.plc.timeout_s * 3 >= cfg.loop.period_s * cfg.loop.tick_budget:
+    n = 4 if cfg.fallback.readback_check else 3  # connect + FC4 (+ FC3 read-back) + FC16
+    if cfg.plc.timeout_s * n >= cfg.loop.period_s * cfg.loop.tick_budget:
+        what = "connect + read + read-back + write" if n == 4 else "connect + read + write"
         out.append(
             (
                 "plc.timeout_s",
-                f"connect + read + write (3 x {cfg.plc.timeout_s:g} s) must fit in the tick budget "
+                f"{what} ({n} x {cfg.plc.timeout_s:g} s) must fit in the tick budget "
                 f"({cfg.loop.tick_budget:g} x {cfg.loop.period_s:g} s)",
             )
         )

@@ -6,7 +6,8 @@ Requests (the daemon parses and validates everything; the CLI only forwards what
 * ``{"cmd": "status"}``
 * ``{"cmd": "set", "what": "fuel"|"air"|"afr", "value": "1.5", "unit": "L/min"}``
 * ``{"cmd": "set", "what": "mode", "value": "manual"|"auto", "unit": "fuel"|"air", "voltage": 2.1}``
-* ``{"cmd": "set", "what": "reset", "value": "plc"}`` (PLC watchdog reset / leave the daemon's safe state)
+* ``{"cmd": "set", "what": "reset", "value": "plc"}`` (PLC watchdog reset: clears the PLC's latch only)
+* ``{"cmd": "set", "what": "resume"}`` (re-admit fuel after the daemon's safe state / lockout; validated)
 
 Replies: ``{"ok": true|false, "message": "..."}`` (``status`` adds ``"status": {...}``). Every accepted
 change is logged and persisted atomically (temp file + fsync + rename + directory fsync) to
@@ -24,6 +25,7 @@ import contextlib
 import json
 import math
 import os
+import secrets
 import socket
 import sys
 from pathlib import Path
@@ -32,11 +34,13 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from .. import configutil
+from ..configutil import ConfigError, Problem
 from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, resolve_state_dir
 
 if TYPE_CHECKING:
     from .loop import ControlLoop
 
+FILE_MODE = 0o640  # setpoints and the historian: owner read/write, the operators' group read
 MASS_UNITS = {"kg/s": 1.0, "g/s": 1e-3, "kg/h": 1.0 / 3600.0, "kg/min": 1.0 / 60.0}
 FUEL_VOLUME_UNITS = {"l/min": 1.0, "l/h": 1.0 / 60.0, "lpm": 1.0}
 # the fields each request may carry; any other field is refused (naming it) and nothing is executed
@@ -71,7 +75,7 @@ def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float)
         if u == "" or u in MASS_UNITS:
             return v * MASS_UNITS.get(u, 1.0)
         raise ValueError(f"unknown air unit {unit!r} (kg/s, g/s, kg/h)")
-    raise ValueError(f"unknown setpoint {what!r} (fuel, air, afr, mode, reset)")
+    raise ValueError(f"unknown setpoint {what!r} (fuel, air, afr, mode, reset, resume)")
 
 
 # ==================================================================== persistence
@@ -83,15 +87,23 @@ class SetpointStore:
         self.seed = Path(seed) if seed is not None else None
 
     def load(self) -> SetpointsFile:
-        """The state file if present, else the seed; ConfigError (with key paths) if invalid."""
+        """The state file if present, else the seed; ConfigError (with key paths, or one sentence for a
+        file that is not text) if invalid."""
         src = self.path if self.path.exists() or self.seed is None else self.seed
+        try:
+            raw = src.read_bytes()
+        except OSError as exc:
+            raise ConfigError([Problem("", f"cannot read file ({exc.strerror or exc})")], str(src)) from None
+        bad = _not_text(raw)
+        if bad:
+            raise ConfigError([Problem("", bad)], str(src))
         return configutil.load(SetpointsFile, src)
 
     def save(self, sp: SetpointsFile) -> None:
         self._write(self.path, configutil.to_dict(sp))
 
-    def save_rejected(self, text: str) -> Path:
-        """Keep an operator's refused edit beside the file (nothing typed is lost)."""
+    def save_rejected(self, text: str | bytes) -> Path:
+        """Keep an operator's refused edit beside the file (nothing typed is lost), byte for byte."""
         p = self.path.with_name(self.path.name + ".rejected")
         self._write_text(p, text)
         return p
@@ -102,14 +114,37 @@ class SetpointStore:
         self._write_text(path, text)
 
     @staticmethod
-    def _write_text(path: Path, text: str) -> None:
+    def _write_text(path: Path, text: str | bytes) -> None:
+        """Atomic write: a fresh temp file in the same directory, created exclusively (O_EXCL) without
+        following a symlink (O_NOFOLLOW) and mode 0640 whatever the umask, fsync, rename, directory fsync.
+        A planted ``.<name>.*.tmp`` symlink is never written through; the rename replaces a symlink at
+        ``path`` itself rather than its target."""
+        data = text.encode("utf-8") if isinstance(text, str) else text
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+        for _ in range(16):
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+            try:
+                fd = os.open(tmp, flags, FILE_MODE)
+                break
+            except FileExistsError:
+                continue
+        else:  # pragma: no cover - 16 random names taken
+            raise FileExistsError(f"no free temporary file name beside {path}")
+        try:
+            try:
+                os.fchmod(fd, FILE_MODE)
+                view = memoryview(data)
+                while view:
+                    view = view[os.write(fd, view) :]
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
@@ -117,16 +152,42 @@ class SetpointStore:
             os.close(dfd)
 
 
+def _not_text(raw: bytes) -> str | None:
+    """One sentence if ``raw`` is not UTF-8 text (a binary or corrupted setpoints file), else None."""
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return f"is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}): not a setpoints file"
+    nul = raw.find(b"\0")
+    if nul >= 0:
+        return f"is binary data (a NUL byte at offset {nul}): not a setpoints file"
+    return None
+
+
 # ==================================================================== server (inside the daemon)
 class OperatorServer:
     """The daemon side: runs on the control loop's event loop, so requests and ticks never race."""
 
-    def __init__(self, loop: ControlLoop, path: str | Path, mode: int = 0o660) -> None:
+    def __init__(
+        self,
+        loop: ControlLoop,
+        path: str | Path,
+        mode: int = 0o660,
+        max_connections: int | None = None,
+        timeout_s: float | None = None,
+    ) -> None:
         self.loop = loop
         self.path = Path(path)
         self.mode = mode
+        op = getattr(getattr(loop, "cfg", None), "operator", None)
+        self.max_connections: int = max_connections or int(getattr(op, "max_connections", 16))
+        self.timeout_s: float = timeout_s or float(getattr(op, "request_timeout_s", 5.0))
         self._server: asyncio.AbstractServer | None = None
         self.requests = 0
+        self.active = 0  # connections being served now
+        self.refused = 0  # connections refused over the cap
+        self.timeouts = 0  # connections dropped on a read or write timeout
+        self._refusing = 0  # over-cap connections waiting for their refusal
 
     async def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -147,27 +208,73 @@ class OperatorServer:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._server.wait_closed(), 0.5)
             self._server = None
-        with contextlib.suppress(FileNotFoundError):
+        try:
             self.path.unlink()
+        except FileNotFoundError:
+            pass
+        except OSError as exc:  # a read-only directory, a path replaced: the stop must still succeed
+            self.loop.log.warning("operator socket not removed", socket=str(self.path), error=str(exc))
 
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.active >= self.max_connections:  # over the cap: a one-line refusal, then closed
+            await self._refuse(reader, writer)
+            return
+        self.active += 1
         try:
             while True:
                 try:
-                    line = await asyncio.wait_for(reader.readline(), 10.0)
-                except (TimeoutError, ValueError, ConnectionError):
+                    line = await asyncio.wait_for(reader.readline(), self.timeout_s)
+                except TimeoutError:
+                    self.timeouts += 1
+                    break
+                except (ValueError, ConnectionError):
                     break
                 if not line:
                     break
                 reply = self.handle_line(line)
                 writer.write((json.dumps(reply, default=_json_default) + "\n").encode())
-                await writer.drain()
+                try:  # a client that never reads cannot hold the connection (or the reply) for good
+                    await asyncio.wait_for(writer.drain(), self.timeout_s)
+                except TimeoutError:
+                    self.timeouts += 1
+                    break
         except ConnectionError:
             pass
         finally:
-            writer.close()
+            self.active -= 1
+            if writer.transport.get_write_buffer_size():
+                writer.transport.abort()  # an unread reply is dropped, not kept in memory
+            else:
+                writer.close()
             with contextlib.suppress(Exception):
-                await writer.wait_closed()
+                await asyncio.wait_for(writer.wait_closed(), 0.1)
+
+    async def _refuse(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """Over the cap. The client's request is read first (briefly), so the refusal reaches it instead of
+        a reset; beyond 4 x the cap of such connections at once they are dropped at once (a flood)."""
+        self.refused += 1
+        if self.refused == 1 or self.refused % 1000 == 0:
+            self.loop.log.warning(
+                "operator connection refused", limit=self.max_connections, refused_total=self.refused
+            )
+        if self._refusing >= 4 * self.max_connections:
+            writer.transport.abort()
+            return
+        self._refusing += 1
+        try:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(reader.readline(), min(0.2, self.timeout_s))
+            msg = {
+                "ok": False,
+                "message": f"refused: {self.max_connections} operator connections are already open, "
+                "try again later",
+            }
+            with contextlib.suppress(Exception):
+                writer.write((json.dumps(msg) + "\n").encode())
+                await asyncio.wait_for(writer.drain(), min(0.2, self.timeout_s))
+        finally:
+            self._refusing -= 1
+            writer.close()
 
     def handle_line(self, line: bytes) -> dict[str, Any]:
         self.requests += 1
@@ -216,6 +323,10 @@ class OperatorServer:
             reply = self.loop.set_mode(channel, str(value).lower(), voltage)
         elif what == "reset":
             reply = self.loop.request_reset()
+        elif what == "resume":
+            if value not in (None, ""):
+                return {"ok": False, "message": f"refused: `set resume` takes no value, got {value!r}"}
+            reply = self.loop.request_resume()
         else:
             _, density = _density(self.loop)
             try:
@@ -230,6 +341,33 @@ class OperatorServer:
             else:
                 reply = self.loop.set_setpoints(afr=v)
         return reply.as_dict()
+
+
+ACCEPT_OUT_OF_RESOURCES = "socket.accept() out of system resource"
+
+
+def install_exception_handler(aloop: asyncio.AbstractEventLoop, log: Any, quiet_s: float = 60.0) -> None:
+    """Out of file descriptors (EMFILE/ENFILE) on accept: asyncio stops accepting and retries after a
+    back-off by itself; its default handler would print a traceback each time. Log it once, then at most
+    once per ``quiet_s`` with the count, without a traceback; everything else goes to the default."""
+    state = {"last": -math.inf, "count": 0}
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        exc = context.get("exception")
+        if context.get("message") == ACCEPT_OUT_OF_RESOURCES and isinstance(exc, OSError):
+            state["count"] += 1
+            now = loop.time()
+            if now - state["last"] >= quiet_s:
+                state["last"] = now
+                log.error(
+                    "operator socket out of file descriptors: not accepting for a while",
+                    error=exc.strerror or str(exc),
+                    times=state["count"],
+                )
+            return
+        loop.default_exception_handler(context)
+
+    aloop.set_exception_handler(handler)
 
 
 def _density(loop: ControlLoop) -> tuple[float, float]:
@@ -309,6 +447,9 @@ def _send(ns: argparse.Namespace, req: dict[str, Any]) -> dict[str, Any] | None:
 def set_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt set fuel 1.5 L/min`` / ``air 1.0 kg/s`` / ``afr 14.7`` / ``mode manual fuel --voltage 2``
     / ``mode auto fuel`` / ``reset plc``. 0 accepted, 2 refused (reason on stderr), 1 no daemon."""
+    if ns.value is None and str(ns.what).lower() != "resume":
+        print(f"shsts-rt set: {ns.what!r} needs a value (e.g. `set fuel 1.5 L/min`)", file=sys.stderr)
+        return 2
     req: dict[str, Any] = {"cmd": "set", "what": ns.what, "value": ns.value, "unit": ns.unit}
     if ns.voltage is not None:
         req["voltage"] = ns.voltage
