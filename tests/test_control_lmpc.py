@@ -13,9 +13,11 @@ import pytest
 from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
 from shsts_rt.control import metrics as M
 from shsts_rt.control import report as R
+from shsts_rt.control.config import identified
 from shsts_rt.control.sim import simulate
 
-CFG = ControlConfig()
+# the paper's cases with the identified model, as for NSMPC (tests/test_control_closed_loop.py)
+CFG = identified(ControlConfig())
 
 
 def _cfg(**lmpc: object) -> ControlConfig:
@@ -65,7 +67,7 @@ def test_fig6_matched_step_moves_both_flows_together_and_never_rich():
 def test_the_ratio_cost_is_what_holds_the_ratio():
     with_cost = R.matched_step(CFG, "lmpc")["lean_peak_pct"]
     without = R.matched_step(_cfg(q_ratio=0.0), "lmpc")["lean_peak_pct"]
-    assert without > 2.5 * with_cost
+    assert without > 1.8 * with_cost  # identified model: 3.3 % against 6.8 % (default model: 6.5 / 17.3 %)
 
 
 def test_fig7_air_upset_the_fuel_follows_on_the_causality_floor():
