@@ -4,7 +4,7 @@ plc:
   host: 127.0.0.1
   port: 5020
   timeout_s: 0.15          # bounds every Modbus request and connect attempt (3 x 0.15 s < 0.8 x period)
-  map: ""                  # register map; "" = config/plc.yaml (relative paths: relative to this file)
+  map: ""                  # register map; "" = the packaged plc.yaml (relative paths: relative to this file)
   wait_at_start: true      # false: exit 3 if the PLC is unreachable after start_attempts periods
   start_attempts: 5
 loop:
@@ -62,6 +62,7 @@ operator:
   max_fuel_step_lpm: 2.0   # per change
   max_air_step_kg_s: 0.5
   max_manual_step_v: 2.0   # manual voltage against the present command
+  setpoints_seed: ""       # first-start setpoints (no <state dir>/setpoints.yaml yet); "" = the packaged one
 historian:
   enabled: true
   file: historian.sqlite   # in the state directory
@@ -69,5 +70,7 @@ historian:
 log:
   format: auto             # auto: JSON lines under systemd, readable console otherwise
   level: info
+emulator:
+  plant: ""                # `run --emulator` only: plant model; "" = the packaged plant.yaml
 state_dir: ""              # "" = $STATE_DIRECTORY (systemd StateDirectory=), else ./state
 control: {}                # the controllers (shsts_rt/control/config.py, docs/control.md); {} = defaults

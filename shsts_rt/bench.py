@@ -625,7 +625,9 @@ async def measure_hil(ticks: int) -> dict[str, float]:
     from .hil import runner
     from .hil.scenario import load_scenario
 
-    path = REPO / "hil" / "scenarios" / SPEED_SCENARIO
+    from .paths import scenario_dir
+
+    path = scenario_dir() / SPEED_SCENARIO
     try:
         base = load_scenario(path)
     except (ConfigError, OSError) as exc:

@@ -17,8 +17,9 @@ from typing import Literal
 
 from . import configutil
 from .configutil import rng
+from .paths import PLC_MAP_NAME, default_file
 
-DEFAULT_PLC_MAP = Path(__file__).resolve().parent.parent / "config" / "plc.yaml"
+DEFAULT_PLC_MAP = default_file(PLC_MAP_NAME)  # the packaged config/plc.yaml
 
 INPUT_NAMES = ("fuel_flow", "air_flow", "plc_status", "heartbeat_echo", "plc_cycle")
 HOLDING_NAMES = ("fuel_cmd", "air_cmd", "heartbeat", "command_word")

@@ -29,7 +29,6 @@ from ..io.port import PlcPort
 from ..registers import RegisterMap
 from . import logsetup
 from .config import (
-    DEFAULT_SETPOINTS,
     SETPOINTS_NAME,
     SOCKET_NAME,
     DaemonConfig,
@@ -91,7 +90,7 @@ async def run_daemon(
     """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port)."""
     log = logsetup.get_logger()
     regmap = RegisterMap.from_file(cfg.plc_map_path())
-    store = SetpointStore(state_dir / SETPOINTS_NAME, seed=DEFAULT_SETPOINTS)
+    store = SetpointStore(state_dir / SETPOINTS_NAME, seed=cfg.setpoints_seed_path())
     try:
         sp = store.load()
     except ConfigError as exc:
@@ -115,7 +114,11 @@ async def run_daemon(
             from ..plant import Plant, load_plant_config
 
             mode: Literal["lockstep", "realtime"] = "lockstep" if wall_period_s is not None else "realtime"
-            core = PlcCore(Plant(load_plant_config(), seed=0), regmap, mode=mode, period_s=cfg.loop.period_s)
+            try:
+                plant_cfg = load_plant_config(cfg.plant_path())
+            except ConfigError as exc:
+                return exc.report()
+            core = PlcCore(Plant(plant_cfg, seed=0), regmap, mode=mode, period_s=cfg.loop.period_s)
             emu = await stack.enter_async_context(Emulator(core, host="127.0.0.1", port=0))
             host, tcp_port = "127.0.0.1", emu.port
             log.info("emulator started", mode=mode, host=host, port=tcp_port)
@@ -182,6 +185,7 @@ async def run_daemon(
             plc=f"{host}:{tcp_port}",
             state_dir=str(state_dir),
             socket=str(sock_path),
+            config=cfg.source or "built-in defaults",
             controller=getattr(controller, "name", "?"),
             setpoints={"fuel_lpm": sp.fuel_lpm, "air_kg_s": sp.air_kg_s, "afr": sp.afr},
         )
@@ -238,9 +242,27 @@ def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
     return True
 
 
-def run_cli(ns: argparse.Namespace) -> int:
+def tick_lines_wanted(ns: argparse.Namespace) -> bool:
+    """The per-tick console line: ``--tick-lines`` / ``--quiet`` decide; by default only on a terminal and
+    never under systemd (the journal carries the JSON log lines only)."""
+    if getattr(ns, "quiet", False):
+        return False
+    choice = getattr(ns, "tick_lines", None)
+    if choice is not None:
+        return bool(choice)
     try:
-        cfg = load_daemon_config(ns.config)
+        tty = sys.stdout.isatty()
+    except (ValueError, OSError):
+        tty = False
+    return tty and not logsetup.under_systemd()
+
+
+def run_cli(ns: argparse.Namespace) -> int:
+    from ..paths import find_config
+
+    config_path, _how = find_config(ns.config)
+    try:
+        cfg = load_daemon_config(config_path)
     except ConfigError as exc:
         return exc.report()
     logsetup.configure(cfg.log.format, cfg.log.level)
@@ -259,7 +281,7 @@ def run_cli(ns: argparse.Namespace) -> int:
                 emulator=ns.emulator,
                 ticks=ns.ticks,
                 wall_period_s=ns.wall_period,
-                quiet=ns.quiet,
+                quiet=not tick_lines_wanted(ns),
             )
         )
     except KeyboardInterrupt:

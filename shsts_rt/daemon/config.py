@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from .. import configutil
+from .. import configutil, paths
 from ..configutil import ConfigError, Problem, rng
 
 try:  # the controllers' own configuration section (issue: controllers)
@@ -26,9 +26,8 @@ try:  # the controllers' own configuration section (issue: controllers)
 except ImportError:  # pragma: no cover - only while shsts_rt.control.config has not landed
     ControlConfig = dict  # type: ignore[misc,assignment]
 
-REPO = Path(__file__).resolve().parent.parent.parent
-DEFAULT_CONFIG = REPO / "config" / "shsts-rt.yaml"
-DEFAULT_SETPOINTS = REPO / "config" / "setpoints.yaml"
+DEFAULT_CONFIG = paths.default_file(paths.CONFIG_NAME)  # the packaged config/shsts-rt.yaml
+DEFAULT_SETPOINTS = paths.default_file(paths.SETPOINTS_SEED_NAME)
 SOCKET_NAME = "shsts-rt.sock"
 SETPOINTS_NAME = "setpoints.yaml"
 HISTORIAN_NAME = "historian.sqlite"
@@ -43,7 +42,7 @@ class PlcSection:
     host: str = "127.0.0.1"
     port: int = field(default=5020, metadata=rng(gt=0, lt=65536))
     timeout_s: float = field(default=0.15, metadata=rng(gt=0, le=5))  # bounds every request and connect
-    map: str = ""  # register map file; "" = config/plc.yaml; relative paths are relative to this file
+    map: str = ""  # register map file; "" = the packaged plc.yaml; relative paths: relative to this file
     wait_at_start: bool = True  # False: exit 3 if the PLC is unreachable at start
     start_attempts: int = field(default=5, metadata=rng(ge=1))  # attempts (one per period) when not waiting
 
@@ -132,6 +131,8 @@ class OperatorSection:
     max_fuel_step_lpm: float = field(default=2.0, metadata=rng(gt=0))  # per change
     max_air_step_kg_s: float = field(default=0.5, metadata=rng(gt=0))
     max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
+    # first-start setpoints (before <state_dir>/setpoints.yaml exists); "" = the packaged setpoints.yaml
+    setpoints_seed: str = ""
 
     def check(self) -> list[tuple[str, str]]:
         out = _range_problems("fuel_range_lpm", self.fuel_range_lpm)
@@ -139,6 +140,13 @@ class OperatorSection:
         if self.socket_mode & 0o007:
             out.append(("socket_mode", f"must give no access to others (got {oct(self.socket_mode)})"))
         return out
+
+
+@dataclass(frozen=True)
+class EmulatorSection:
+    """``run --emulator`` only: the in-process plant emulator."""
+
+    plant: str = ""  # plant model file; "" = the packaged plant.yaml; relative paths: relative to this file
 
 
 @dataclass(frozen=True)
@@ -165,6 +173,7 @@ class DaemonConfig:
     historian: HistorianSection = field(default_factory=HistorianSection)
     log: LogSection = field(default_factory=LogSection)
     control: ControlConfig = field(default_factory=ControlConfig)
+    emulator: EmulatorSection = field(default_factory=EmulatorSection)
     state_dir: str = ""  # "" = $STATE_DIRECTORY, else ./state
     # the file this came from: set by the loader, never a key of the file itself
     source: str = field(default="", compare=False, metadata={"internal": True})
@@ -173,12 +182,13 @@ class DaemonConfig:
         return resolve_state_dir(self.state_dir or None)
 
     def plc_map_path(self) -> Path:
-        if not self.plc.map:
-            return REPO / "config" / "plc.yaml"
-        p = Path(self.plc.map)
-        if not p.is_absolute() and self.source:
-            p = Path(self.source).resolve().parent / p
-        return p
+        return paths.relative_to_config(self.plc.map, self.source, paths.PLC_MAP_NAME)
+
+    def setpoints_seed_path(self) -> Path:
+        return paths.relative_to_config(self.operator.setpoints_seed, self.source, paths.SETPOINTS_SEED_NAME)
+
+    def plant_path(self) -> Path:
+        return paths.relative_to_config(self.emulator.plant, self.source, paths.PLANT_NAME)
 
 
 def resolve_state_dir(explicit: str | None = None) -> Path:
@@ -203,7 +213,8 @@ class SetpointsFile:
 
 
 def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
-    """Load and validate the daemon configuration (default ``config/shsts-rt.yaml``)."""
+    """Load and validate the daemon configuration (default: the packaged ``shsts-rt.yaml``; the daemon's
+    search order is :func:`shsts_rt.paths.find_config`)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
     data = configutil.load_yaml(p)
     data = {} if data is None else data
@@ -236,8 +247,13 @@ def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
     period = getattr(cfg.control, "period_s", cfg.loop.period_s)
     if abs(period - cfg.loop.period_s) > 1e-9:
         out.append(("control.period_s", f"must equal loop.period_s ({cfg.loop.period_s:g})"))
-    if not cfg.plc_map_path().exists():
-        out.append(("plc.map", f"file not found: {cfg.plc_map_path()}"))
+    for key, p in (
+        ("plc.map", cfg.plc_map_path()),
+        ("operator.setpoints_seed", cfg.setpoints_seed_path()),
+        ("emulator.plant", cfg.plant_path()),
+    ):
+        if not p.is_file():
+            out.append((key, f"file not found: {p}"))
     return out
 
 
@@ -320,12 +336,18 @@ def check_file(path: str | Path) -> tuple[str, list[str]]:
 
 
 def check_config_cli(ns: argparse.Namespace) -> int:
-    """``shsts-rt check-config FILE``: 0 valid, 2 with every problem listed on stderr."""
-    kind, lines = check_file(ns.file)
+    """``shsts-rt check-config [FILE]``: 0 valid, 2 with every problem listed on stderr. Without FILE: the
+    daemon configuration ``run`` would use (paths.find_config)."""
+    name = ns.file
+    if name is None:
+        path, how = paths.find_config(None)
+        name = str(path)
+        print(f"checking {name} ({how})")
+    kind, lines = check_file(name)
     if lines:
         for line in lines:
             print(line, file=sys.stderr)
-        print(f"{ns.file}: {len(lines)} problem(s) in this {kind} file", file=sys.stderr)
+        print(f"{name}: {len(lines)} problem(s) in this {kind} file", file=sys.stderr)
         return 2
-    print(f"{ns.file}: valid {kind} configuration")
+    print(f"{name}: valid {kind} configuration")
     return 0

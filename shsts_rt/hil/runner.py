@@ -416,8 +416,13 @@ def _progress_printer(name: str) -> Progress:
 
 def run_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt hil run SCENARIO --out DIR [--controller NAME] [--inprocess] [--no-plots]``."""
+    from ..paths import resolve_scenario
+
     try:
-        sc = load_scenario(ns.scenario)
+        sc = load_scenario(resolve_scenario(ns.scenario))
+    except FileNotFoundError as exc:
+        print(f"shsts-rt hil run: {exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         return exc.report()
     if ns.controller is not None:

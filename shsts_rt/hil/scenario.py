@@ -50,9 +50,10 @@ from typing import Any, Literal
 
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
+from ..paths import scenario_dir
 from ..plant.config import Disturbance
 
-DEFAULT_SCENARIO_DIR = Path(__file__).resolve().parent.parent.parent / "hil" / "scenarios"
+DEFAULT_SCENARIO_DIR = scenario_dir()  # the packaged hil/scenarios
 
 CHANNELS = ("fuel", "air")
 
