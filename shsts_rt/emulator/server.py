@@ -258,13 +258,14 @@ async def _serve(core: PlcCore, host: str, port: int) -> int:
     except (OSError, RuntimeError) as exc:
         print(f"shsts-rt emulator: cannot listen on {host}:{port} ({exc})", file=sys.stderr)
         return 1
-    print(f"listening on {host}:{emu.port}", flush=True)
-    print(f"mode {core.mode}, unit id {core.regmap.unit_id}; Ctrl-C to stop", file=sys.stderr, flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop.set)
+    # only now: a SIGTERM right after "listening" must already be a clean stop
+    print(f"listening on {host}:{emu.port}", flush=True)
+    print(f"mode {core.mode}, unit id {core.regmap.unit_id}; Ctrl-C to stop", file=sys.stderr, flush=True)
     try:
         await stop.wait()
     finally:
