@@ -118,7 +118,8 @@ async def test_status_and_manual_mode_through_the_cli(tmp_path, capsys):
             capsys.readouterr()
             assert await shell("status", "--socket", str(sock)) == 0
             out = capsys.readouterr().out
-            assert "state normal" in out and "mode manual" in out
+            fuel_row = next(line for line in out.splitlines() if line.startswith("fuel "))
+            assert "state normal" in out and "manual" in fuel_row
             assert await shell("set", "mode", "auto", "fuel", "--socket", str(sock)) == 0
             recs = await r.run(1)
             assert recs[-1]["mode_fuel"] == "auto"

@@ -136,6 +136,7 @@ async def _start_daemon(tmp_path: Path, port: int, *extra: str) -> tuple[asyncio
         "0.05",
         "--state-dir",
         str(state),
+        "--tick-lines",
         *extra,
         stdout=asyncio.subprocess.PIPE,
         stderr=errlog,
@@ -242,7 +243,7 @@ def test_run_emulator_status_set_sighup_and_restart_with_default_paths(tmp_path)
     """The README's first command: `shsts-rt run --emulator` shows a line per tick; `status` and `set`
     (no flags, same working directory) find the daemon's socket in ./state; a change is persisted, an
     edit + SIGHUP is applied, and a restarted daemon resumes the last setpoints."""
-    argv = [sys.executable, "-m", "shsts_rt", "run", "--emulator", "--wall-period", "0.1"]
+    argv = [sys.executable, "-m", "shsts_rt", "run", "--emulator", "--wall-period", "0.1", "--tick-lines"]
     proc = subprocess.Popen(
         argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=_env(), cwd=tmp_path, text=True
     )
@@ -251,7 +252,7 @@ def test_run_emulator_status_set_sighup_and_restart_with_default_paths(tmp_path)
         assert "fuel" in first and "air" in first and "L/min" in first and "kg/s" in first
         st = _cli(tmp_path, "status")
         assert st.returncode == 0, st.stderr
-        assert "state normal" in st.stdout and "fuel  sp 5.2308 L/min" in st.stdout
+        assert "state normal" in st.stdout and "fuel    5.2308 L/min" in st.stdout
         assert (tmp_path / "state" / "shsts-rt.sock").exists()
         res = _cli(tmp_path, "set", "fuel", "5.0", "L/min")
         assert res.returncode == 0 and "accepted" in res.stdout, res.stderr
@@ -267,7 +268,7 @@ def test_run_emulator_status_set_sighup_and_restart_with_default_paths(tmp_path)
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=20)
     assert rc == 0
-    again = _cli(tmp_path, "run", "--emulator", "--wall-period", "0.02", "--ticks", "2")
+    again = _cli(tmp_path, "run", "--emulator", "--wall-period", "0.02", "--ticks", "2", "--tick-lines")
     assert again.returncode == 0, again.stderr
     assert "/4.8000 L/min" in again.stdout.splitlines()[0]
 
@@ -286,6 +287,7 @@ def test_run_ticks_stops_cleanly_and_export_writes_csv(tmp_path):
             "0.02",
             "--state-dir",
             str(tmp_path),
+            "--tick-lines",
         ],
         capture_output=True,
         text=True,

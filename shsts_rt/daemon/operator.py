@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from .. import configutil
-from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, resolve_state_dir
+from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, afr_of, resolve_state_dir
 
 if TYPE_CHECKING:
     from .loop import ControlLoop
@@ -201,7 +201,7 @@ class OperatorServer:
                     f"request (allowed: {', '.join(sorted(allowed))})",
                 }
         if cmd == "status":
-            return {"ok": True, "message": "status", "status": self.loop.status()}
+            return {"ok": True, "message": "status", "status": operator_view(self.loop)}
         if cmd != "set":
             return {"ok": False, "message": f"refused: unknown command {cmd!r} (status, set)"}
         what = str(req.get("what", "")).lower()
@@ -229,7 +229,85 @@ class OperatorServer:
                 reply = self.loop.set_setpoints(air_kg_s=v)
             else:
                 reply = self.loop.set_setpoints(afr=v)
-        return reply.as_dict()
+        return with_forced_note(reply.as_dict(), operator_view(self.loop))
+
+
+# ==================================================================== what the operator sees
+# the coordinator holds the AFR target only while the setpoint pair is within this of it (control/nsmpc.py)
+COORDINATION_TOLERANCE = 0.10
+
+
+def forced_outputs(st: dict[str, Any], auto_recover: bool = True) -> tuple[str, str] | None:
+    """(what forces the outputs, what clears it) when the outputs do not follow the setpoints, else None."""
+    state, alarms = st.get("state"), st.get("alarms") or {}
+    if "plc_watchdog_tripped" in alarms:
+        return "the PLC watchdog tripped: the PLC forces fuel 0 V and air 0 V", "`shsts-rt set reset plc`"
+    if "plc_local" in alarms:
+        return "the PLC is in local/manual and ignores remote writes", "the PLC is switched back to remote"
+    if state == "lockout":
+        return "the daemon is in lockout: fuel 0 V", "`shsts-rt set resume`"
+    if state == "safe":
+        clears = (
+            "the inputs are good again (automatic), or `shsts-rt set reset plc`"
+            if auto_recover
+            else "`shsts-rt set reset plc`"
+        )
+        return "the daemon is in its safe state: fuel 0 V, air 0 V", clears
+    if state == "hold":
+        return "outputs held at their last values (bad input or link)", "the inputs are good again"
+    if not st.get("link"):
+        return "no link to the PLC: nothing is written", "the PLC answers again"
+    return None
+
+
+def operator_view(loop: ControlLoop) -> dict[str, Any]:
+    """``loop.status()`` plus what the operator needs to read it: measured AFR, the setpoint pair's own
+    AFR, whether the AFR target is acted on, and what forces the outputs (``forced``)."""
+    st = dict(loop.status())
+    afr_min, density = _density(loop)
+    sp, m = st.get("setpoints") or {}, st.get("measurements") or {}
+
+    def ratio(fuel: Any, air: Any) -> float | None:
+        try:
+            r = afr_of(float(fuel), float(air), density)
+        except (TypeError, ValueError):
+            return None
+        return r if math.isfinite(r) else None
+
+    pair = ratio(sp.get("fuel_lpm"), sp.get("air_kg_s"))
+    target = sp.get("afr")
+    ratio_mode = getattr(loop.controller, "mode", None) == "ratio"
+    if ratio_mode:
+        acts = "air setpoint = fuel setpoint x AFR target (controller in ratio mode)"
+    elif pair is not None and target and abs(pair / float(target) - 1.0) <= COORDINATION_TOLERANCE:
+        acts = "the coordinator holds the measured ratio at the target"
+    else:
+        acts = (
+            f"not applied: the fuel/air setpoints give AFR {_f(pair, '.1f')}, more than "
+            f"{COORDINATION_TOLERANCE:.0%} from the target, and set the ratio themselves"
+        )
+    st["afr"] = {
+        "measured": ratio(m.get("fuel_lpm"), m.get("air_kg_s")),
+        "setpoints": pair,
+        "target": target,
+        "minimum": afr_min,
+        "target_acts": acts,
+    }
+    forced = forced_outputs(st, bool(getattr(loop.cfg.fallback, "auto_recover", True)))
+    st["forced"] = None if forced is None else {"reason": forced[0], "clears": forced[1]}
+    return st
+
+
+def with_forced_note(reply: dict[str, Any], st: dict[str, Any]) -> dict[str, Any]:
+    """An accepted setpoint while the outputs are forced says so: it takes effect only later."""
+    forced = st.get("forced")
+    msg = str(reply.get("message", ""))
+    if reply.get("ok") and forced and msg.startswith("accepted"):
+        held = st.get("state") == "hold" or not st.get("link")
+        stay = "outputs stay as they are" if held else "outputs stay at 0 V"
+        reply = dict(reply)
+        reply["message"] = f"{msg}, but {stay} until {forced['clears']} ({forced['reason']})"
+    return reply
 
 
 def _density(loop: ControlLoop) -> tuple[float, float]:
@@ -306,9 +384,52 @@ def _send(ns: argparse.Namespace, req: dict[str, Any]) -> dict[str, Any] | None:
     return None
 
 
+SETPOINT_UNITS = {"fuel": "L/min, L/h, kg/s, g/s, kg/h, kg/min", "air": "kg/s, g/s, kg/h, kg/min"}
+SET_WHATS = ("fuel", "air", "afr", "mode", "reset")
+
+
+def _client_check(ns: argparse.Namespace) -> str | None:
+    """What the CLI can tell before asking the daemon (one sentence), or None."""
+    what = str(ns.what).lower()
+    if what in ("fuel", "air"):
+        if ns.value is None:
+            return f"`set {what}` needs a value and a unit, e.g. `shsts-rt set {what} 1.5 {_example(what)}`"
+        try:
+            float(ns.value)
+        except ValueError:
+            return f"{what} value {ns.value!r} is not a number"
+        if ns.unit is None:
+            return (
+                f"a {what} setpoint needs a unit: {SETPOINT_UNITS[what]} (e.g. `{ns.value} {_example(what)}`)"
+            )
+    elif what == "afr":
+        if ns.value is None:
+            return "`set afr` needs a value, e.g. `shsts-rt set afr 14.7`"
+    elif what == "mode":
+        if ns.value is None or ns.unit is None:
+            return (
+                "`set mode` needs a mode and a channel: `shsts-rt set mode auto|manual fuel|air` "
+                "(manual: --voltage V)"
+            )
+    elif what == "reset":
+        if ns.value is None:
+            return "`set reset` needs what to reset: `shsts-rt set reset plc`"
+    elif what not in SET_WHATS and what != "resume":
+        return f"unknown setting {ns.what!r} (one of: {', '.join(SET_WHATS)})"
+    return None
+
+
+def _example(what: str) -> str:
+    return "L/min" if what == "fuel" else "kg/s"
+
+
 def set_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt set fuel 1.5 L/min`` / ``air 1.0 kg/s`` / ``afr 14.7`` / ``mode manual fuel --voltage 2``
     / ``mode auto fuel`` / ``reset plc``. 0 accepted, 2 refused (reason on stderr), 1 no daemon."""
+    problem = _client_check(ns)
+    if problem:
+        print(f"shsts-rt set: refused: {problem}", file=sys.stderr)
+        return 2
     req: dict[str, Any] = {"cmd": "set", "what": ns.what, "value": ns.value, "unit": ns.unit}
     if ns.voltage is not None:
         req["voltage"] = ns.voltage
@@ -323,6 +444,8 @@ def set_cli(ns: argparse.Namespace) -> int:
 
 
 def status_cli(ns: argparse.Namespace) -> int:
+    if getattr(ns, "watch", False):
+        return watch_status(ns)
     reply = _send(ns, {"cmd": "status"})
     if reply is None:
         return 1
@@ -335,33 +458,122 @@ def status_cli(ns: argparse.Namespace) -> int:
 
 
 def _f(v: Any, fmt: str) -> str:
-    return "-" if v is None else format(v, fmt)
+    if v is None:
+        return "-"
+    try:
+        return format(v, fmt)
+    except (TypeError, ValueError):
+        return str(v)
 
 
 def format_status(st: dict[str, Any]) -> str:
+    """The operator's view: one row per channel (setpoint, measured, output, mode), the AFR (measured beside
+    its target, what the target acts on), one line when the outputs are forced and what clears it."""
     sp, m, c, q = (
-        st.get("setpoints", {}),
-        st.get("measurements", {}),
-        st.get("commands", {}),
-        st.get("quality", {}),
+        st.get("setpoints") or {},
+        st.get("measurements") or {},
+        st.get("commands") or {},
+        st.get("quality") or {},
     )
-    tm, modes = st.get("timing", {}), st.get("modes", {})
-    alarms = st.get("alarms", {})
+    tm, modes = st.get("timing") or {}, st.get("modes") or {}
+    alarms = st.get("alarms") or {}
+    afr = st.get("afr") or {}
+    manual = st.get("manual_v") or {}
+
+    def mode(ch: str) -> str:
+        md = modes.get(ch, "-")
+        return f"manual {manual[ch]:.3g} V" if md == "manual" and ch in manual else str(md)
+
     lines = [
         f"state {st.get('state')}  tick {st.get('k')}  controller {st.get('controller')}  "
         f"link {'up' if st.get('link') else 'DOWN'}",
-        f"fuel  sp {_f(sp.get('fuel_lpm'), '.4f')} L/min  "
-        f"meas {_f(m.get('fuel_lpm'), '.4f')} ({q.get('fuel')})"
-        f"  cmd {_f(c.get('fuel_cmd_v'), '.3f')} V  mode {modes.get('fuel')}",
-        f"air   sp {_f(sp.get('air_kg_s'), '.4f')} kg/s   "
-        f"meas {_f(m.get('air_kg_s'), '.4f')} ({q.get('air')})"
-        f"  cmd {_f(c.get('air_cmd_v'), '.3f')} V  mode {modes.get('air')}",
-        f"AFR target {_f(sp.get('afr'), 'g')}   period {_f(tm.get('period_s'), 'g')} s  "
-        f"lateness {_f(tm.get('lateness_s'), '.4f')} s  tick {_f(tm.get('duration_s'), '.4f')} s  "
-        f"overruns {tm.get('overruns')}  reconnects {tm.get('reconnects')}",
-        "alarms: " + ("; ".join(f"{k}: {v}" for k, v in alarms.items()) if alarms else "none"),
+        f"{'':8}setpoint{'':6}measured{'':6}quality output   mode",
+        f"{'fuel':6}{_f(sp.get('fuel_lpm'), '.4f'):>8} L/min{_f(m.get('fuel_lpm'), '.4f'):>8} L/min "
+        f"{str(q.get('fuel') or '-'):<6}{_f(c.get('fuel_cmd_v'), '.3f'):>7} V  {mode('fuel')}",
+        f"{'air':6}{_f(sp.get('air_kg_s'), '.4f'):>8} kg/s {_f(m.get('air_kg_s'), '.4f'):>8} kg/s  "
+        f"{str(q.get('air') or '-'):<6}{_f(c.get('air_cmd_v'), '.3f'):>7} V  {mode('air')}",
+        f"{'AFR':6}{_f(afr.get('target', sp.get('afr')), '.2f'):>8} target"
+        f"{_f(afr.get('measured'), '.2f'):>8} measured   "
+        f"(setpoints give {_f(afr.get('setpoints'), '.2f')}, minimum {_f(afr.get('minimum'), 'g')})",
     ]
+    if afr.get("target_acts"):
+        lines.append(f"{'':6}`set afr`: {afr['target_acts']}")
+    forced = st.get("forced")
+    if forced:
+        lines.append(f"OUTPUTS FORCED: {forced['reason']}; cleared by {forced['clears']}")
+    lines.append(
+        f"timing: period {_f(tm.get('period_s'), 'g')} s, lateness {_f(tm.get('lateness_s'), '.4f')} s, "
+        f"tick {_f(tm.get('duration_s'), '.4f')} s, overruns {tm.get('overruns')}, "
+        f"reconnects {tm.get('reconnects')}"
+    )
+    lines.append("alarms: " + ("; ".join(f"{k}: {v}" for k, v in alarms.items()) if alarms else "none"))
     return "\n".join(lines)
+
+
+_SPARK = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values: list[float | None], width: int = 60) -> str:
+    """A one-line trend of the last ``width`` values (None: a gap), scaled to their own min..max."""
+    vals = values[-width:]
+    finite = [v for v in vals if v is not None and math.isfinite(v)]
+    if not finite:
+        return ""
+    lo, hi = min(finite), max(finite)
+    span = hi - lo
+    out = []
+    for v in vals:
+        if v is None or not math.isfinite(v):
+            out.append(" ")
+        else:
+            out.append(_SPARK[0 if span <= 1e-12 else min(7, int((v - lo) / span * 7.999))])
+    return "".join(out)
+
+
+def format_watch(st: dict[str, Any], history: dict[str, list[float | None]], width: int = 60) -> str:
+    """``status --watch``: the status block plus one trend line each for fuel, air and AFR."""
+    lines = [format_status(st), "", f"trend (last {len(history['fuel'][-width:])} ticks, own scale each):"]
+    for key, label, unit, fmt in (
+        ("fuel", "fuel", "L/min", ".3f"),
+        ("air", "air", "kg/s", ".3f"),
+        ("afr", "AFR", "", ".2f"),
+    ):
+        vals = [v for v in history[key][-width:] if v is not None and math.isfinite(v)]
+        rng_text = f"{min(vals):{fmt}} .. {max(vals):{fmt}} {unit}".rstrip() if vals else "no data"
+        lines.append(f"  {label:<5}{sparkline(history[key], width):<{width}}  {rng_text}")
+    return "\n".join(lines)
+
+
+def watch_status(ns: argparse.Namespace) -> int:
+    """``status --watch``: refresh every tick (the daemon's wall period), a trend of the last minutes;
+    ``--once``: one frame, then exit (for scripts and tests). Ctrl-C ends it (exit 0)."""
+    import time
+
+    history: dict[str, list[float | None]] = {"fuel": [], "air": [], "afr": []}
+    tty = sys.stdout.isatty()
+    try:
+        while True:
+            reply = _send(ns, {"cmd": "status"})
+            if reply is None:
+                return 1
+            st = reply.get("status", {})
+            m = st.get("measurements") or {}
+            history["fuel"].append(m.get("fuel_lpm"))
+            history["air"].append(m.get("air_kg_s"))
+            history["afr"].append((st.get("afr") or {}).get("measured"))
+            for h in history.values():
+                del h[:-600]
+            frame = format_watch(st, history)
+            if tty and not ns.once:
+                sys.stdout.write("\x1b[H\x1b[2J")
+            print(frame, flush=True)
+            if ns.once:
+                return 0
+            tm = st.get("timing") or {}
+            period = tm.get("wall_period_s") or tm.get("period_s") or 1.0
+            time.sleep(max(0.05, float(period)))
+    except KeyboardInterrupt:
+        return 0
 
 
 __all__ = [
@@ -369,6 +581,8 @@ __all__ = [
     "SetpointStore",
     "find_socket",
     "format_status",
+    "format_watch",
+    "operator_view",
     "parse_quantity",
     "request",
     "set_cli",
