@@ -624,7 +624,6 @@ async def measure_hil(ticks: int) -> dict[str, float]:
     from .configutil import ConfigError
     from .hil import runner
     from .hil.scenario import load_scenario
-
     from .paths import scenario_dir
 
     path = scenario_dir() / SPEED_SCENARIO

@@ -399,8 +399,10 @@ def _client_check(ns: argparse.Namespace) -> str | None:
         except ValueError:
             return f"{what} value {ns.value!r} is not a number"
         if ns.unit is None:
+            article = "an" if what == "air" else "a"
             return (
-                f"a {what} setpoint needs a unit: {SETPOINT_UNITS[what]} (e.g. `{ns.value} {_example(what)}`)"
+                f"{article} {what} setpoint needs a unit: {SETPOINT_UNITS[what]} "
+                f"(e.g. `{ns.value} {_example(what)}`)"
             )
     elif what == "afr":
         if ns.value is None:
