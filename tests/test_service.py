@@ -306,7 +306,7 @@ def test_run_ticks_stops_cleanly_and_export_writes_csv(tmp_path):
     )
     assert exp.returncode == 0, exp.stderr
     rows = out.read_text().splitlines()
-    assert rows[0].startswith("id,time,t,k,") and len(rows) == 4
+    assert rows[0].startswith("time_iso,time,k,state,") and len(rows) == 4
 
 
 def test_bad_config_exits_2_with_the_key_path(tmp_path):

@@ -14,11 +14,14 @@ survives a power cut at the price of an fsync per tick.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
+import os
 import sqlite3
 import sys
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -73,42 +76,189 @@ class Historian:
         self.db.close()
 
 
-def read_rows(path: str | Path, since: float | None = None) -> tuple[list[str], Iterator[tuple]]:
-    """(column names, row iterator) of a historian file, oldest first; read-only."""
+#: ``export``'s default columns: what an operator reads (docs/daemon.md has the legend); ``--all`` adds the
+#: rest (controller internals ``c_*``, residuals, heartbeat, ...). ``time_iso`` and ``afr`` are computed.
+OPERATOR_COLUMNS = (
+    "time_iso",
+    "time",
+    "k",
+    "state",
+    "sp_fuel_lpm",
+    "fuel_lpm",
+    "q_fuel",
+    "fuel_cmd_v",
+    "mode_fuel",
+    "sp_air_kg_s",
+    "air_kg_s",
+    "q_air",
+    "air_cmd_v",
+    "mode_air",
+    "sp_afr",
+    "afr",
+    "link",
+    "alarms",
+    "lateness_s",
+)
+
+
+def read_rows(
+    path: str | Path, since: float | None = None, until: float | None = None
+) -> tuple[list[str], Iterator[tuple]]:
+    """(column names, row iterator) of a historian file, oldest first; read-only. ``since`` <= time <
+    ``until`` (Unix seconds) when given."""
     db = sqlite3.connect(f"file:{Path(path)}?mode=ro", uri=True)
     cols = [r[1] for r in db.execute("PRAGMA table_info(ticks)")]
+    where, args = [], []
     if since is not None and "time" in cols:
-        cur = db.execute("SELECT * FROM ticks WHERE time >= ? ORDER BY id", (since,))
+        where.append("time >= ?")
+        args.append(since)
+    if until is not None and "time" in cols:
+        where.append("time < ?")
+        args.append(until)
+    sql = "SELECT * FROM ticks" + (" WHERE " + " AND ".join(where) if where else "") + " ORDER BY id"
+    return cols, iter(db.execute(sql, args))
+
+
+def _iso(t: Any) -> str:
+    try:
+        return (
+            datetime.fromtimestamp(float(t), tz=UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+        )
+    except (TypeError, ValueError, OverflowError, OSError):
+        return ""
+
+
+def _afr(fuel: Any, air: Any, density: float) -> str:
+    try:
+        fuel_kg_s = float(fuel) * density / 60.0
+        return "" if fuel_kg_s <= 1e-4 else f"{float(air) / fuel_kg_s:.3f}"
+    except (TypeError, ValueError):
+        return ""
+
+
+def export_csv(  # type: ignore[no-untyped-def]
+    path: str | Path,
+    out,
+    since: float | None = None,
+    until: float | None = None,
+    *,
+    all_columns: bool = True,
+    density_kg_l: float = 0.78,
+) -> int:
+    """Write the rows as CSV; ``all_columns`` False: the operator columns only (OPERATOR_COLUMNS). Always
+    adds ``time_iso`` (UTC) and ``afr`` (measured, from fuel_lpm and air_kg_s)."""
+    cols, rows = read_rows(path, since, until)
+    idx = {c: i for i, c in enumerate(cols)}
+    extra = ("time_iso", "afr")
+    if all_columns:
+        header = ["time_iso", *cols, "afr"]
     else:
-        cur = db.execute("SELECT * FROM ticks ORDER BY id")
-    return cols, iter(cur)
-
-
-def export_csv(path: str | Path, out, since: float | None = None) -> int:  # type: ignore[no-untyped-def]
-    cols, rows = read_rows(path, since)
+        header = [c for c in OPERATOR_COLUMNS if c in idx or c in extra]
     w = csv.writer(out)
-    w.writerow(cols)
+    w.writerow(header)
     n = 0
     for r in rows:
-        w.writerow(r)
+        computed = {
+            "time_iso": _iso(r[idx["time"]]) if "time" in idx else "",
+            "afr": _afr(r[idx["fuel_lpm"]], r[idx["air_kg_s"]], density_kg_l)
+            if "fuel_lpm" in idx and "air_kg_s" in idx
+            else "",
+        }
+        w.writerow([computed[c] if c in computed else r[idx[c]] for c in header])
         n += 1
     return n
 
 
+def parse_time(text: str, option: str) -> float:
+    """``--since/--until``: Unix seconds, or ISO 8601 (``2026-12-15T18:00``, ``2026-12-15 18:00:00Z``,
+    ``+01:00``...; without a zone: this machine's local time). ValueError with one sentence."""
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        dt = datetime.fromisoformat(text.strip().replace("Z", "+00:00").replace("z", "+00:00"))
+    except ValueError:
+        raise ValueError(
+            f"{option} {text!r} is neither ISO 8601 (e.g. 2026-12-15T18:00:00Z) nor Unix seconds"
+        ) from None
+    if dt.tzinfo is None:
+        dt = dt.astimezone()  # local time
+    return dt.timestamp()
+
+
+def find_historian(explicit: str | None, cfg: Any) -> tuple[Path | None, list[Path]]:
+    """The historian file export reads, found as ``status`` finds the socket: ``--state-dir``, else
+    ``$STATE_DIRECTORY``, the configuration's ``state_dir``, ``./state``, ``/var/lib/shsts-rt``; the first
+    that holds one. (path or None, the places looked at)."""
+    from ..paths import SERVICE_STATE_DIR
+
+    name = getattr(getattr(cfg, "historian", None), "file", HISTORIAN_NAME) or HISTORIAN_NAME
+    if explicit:
+        return Path(explicit) / name, [Path(explicit) / name]
+    dirs: list[Path] = []
+    env = os.environ.get("STATE_DIRECTORY")
+    if env:
+        dirs.append(Path(env.split(":")[0]))
+    if getattr(cfg, "state_dir", ""):
+        dirs.append(Path(cfg.state_dir))
+    dirs += [resolve_state_dir(None), SERVICE_STATE_DIR]
+    looked = []
+    for d in dirs:
+        p = d / name
+        if p not in looked:
+            looked.append(p)
+        if p.is_file():
+            return p, looked
+    return None, looked
+
+
 def export_cli(ns: argparse.Namespace) -> int:
-    """``shsts-rt export [--state-dir D] [--out FILE] [--since T]``."""
-    path = resolve_state_dir(ns.state_dir) / HISTORIAN_NAME
-    if not path.exists():
-        print(f"shsts-rt export: no historian at {path}", file=sys.stderr)
+    """``shsts-rt export [--state-dir D] [--config F] [--out FILE] [--since T] [--until T] [--all]``."""
+    from ..configutil import ConfigError
+    from ..paths import find_config
+    from .config import DaemonConfig, envelope, load_daemon_config
+
+    try:
+        since = None if ns.since is None else parse_time(str(ns.since), "--since")
+        until = None if getattr(ns, "until", None) is None else parse_time(str(ns.until), "--until")
+    except ValueError as exc:
+        print(f"shsts-rt export: {exc}", file=sys.stderr)
         return 2
+    cfg: Any = DaemonConfig()
+    config_path, _ = find_config(getattr(ns, "config", None))
+    try:
+        cfg = load_daemon_config(config_path)
+    except ConfigError as exc:
+        if getattr(ns, "config", None):  # asked for explicitly: its problems matter
+            return exc.report("shsts-rt export: ")
+    path, looked = find_historian(ns.state_dir, cfg)
+    if path is None or not path.exists():
+        where = ", ".join(str(p) for p in looked)
+        print(f"shsts-rt export: no historian found (looked at {where}); give --state-dir", file=sys.stderr)
+        return 2
+    _, density = envelope(cfg)
+    kw = {"all_columns": bool(getattr(ns, "all", False)), "density_kg_l": density}
     try:
         if ns.out in (None, "-"):
-            n = export_csv(path, sys.stdout, ns.since)
+            n = export_csv(path, sys.stdout, since, until, **kw)
+            sys.stdout.flush()
         else:
-            with open(ns.out, "w", newline="", encoding="utf-8") as f:
-                n = export_csv(path, f, ns.since)
+            try:
+                f = open(ns.out, "w", newline="", encoding="utf-8")  # noqa: SIM115 - closed below
+            except OSError as exc:
+                print(f"shsts-rt export: cannot write {ns.out}: {exc.strerror or exc}", file=sys.stderr)
+                return 1
+            with f:
+                n = export_csv(path, f, since, until, **kw)
     except sqlite3.Error as exc:
         print(f"shsts-rt export: cannot read {path}: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # the reader stopped early (`| head`): what it read is complete rows; say so once, quietly exit
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        print("shsts-rt export: output closed by the reader before the end", file=sys.stderr)
+        return 0
     print(f"exported {n} rows from {path}", file=sys.stderr)
     return 0

@@ -425,6 +425,11 @@ def run_cli(ns: argparse.Namespace) -> int:
         return 2
     except ConfigError as exc:
         return exc.report()
+    try:  # before the run: an unwritable --out must not cost the run
+        Path(ns.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"shsts-rt hil run: cannot create --out {ns.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     if ns.controller is not None:
         from ..control.config import CONTROLLER_NAMES
 
