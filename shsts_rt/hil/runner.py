@@ -425,11 +425,6 @@ def run_cli(ns: argparse.Namespace) -> int:
         return 2
     except ConfigError as exc:
         return exc.report()
-    try:  # before the run: an unwritable --out must not cost the run
-        Path(ns.out).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        print(f"shsts-rt hil run: cannot create --out {ns.out}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
     if ns.controller is not None:
         from ..control.config import CONTROLLER_NAMES
 
@@ -439,6 +434,11 @@ def run_cli(ns: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+    try:  # before the run: an unwritable --out must not cost the run
+        Path(ns.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"shsts-rt hil run: cannot create --out {ns.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     try:
         result = run_scenario(sc, ns.controller, inprocess=ns.inprocess, progress=_progress_printer(sc.name))
     except (ScenarioRunError, ConfigError) as exc:
