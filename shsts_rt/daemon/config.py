@@ -11,6 +11,8 @@ State directory (setpoints, historian, operator socket): ``state_dir`` in the fi
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import math
 import os
 import sys
@@ -218,14 +220,92 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
     p = Path(path) if path is not None else DEFAULT_CONFIG
     data = configutil.load_yaml(p)
     data = {} if data is None else data
-    cfg = configutil.build(DaemonConfig, data, source=str(p))
-    import dataclasses
-
-    cfg = dataclasses.replace(cfg, source=str(p))
-    problems = [Problem(k, m) for k, m in cross_check(cfg)]
+    given_twice = _period_given_twice(data)
+    if given_twice:  # checked like a field error; the rest of the file is still validated
+        data = copy.deepcopy(data)
+        del data["control"]["period_s"]
+    try:
+        cfg = configutil.build(DaemonConfig, data, source=str(p))
+    except ConfigError as exc:
+        # cross-field rules still run on everything that parsed (bad fields at their defaults), so one
+        # check-config lists every problem at once
+        problems = given_twice + exc.problems
+        partial = _lenient_build(data, exc.problems)
+        if partial is not None:
+            bad = [q.path for q in exc.problems]
+            problems += [
+                Problem(k, m)
+                for k, m in cross_check(dataclasses.replace(partial, source=str(p)))
+                if not any(_related(k, b) for b in bad)
+            ]
+        raise ConfigError(problems, str(p)) from None
+    cfg = _derive_period(dataclasses.replace(cfg, source=str(p)))
+    problems = given_twice + [Problem(k, m) for k, m in cross_check(cfg)]
     if problems:
         raise ConfigError(problems, str(p))
     return cfg
+
+
+def _period_given_twice(data: Any) -> list[Problem]:
+    """The control period is given once, as ``loop.period_s``; ``control.period_s`` derives from it."""
+    ctl = data.get("control") if isinstance(data, dict) else None
+    if isinstance(ctl, dict) and "period_s" in ctl:
+        return [
+            Problem(
+                "control.period_s",
+                "the period is given once, as loop.period_s (control.period_s follows it): remove this key"
+                + (
+                    f" and set loop.period_s: {ctl['period_s']}"
+                    if ctl["period_s"] != _loop_period(data)
+                    else ""
+                ),
+            )
+        ]
+    return []
+
+
+def _loop_period(data: dict[str, Any]) -> Any:
+    loop = data.get("loop")
+    return loop.get("period_s", LoopSection.period_s) if isinstance(loop, dict) else LoopSection.period_s
+
+
+def _derive_period(cfg: DaemonConfig) -> DaemonConfig:
+    if hasattr(cfg.control, "period_s") and cfg.control.period_s != cfg.loop.period_s:
+        return dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, period_s=cfg.loop.period_s))
+    return cfg
+
+
+def _related(a: str, b: str) -> bool:
+    """Key paths ``a`` and ``b`` are the same key, or one is inside the other."""
+    a, b = a.split("[")[0], b.split("[")[0]
+    return not a or not b or a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+def _drop(data: Any, path: str) -> bool:
+    """Remove the key at dotted ``path`` (up to its first list index) from nested dicts."""
+    keys = [k for k in path.split("[")[0].split(".") if k]
+    node = data
+    for k in keys[:-1]:
+        if not isinstance(node, dict) or not isinstance(node.get(k), dict):
+            return False
+        node = node[k]
+    if keys and isinstance(node, dict) and keys[-1] in node:
+        del node[keys[-1]]
+        return True
+    return False
+
+
+def _lenient_build(data: Any, problems: list[Problem]) -> DaemonConfig | None:
+    """The configuration with every key that has a problem left at its default (None if that fails)."""
+    d = copy.deepcopy(data)
+    for _ in range(5):
+        if not any([_drop(d, q.path) for q in problems]):
+            return None
+        try:
+            return _derive_period(configutil.build(DaemonConfig, d))
+        except ConfigError as exc:
+            problems = exc.problems
+    return None
 
 
 def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
