@@ -238,7 +238,7 @@ def export_cli(ns: argparse.Namespace) -> int:
         print(f"shsts-rt export: no historian found (looked at {where}); give --state-dir", file=sys.stderr)
         return 2
     _, density = envelope(cfg)
-    kw = {"all_columns": bool(getattr(ns, "all", False)), "density_kg_l": density}
+    kw: dict[str, Any] = {"all_columns": bool(getattr(ns, "all", False)), "density_kg_l": density}
     try:
         if ns.out in (None, "-"):
             n = export_csv(path, sys.stdout, since, until, **kw)
