@@ -106,7 +106,8 @@ def run_bench(
                 traces,
                 out / sc.name / "compare.png",
                 runs=[first],
-                labels={n: n for n in traces},
+                labels={n: f"{n} ({'PASS' if r.passed else 'FAIL'})" for n, r in per_controller.items()},
+                trusted={n for n, r in per_controller.items() if r.passed} or None,
                 title_suffix=f' | all controllers, run "{first.legend}"',
             )
     speed_info = measure_speed(scenarios) if speed else None

@@ -370,7 +370,13 @@ def write_outputs(result: ScenarioResult, out_dir: str | Path, *, plots_on: bool
             for r in result.runs
         }
         written.append(
-            plots.plot_scenario(result.scenario, traces, out / f"{result.scenario.name}.png", labels=labels)
+            plots.plot_scenario(
+                result.scenario,
+                traces,
+                out / f"{result.scenario.name}.png",
+                labels=labels,
+                checks=result.checks,
+            )
         )
     return written
 
