@@ -1029,7 +1029,18 @@ def bench_cli(ns: argparse.Namespace) -> int:
         "rss_mb_end",
     ):
         print(f"  {key} = {_fmt(doc[key])}")
+    checked = [(k, op, lim, doc[k]) for k, op, lim in TARGETS if isinstance(doc.get(k), int | float)]
+    missed = [f"{k} {_fmt(v)} (target {op} {lim:g})" for k, op, lim, v in checked if not _meets(v, op, lim)]
+    print(
+        f"bench: {'PASS' if not missed else 'FAIL'} ({len(checked) - len(missed)}/{len(checked)} targets met"
+        + (f"; missed: {', '.join(missed)}" if missed else "")
+        + ")"
+    )
     return EXIT_OK
+
+
+def _meets(v: float, op: str, lim: float) -> bool:
+    return v <= lim if op == "<=" else v >= lim
 
 
 if __name__ == "__main__":

@@ -370,4 +370,10 @@ def bench_cli(ns: argparse.Namespace) -> int:
         return 1
     print(f"bench written to {Path(ns.out) / 'bench.md'} and bench.json ({doc['total_wall_s']:.1f} s)")
     nsmpc_ok = all(m["passed"] for m in doc["results"] if m["controller"] == "nsmpc")
+    nsmpc = [m for m in doc["results"] if m["controller"] == "nsmpc"]
+    runs_ok = sum(bool(m["passed"]) for m in doc["results"])
+    print(
+        f"hil bench: {'PASS' if nsmpc_ok else 'FAIL'}: nsmpc passed {sum(bool(m['passed']) for m in nsmpc)}/"
+        f"{len(nsmpc)} scenarios; all controllers {runs_ok}/{len(doc['results'])} runs passed"
+    )
     return 0 if nsmpc_ok else 1

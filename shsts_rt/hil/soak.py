@@ -92,6 +92,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..progress import ProgressBar
+
 # ============================================================================ the fault proxy
 MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
 
@@ -725,6 +727,7 @@ class Soak:
                 old.unlink()
         log = SoakLog(self.out / "soak.log")
         t_wall0 = time.perf_counter()
+        bar = ProgressBar(self.ticks, "soak") if self.progress else None
         warm = min(1000, max(self.ticks // 10, 1))
         rss_warm = rss_end = 0.0
         try:
@@ -776,13 +779,8 @@ class Soak:
                         if self.k + 1 == warm:
                             gc.collect()
                             rss_warm = rss_mb()
-                        if self.progress and (self.k + 1) % 10000 == 0:
-                            print(
-                                f"soak: {self.k + 1}/{self.ticks} ticks, {len(self.injections)} faults, "
-                                f"{time.perf_counter() - t_wall0:.0f} s",
-                                file=sys.stderr,
-                                flush=True,
-                            )
+                        if bar is not None and (self.k + 1) % 200 == 0:
+                            bar.update(self.k + 1, f"ticks, {len(self.injections)} faults")
                     if self.active is not None:
                         await self._clear(self.active, rig, proxy)
                     gc.collect()
@@ -792,6 +790,8 @@ class Soak:
                     rig.loop.port.close()
         finally:
             log.close()
+            if bar is not None:
+                bar.close()
         wall = time.perf_counter() - t_wall0
         with open(self.out / "soak_events.csv", "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
@@ -863,16 +863,20 @@ def soak_cli(ns: argparse.Namespace) -> int:
     soak = Soak(int(ns.ticks), int(ns.seed), out, progress=sys.stderr.isatty())
     result = asyncio.run(soak.run())
     (out / "soak.json").write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
-    ok = (
-        result["crashes"] == 0
-        and result["missing_records"] == 0
-        and result["stale_replies_accepted"] == 0
-        and result["write_violations"] == 0
-        and result["operator_violations"] == 0
-        and result["rss_growth_mb"] < 10.0
-    )
+    criteria = {
+        "crashes": result["crashes"] == 0,
+        "missing records": result["missing_records"] == 0,
+        "stale replies accepted": result["stale_replies_accepted"] == 0,
+        "write violations": result["write_violations"] == 0,
+        "operator violations": result["operator_violations"] == 0,
+        "RSS growth < 10 MB": result["rss_growth_mb"] < 10.0,
+    }
+    ok = all(criteria.values())
+    failed = [k for k, v in criteria.items() if not v]
     print(
-        f"soak: {result['ticks']} ticks, {sum(result['faults_injected'].values())} faults, "
+        f"soak: {'PASS' if ok else 'FAIL'} ({sum(criteria.values())}/{len(criteria)} criteria met"
+        + (f"; failed: {', '.join(failed)}" if failed else "")
+        + f"): {result['ticks']} ticks, {sum(result['faults_injected'].values())} faults, "
         f"crashes {result['crashes']}, missing {result['missing_records']}, "
         f"RSS growth {result['rss_growth_mb']} MB, worst tick {result['worst_tick_ms']} ms, "
         f"{result['ticks_per_s']} ticks/s -> {out / 'soak.json'}"
