@@ -8,7 +8,7 @@ plc:
   wait_at_start: true      # false: exit 3 if the PLC is unreachable after start_attempts periods
   start_attempts: 5
 loop:
-  period_s: 1.0            # control period T (also the dt of the algorithms; must equal control.period_s)
+  period_s: 1.0            # control period T, also the dt of the algorithms (given here only)
   tick_budget: 0.8         # all PLC I/O of one tick is cut at this x T
   overrun_fraction: 0.5    # a tick starting later than this x T after its deadline counts as an overrun
 quality:

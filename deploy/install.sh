@@ -82,8 +82,9 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"
 fi
 step "installing $SOURCE into $VENV"
-"$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade --force-reinstall \
-  --no-warn-script-location "$SOURCE"
+PIP=("$VENV/bin/python" -m pip install --quiet --disable-pip-version-check --no-warn-script-location)
+"${PIP[@]}" --upgrade "$SOURCE"                 # the package and its dependencies
+"${PIP[@]}" --no-deps --force-reinstall "$SOURCE"  # the same version again (an upgrade from a clone)
 "$VENV/bin/shsts-rt" --version >/dev/null || die "the installed shsts-rt does not start"
 for doc in README.md docs/daemon.md; do
   [ -f "$(dirname "$HERE")/$doc" ] && install -m 0644 "$(dirname "$HERE")/$doc" "$OPT/$(basename "$doc")"
