@@ -235,7 +235,7 @@ def _convert(tp: Any, value: Any, path: str, problems: list[Problem]) -> Any:
         return tuple(out) if origin is tuple else out
     if origin in (dict, Mapping):
         if not isinstance(value, dict):
-            problems.append(Problem(path, f"must be a mapping, got {value!r}"))
+            problems.append(Problem(path, f"must be a mapping, got {_short(value)}"))
             return value
         ktp, vtp = get_args(tp) or (Any, Any)
         return {k: _convert(vtp, v, _join(path, str(k)), problems) for k, v in value.items()}
@@ -244,7 +244,7 @@ def _convert(tp: Any, value: Any, path: str, problems: list[Problem]) -> Any:
 
 def _convert_dataclass(cls: Any, value: Any, path: str, problems: list[Problem]) -> Any:
     if not isinstance(value, dict):
-        problems.append(Problem(path, f"must be a mapping, got {value!r}"))
+        problems.append(Problem(path, f"must be a mapping, got {_short(value)}"))
         return None
     hints = get_type_hints(cls)
     # fields marked metadata={"internal": True} are set by code (e.g. the file a config came from), never
@@ -282,6 +282,12 @@ def _convert_dataclass(cls: Any, value: Any, path: str, problems: list[Problem])
         for key, message in check():
             problems.append(Problem(_join(path, key) if key else path, message))
     return obj
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr of a value, cut short: a whole non-YAML file read as one string must not fill the screen."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 5]}...{text[-1]} ({len(text)} characters)"
 
 
 def _check_range(v: float, meta: Mapping[str, Any], path: str, problems: list[Problem]) -> None:
