@@ -282,5 +282,8 @@ def test_help_lists_the_valid_names(capsys):
 
 
 def test_version(capsys):
+    import tomllib
+
+    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
     assert cli.main(["--version"]) == 0
-    assert capsys.readouterr().out.strip() == "shsts-rt 0.1.0"
+    assert capsys.readouterr().out.strip() == f"shsts-rt {version}"

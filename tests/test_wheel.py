@@ -147,7 +147,8 @@ def test_installed_package_is_the_wheel_not_the_source_tree(wheel_env):
 def test_version(wheel_env):
     r = _run(wheel_env, "--version")
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "shsts-rt 0.1.0"
+    version = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["version"]
+    assert r.stdout.strip() == f"shsts-rt {version}"
 
 
 def test_run_emulator_from_an_empty_directory(wheel_env):
@@ -155,6 +156,7 @@ def test_run_emulator_from_an_empty_directory(wheel_env):
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     assert "stopped" in r.stderr and "ticks=5" in r.stderr
+    assert r.stdout == ""  # stdout is not a terminal: no per-tick lines unless --tick-lines
     assert (wheel_env["cwd"] / "state" / "historian.sqlite").is_file()
 
 
