@@ -79,6 +79,7 @@ async def test_plc_trip_is_one_line_with_its_reset_and_set_says_outputs_stay_at_
             assert reply.startswith("accepted: fuel 5 L/min")
             assert "but outputs stay at 0 V until `shsts-rt set reset plc`" in reply
             assert await shell("set", "reset", "plc", "--socket", str(sock)) == 0
+            assert "stay at 0 V" not in capsys.readouterr().out  # the reset itself is not "accepted, but"
             recs = await r.run(6)
             assert recs[-1]["state"] == "normal"
             capsys.readouterr()

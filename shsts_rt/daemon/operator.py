@@ -229,7 +229,9 @@ class OperatorServer:
                 reply = self.loop.set_setpoints(air_kg_s=v)
             else:
                 reply = self.loop.set_setpoints(afr=v)
-        return with_forced_note(reply.as_dict(), operator_view(self.loop))
+        if what in ("fuel", "air", "afr", "mode"):  # not the requests that clear the forcing
+            return with_forced_note(reply.as_dict(), operator_view(self.loop))
+        return reply.as_dict()
 
 
 # ==================================================================== what the operator sees
