@@ -363,11 +363,27 @@ def bench_cli(ns: argparse.Namespace) -> int:
     if not scenarios:
         print(f"{ns.scenarios}: no *.yaml scenario files in this folder", file=sys.stderr)
         return 2
+    from ..progress import ProgressBar
+
+    names = {sc.name for sc in scenarios}
+    bar = ProgressBar(len(scenarios) * len(controller_names()), "hil bench")
+    done = 0
+
+    def log(msg: str) -> None:  # each run's line, with a progress bar under it on a terminal
+        nonlocal done
+        if bar.enabled:
+            sys.stderr.write("\r\x1b[K")
+        print(msg, file=sys.stderr, flush=True)
+        done += bool(msg.split() and msg.split()[0] in names)
+        bar.update(done, force=True)
+
     try:
-        doc = run_bench(scenarios, controller_names(), ns.out, plots_on=not ns.no_plots)
+        doc = run_bench(scenarios, controller_names(), ns.out, plots_on=not ns.no_plots, log=log)
     except (runner.ScenarioRunError, ConfigError) as exc:
+        bar.close()
         print(str(exc), file=sys.stderr)
         return 1
+    bar.close()
     print(f"bench written to {Path(ns.out) / 'bench.md'} and bench.json ({doc['total_wall_s']:.1f} s)")
     nsmpc_ok = all(m["passed"] for m in doc["results"] if m["controller"] == "nsmpc")
     nsmpc = [m for m in doc["results"] if m["controller"] == "nsmpc"]
