@@ -4,11 +4,11 @@ plc:
   host: 127.0.0.1
   port: 5020
   timeout_s: 0.15          # bounds every Modbus request and connect attempt (3 x 0.15 s < 0.8 x period)
-  map: ""                  # register map; "" = config/plc.yaml (relative paths: relative to this file)
+  map: ""                  # register map; "" = the packaged plc.yaml (relative paths: relative to this file)
   wait_at_start: true      # false: exit 3 if the PLC is unreachable after start_attempts periods
   start_attempts: 5
 loop:
-  period_s: 1.0            # control period T (also the dt of the algorithms; must equal control.period_s)
+  period_s: 1.0            # control period T, also the dt of the algorithms (given here only)
   tick_budget: 0.8         # all PLC I/O of one tick is cut at this x T
   overrun_fraction: 0.5    # a tick starting later than this x T after its deadline counts as an overrun
 quality:
@@ -73,6 +73,7 @@ operator:
   max_manual_step_v: 2.0   # manual voltage against the present command
   max_connections: 16      # operator connections at once; one more gets a one-line refusal and is closed
   request_timeout_s: 5.0   # per request: reading it and writing the reply (a client that never reads is dropped)
+  setpoints_seed: ""       # first-start setpoints (no <state dir>/setpoints.yaml yet); "" = the packaged one
 historian:
   enabled: true
   file: historian.sqlite   # in the state directory
@@ -85,5 +86,7 @@ historian:
 log:
   format: auto             # auto: JSON lines under systemd, readable console otherwise
   level: info
+emulator:
+  plant: ""                # `run --emulator` only: plant model; "" = the packaged plant.yaml
 state_dir: ""              # "" = $STATE_DIRECTORY (systemd StateDirectory=), else ./state
 control: {}                # the controllers (shsts_rt/control/config.py, docs/control.md); {} = defaults

@@ -48,7 +48,9 @@ def test_fuel_bounds_meet_the_reading_once_still_and_learn_the_gain():
     b.reset(0.0, 0.0)
     for k in range(1, 30):
         b.update(reading[k], commands[k - 1])
-    assert b.upper - b.lower == pytest.approx(2 * FlowBounds.REL_MARGIN * reading[-1], rel=1e-6)  # margins only
+    assert b.upper - b.lower == pytest.approx(
+        2 * FlowBounds.REL_MARGIN * reading[-1], rel=1e-6
+    )  # margins only
     g = b.gain_estimate()
     assert g is not None and g == pytest.approx(1.3 * model.gain, rel=0.01)
 

@@ -8,8 +8,8 @@ import pytest
 
 from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
 from shsts_rt.control import metrics as M
-from shsts_rt.control.config import identified
 from shsts_rt.control import report as R
+from shsts_rt.control.config import identified
 
 # the paper's figures, in-process: a controller that knows its plant (as the paper scenarios run)
 CFG = identified(ControlConfig())

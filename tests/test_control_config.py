@@ -73,7 +73,9 @@ def test_fuel_limit_is_what_the_air_burns_at_afr_min():
     env = ControlConfig().envelope
     assert fuel_limit_lpm(env, 1.0) == pytest.approx(kg_s_to_lpm(1.0 / 14.0, 0.78))
     assert fuel_limit_lpm(env, 1.0, afr_min=14.7) == pytest.approx(kg_s_to_lpm(1.0 / 14.7, 0.78))
-    assert fuel_limit_lpm(env, 1.0, afr_min=10.0) == pytest.approx(kg_s_to_lpm(1.0 / 14.0, 0.78))  # never richer
+    assert fuel_limit_lpm(env, 1.0, afr_min=10.0) == pytest.approx(
+        kg_s_to_lpm(1.0 / 14.0, 0.78)
+    )  # never richer
     assert fuel_limit_lpm(env, -0.2) == 0.0
 
 

@@ -130,7 +130,8 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     # (or lower, where the hold's cross-limit acted: never above what the last GOOD air burns at afr_min)
     capped = [any("hold_fuel_rich" in h["limited"] for h in held[: i + 1]) for i in range(len(held))]
     assert all(
-        r["fuel_cmd_v"] == last_good["fuel_cmd_v"] or (capped[i] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
+        r["fuel_cmd_v"] == last_good["fuel_cmd_v"]
+        or (capped[i] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
         for i, r in enumerate(held)
     )
     assert all(r["air_cmd_v"] in (last_good["air_cmd_v"], 0.0) for r in held)

@@ -322,7 +322,9 @@ class EnvelopeConfig:
         for key in ("fuel_gain_factors", "air_gain_factors"):
             lo, hi = getattr(self, key)
             if not 0 < lo <= 1.0 <= hi <= 10:
-                out.append((key, f"must be [low, high] with 0 < low <= 1 <= high <= 10, got [{lo:g}, {hi:g}]"))
+                out.append(
+                    (key, f"must be [low, high] with 0 < low <= 1 <= high <= 10, got [{lo:g}, {hi:g}]")
+                )
         if self.afr_max is not None and not self.afr_max > self.afr_min:
             out.append(("afr_max", f"must be above afr_min ({self.afr_max} <= {self.afr_min})"))
         return out

@@ -219,7 +219,9 @@ class RigLoop:
         self._fuel_bounds = FlowBounds(
             cfg.fuel.model, cfg.period_s, env.fuel_gain_factors, env.fuel_delay_margin_s
         )
-        self._air_bounds = FlowBounds(cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s)
+        self._air_bounds = FlowBounds(
+            cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s
+        )
         self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
         self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
         self.initialised = False
@@ -465,9 +467,13 @@ class RigLoop:
                 )
             elif u < lo:
                 limited.append(
-                    "env.fuel_cmd" if lo == cap_hi < u_prev - ccfg.rate_v_per_s * dt
-                    else "env.air_cmd" if lo == air_floor
-                    else f"{ch}.rate" if lo > ccfg.u_min_v else f"{ch}.range"
+                    "env.fuel_cmd"
+                    if lo == cap_hi < u_prev - ccfg.rate_v_per_s * dt
+                    else "env.air_cmd"
+                    if lo == air_floor
+                    else f"{ch}.rate"
+                    if lo > ccfg.u_min_v
+                    else f"{ch}.range"
                 )
             u = clamp(u, lo, cap_hi)
             self.ff[ch] = ff
@@ -552,7 +558,6 @@ class RigLoop:
             env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, air_sel, afr_min=self._r_min
         )
         acted_all = [a for a in acted if a.startswith("env.fuel")]
-        u_f_prev = self.u_prev["fuel"]
         u_f = self._command(
             "fuel", fuel, f_ref, fr, 0.0, f_hat, meas, dt, manual, limited, coord_shift=fr * corr_f
         )

@@ -464,7 +464,9 @@ class FlowBounds:
         self.reject_ratio = reject_ratio
         d = model.delay_s / dt
         self.d_lo = max(0, int(math.floor((model.delay_s - delay_margin_s) / dt + 1e-9)))
-        self.d_hi = max(self.d_lo, int(math.ceil((model.delay_s + delay_margin_s) / dt - 1e-9)), int(round(d)))
+        self.d_hi = max(
+            self.d_lo, int(math.ceil((model.delay_s + delay_margin_s) / dt - 1e-9)), int(round(d))
+        )
         self.d_nom = int(round(d))
         self.margin = noise_k * model.noise_sigma
         # residual energy a true hypothesis collects from the reading's noise alone (increments: 2 sigma^2)

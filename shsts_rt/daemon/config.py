@@ -11,14 +11,16 @@ State directory (setpoints, historian, operator socket): ``state_dir`` in the fi
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import math
 import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar, Any, Literal
+from typing import Any, ClassVar, Literal
 
-from .. import configutil
+from .. import configutil, paths
 from ..configutil import ConfigError, Problem, rng
 
 try:  # the controllers' own configuration section (issue: controllers)
@@ -26,9 +28,8 @@ try:  # the controllers' own configuration section (issue: controllers)
 except ImportError:  # pragma: no cover - only while shsts_rt.control.config has not landed
     ControlConfig = dict  # type: ignore[misc,assignment]
 
-REPO = Path(__file__).resolve().parent.parent.parent
-DEFAULT_CONFIG = REPO / "config" / "shsts-rt.yaml"
-DEFAULT_SETPOINTS = REPO / "config" / "setpoints.yaml"
+DEFAULT_CONFIG = paths.default_file(paths.CONFIG_NAME)  # the packaged config/shsts-rt.yaml
+DEFAULT_SETPOINTS = paths.default_file(paths.SETPOINTS_SEED_NAME)
 SOCKET_NAME = "shsts-rt.sock"
 SETPOINTS_NAME = "setpoints.yaml"
 HISTORIAN_NAME = "historian.sqlite"
@@ -43,7 +44,7 @@ class PlcSection:
     host: str = "127.0.0.1"
     port: int = field(default=5020, metadata=rng(gt=0, lt=65536))
     timeout_s: float = field(default=0.15, metadata=rng(gt=0, le=5))  # bounds every request and connect
-    map: str = ""  # register map file; "" = config/plc.yaml; relative paths are relative to this file
+    map: str = ""  # register map file; "" = the packaged plc.yaml; relative paths: relative to this file
     wait_at_start: bool = True  # False: exit 3 if the PLC is unreachable at start
     start_attempts: int = field(default=5, metadata=rng(ge=1))  # attempts (one per period) when not waiting
 
@@ -150,6 +151,8 @@ class OperatorSection:
     max_manual_step_v: float = field(default=2.0, metadata=rng(gt=0))  # manual voltage vs current command
     max_connections: int = field(default=16, metadata=rng(ge=1, le=1024))  # more: a one-line refusal
     request_timeout_s: float = field(default=5.0, metadata=rng(gt=0, le=300))  # read request / write reply
+    # first-start setpoints (before <state_dir>/setpoints.yaml exists); "" = the packaged setpoints.yaml
+    setpoints_seed: str = ""
 
     def check(self) -> list[tuple[str, str]]:
         out = _range_problems("fuel_range_lpm", self.fuel_range_lpm)
@@ -157,6 +160,13 @@ class OperatorSection:
         if self.socket_mode & 0o007:
             out.append(("socket_mode", f"must give no access to others (got {oct(self.socket_mode)})"))
         return out
+
+
+@dataclass(frozen=True)
+class EmulatorSection:
+    """``run --emulator`` only: the in-process plant emulator."""
+
+    plant: str = ""  # plant model file; "" = the packaged plant.yaml; relative paths: relative to this file
 
 
 @dataclass(frozen=True)
@@ -186,6 +196,7 @@ class DaemonConfig:
     historian: HistorianSection = field(default_factory=HistorianSection)
     log: LogSection = field(default_factory=LogSection)
     control: ControlConfig = field(default_factory=ControlConfig)
+    emulator: EmulatorSection = field(default_factory=EmulatorSection)
     state_dir: str = ""  # "" = $STATE_DIRECTORY, else ./state
     # the file this came from: set by the loader, never a key of the file itself
     source: str = field(default="", compare=False, metadata={"internal": True})
@@ -194,12 +205,13 @@ class DaemonConfig:
         return resolve_state_dir(self.state_dir or None)
 
     def plc_map_path(self) -> Path:
-        if not self.plc.map:
-            return REPO / "config" / "plc.yaml"
-        p = Path(self.plc.map)
-        if not p.is_absolute() and self.source:
-            p = Path(self.source).resolve().parent / p
-        return p
+        return paths.relative_to_config(self.plc.map, self.source, paths.PLC_MAP_NAME)
+
+    def setpoints_seed_path(self) -> Path:
+        return paths.relative_to_config(self.operator.setpoints_seed, self.source, paths.SETPOINTS_SEED_NAME)
+
+    def plant_path(self) -> Path:
+        return paths.relative_to_config(self.emulator.plant, self.source, paths.PLANT_NAME)
 
 
 def resolve_state_dir(explicit: str | None = None) -> Path:
@@ -224,18 +236,97 @@ class SetpointsFile:
 
 
 def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
-    """Load and validate the daemon configuration (default ``config/shsts-rt.yaml``)."""
+    """Load and validate the daemon configuration (default: the packaged ``shsts-rt.yaml``; the daemon's
+    search order is :func:`shsts_rt.paths.find_config`)."""
     p = Path(path) if path is not None else DEFAULT_CONFIG
     data = configutil.load_yaml(p)
     data = {} if data is None else data
-    cfg = configutil.build(DaemonConfig, data, source=str(p))
-    import dataclasses
-
-    cfg = dataclasses.replace(cfg, source=str(p))
-    problems = [Problem(k, m) for k, m in cross_check(cfg)]
+    given_twice = _period_given_twice(data)
+    if given_twice:  # checked like a field error; the rest of the file is still validated
+        data = copy.deepcopy(data)
+        del data["control"]["period_s"]
+    try:
+        cfg = configutil.build(DaemonConfig, data, source=str(p))
+    except ConfigError as exc:
+        # cross-field rules still run on everything that parsed (bad fields at their defaults), so one
+        # check-config lists every problem at once
+        problems = given_twice + exc.problems
+        partial = _lenient_build(data, exc.problems)
+        if partial is not None:
+            bad = [q.path for q in exc.problems]
+            problems += [
+                Problem(k, m)
+                for k, m in cross_check(dataclasses.replace(partial, source=str(p)))
+                if not any(_related(k, b) for b in bad)
+            ]
+        raise ConfigError(problems, str(p)) from None
+    cfg = _derive_period(dataclasses.replace(cfg, source=str(p)))
+    problems = given_twice + [Problem(k, m) for k, m in cross_check(cfg)]
     if problems:
         raise ConfigError(problems, str(p))
     return cfg
+
+
+def _period_given_twice(data: Any) -> list[Problem]:
+    """The control period is given once, as ``loop.period_s``; ``control.period_s`` derives from it."""
+    ctl = data.get("control") if isinstance(data, dict) else None
+    if isinstance(ctl, dict) and "period_s" in ctl:
+        return [
+            Problem(
+                "control.period_s",
+                "the period is given once, as loop.period_s (control.period_s follows it): remove this key"
+                + (
+                    f" and set loop.period_s: {ctl['period_s']}"
+                    if ctl["period_s"] != _loop_period(data)
+                    else ""
+                ),
+            )
+        ]
+    return []
+
+
+def _loop_period(data: dict[str, Any]) -> Any:
+    loop = data.get("loop")
+    return loop.get("period_s", LoopSection.period_s) if isinstance(loop, dict) else LoopSection.period_s
+
+
+def _derive_period(cfg: DaemonConfig) -> DaemonConfig:
+    if hasattr(cfg.control, "period_s") and cfg.control.period_s != cfg.loop.period_s:
+        return dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, period_s=cfg.loop.period_s))
+    return cfg
+
+
+def _related(a: str, b: str) -> bool:
+    """Key paths ``a`` and ``b`` are the same key, or one is inside the other."""
+    a, b = a.split("[")[0], b.split("[")[0]
+    return not a or not b or a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+def _drop(data: Any, path: str) -> bool:
+    """Remove the key at dotted ``path`` (up to its first list index) from nested dicts."""
+    keys = [k for k in path.split("[")[0].split(".") if k]
+    node = data
+    for k in keys[:-1]:
+        if not isinstance(node, dict) or not isinstance(node.get(k), dict):
+            return False
+        node = node[k]
+    if keys and isinstance(node, dict) and keys[-1] in node:
+        del node[keys[-1]]
+        return True
+    return False
+
+
+def _lenient_build(data: Any, problems: list[Problem]) -> DaemonConfig | None:
+    """The configuration with every key that has a problem left at its default (None if that fails)."""
+    d = copy.deepcopy(data)
+    for _ in range(5):
+        if not any([_drop(d, q.path) for q in problems]):
+            return None
+        try:
+            return _derive_period(configutil.build(DaemonConfig, d))
+        except ConfigError as exc:
+            problems = exc.problems
+    return None
 
 
 def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
@@ -259,8 +350,13 @@ def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:
     period = getattr(cfg.control, "period_s", cfg.loop.period_s)
     if abs(period - cfg.loop.period_s) > 1e-9:
         out.append(("control.period_s", f"must equal loop.period_s ({cfg.loop.period_s:g})"))
-    if not cfg.plc_map_path().exists():
-        out.append(("plc.map", f"file not found: {cfg.plc_map_path()}"))
+    for key, p in (
+        ("plc.map", cfg.plc_map_path()),
+        ("operator.setpoints_seed", cfg.setpoints_seed_path()),
+        ("emulator.plant", cfg.plant_path()),
+    ):
+        if not p.is_file():
+            out.append((key, f"file not found: {p}"))
     return out
 
 
@@ -343,12 +439,18 @@ def check_file(path: str | Path) -> tuple[str, list[str]]:
 
 
 def check_config_cli(ns: argparse.Namespace) -> int:
-    """``shsts-rt check-config FILE``: 0 valid, 2 with every problem listed on stderr."""
-    kind, lines = check_file(ns.file)
+    """``shsts-rt check-config [FILE]``: 0 valid, 2 with every problem listed on stderr. Without FILE: the
+    daemon configuration ``run`` would use (paths.find_config)."""
+    name = ns.file
+    if name is None:
+        path, how = paths.find_config(None)
+        name = str(path)
+        print(f"checking {name} ({how})")
+    kind, lines = check_file(name)
     if lines:
         for line in lines:
             print(line, file=sys.stderr)
-        print(f"{ns.file}: {len(lines)} problem(s) in this {kind} file", file=sys.stderr)
+        print(f"{name}: {len(lines)} problem(s) in this {kind} file", file=sys.stderr)
         return 2
-    print(f"{ns.file}: valid {kind} configuration")
+    print(f"{name}: valid {kind} configuration")
     return 0

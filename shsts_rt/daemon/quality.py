@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -661,7 +662,9 @@ class ResidualMonitor:
         else:
             # the valve travel since the level was last right (gain error), plus the flow's move over the
             # dead-time margin's tick (dead-time error)
-            return self.gain * (MODEL_UNCERTAINTY * self.travel + max(abs(x + self.b_u) for x in c[-2:]) * self.dt)
+            return self.gain * (
+                MODEL_UNCERTAINTY * self.travel + max(abs(x + self.b_u) for x in c[-2:]) * self.dt
+            )
         return MODEL_UNCERTAINTY * self.gain * activity
 
     def commands_still(self) -> bool:

@@ -119,7 +119,8 @@ def run_bench(
                 traces,
                 out / sc.name / "compare.png",
                 runs=[first],
-                labels={n: n for n in traces},
+                labels={n: f"{n} ({'PASS' if r.passed else 'FAIL'})" for n, r in per_controller.items()},
+                trusted={n for n, r in per_controller.items() if r.passed} or None,
                 title_suffix=f' | all controllers, run "{first.legend}"',
             )
     seeds_info = None
@@ -601,6 +602,20 @@ def bench_cli(ns: argparse.Namespace) -> int:
     if not scenarios:
         print(f"{ns.scenarios}: no *.yaml scenario files in this folder", file=sys.stderr)
         return 2
+    from ..progress import ProgressBar
+
+    names = {sc.name for sc in scenarios}
+    bar = ProgressBar(len(scenarios) * len(controller_names()), "hil bench")
+    done = 0
+
+    def log(msg: str) -> None:  # each run's line, with a progress bar under it on a terminal
+        nonlocal done
+        if bar.enabled:
+            sys.stderr.write("\r\x1b[K")
+        print(msg, file=sys.stderr, flush=True)
+        done += bool(msg.split() and msg.split()[0] in names)
+        bar.update(done, force=True)
+
     workers = getattr(ns, "workers", None) or (os.cpu_count() or 1)
     try:
         doc = run_bench(
@@ -608,17 +623,24 @@ def bench_cli(ns: argparse.Namespace) -> int:
             controller_names(),
             ns.out,
             plots_on=not ns.no_plots,
+            log=log,
             robustness=robustness,
             seeds=getattr(ns, "seeds", DEFAULT_SEEDS),
             workers=workers,
         )
     except (runner.ScenarioRunError, ConfigError) as exc:
+        bar.close()
         print(str(exc), file=sys.stderr)
         return 1
+    bar.close()
     print(f"bench written to {Path(ns.out) / 'bench.md'} and bench.json ({doc['total_wall_s']:.1f} s)")
     # the exit code is the paper scenarios' (robustness rows and seed pass rates are reported, not gated)
     paper = {sc.name for sc in scenarios}
-    nsmpc_ok = all(
-        m["passed"] for m in doc["results"] if m["controller"] == "nsmpc" and m["scenario"] in paper
+    nsmpc = [m for m in doc["results"] if m["controller"] == "nsmpc" and m["scenario"] in paper]
+    nsmpc_ok = all(m["passed"] for m in nsmpc)
+    runs_ok = sum(bool(m["passed"]) for m in doc["results"])
+    print(
+        f"hil bench: {'PASS' if nsmpc_ok else 'FAIL'}: nsmpc passed {sum(bool(m['passed']) for m in nsmpc)}/"
+        f"{len(nsmpc)} paper scenarios; all controllers {runs_ok}/{len(doc['results'])} runs passed"
     )
     return 0 if nsmpc_ok else 1

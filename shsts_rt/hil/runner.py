@@ -372,7 +372,13 @@ def write_outputs(result: ScenarioResult, out_dir: str | Path, *, plots_on: bool
             for r in result.runs
         }
         written.append(
-            plots.plot_scenario(result.scenario, traces, out / f"{result.scenario.name}.png", labels=labels)
+            plots.plot_scenario(
+                result.scenario,
+                traces,
+                out / f"{result.scenario.name}.png",
+                labels=labels,
+                checks=result.checks,
+            )
         )
     return written
 
@@ -418,8 +424,13 @@ def _progress_printer(name: str) -> Progress:
 
 def run_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt hil run SCENARIO --out DIR [--controller NAME] [--inprocess] [--no-plots]``."""
+    from ..paths import resolve_scenario
+
     try:
-        sc = load_scenario(ns.scenario)
+        sc = load_scenario(resolve_scenario(ns.scenario))
+    except FileNotFoundError as exc:
+        print(f"shsts-rt hil run: {exc}", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         return exc.report()
     if ns.controller is not None:
@@ -431,6 +442,11 @@ def run_cli(ns: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             return 2
+    try:  # before the run: an unwritable --out must not cost the run
+        Path(ns.out).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"shsts-rt hil run: cannot create --out {ns.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     try:
         result = run_scenario(sc, ns.controller, inprocess=ns.inprocess, progress=_progress_printer(sc.name))
     except (ScenarioRunError, ConfigError) as exc:
