@@ -17,7 +17,7 @@ def test_field_and_cross_field_problems_in_one_run(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "plc.port: must be > 0" in err  # field errors ...
     assert "quality.stale_ticks: must be an integer" in err
-    assert "plc.timeout_s: connect + read + write" in err  # ... and the cross-field rules, at once
+    assert "plc.timeout_s: connect + read" in err  # ... and the cross-field rules, at once
     assert "limits.afr_guard: must not exceed control.envelope.afr_min" in err
     assert err.strip().splitlines()[-1].endswith("4 problem(s) in this daemon file")
 

@@ -47,5 +47,5 @@ def test_hil_bench_ends_with_a_verdict_line(tmp_path, capsys):
     code = cli.main(["hil", "bench", "--scenarios", str(sdir), "--out", str(tmp_path / "b"), "--no-plots"])
     last = capsys.readouterr().out.strip().splitlines()[-1]
     verdict = "PASS" if code == 0 else "FAIL"
-    assert last.startswith(f"hil bench: {verdict}: nsmpc passed {1 if code == 0 else 0}/1 scenarios")
+    assert last.startswith(f"hil bench: {verdict}: nsmpc passed {1 if code == 0 else 0}/1 paper scenarios")
     assert last.endswith(f"/{len(CONTROLLER_NAMES)} runs passed")

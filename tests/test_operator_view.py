@@ -81,6 +81,14 @@ async def test_plc_trip_is_one_line_with_its_reset_and_set_says_outputs_stay_at_
             assert await shell("set", "reset", "plc", "--socket", str(sock)) == 0
             assert "stay at 0 V" not in capsys.readouterr().out  # the reset itself is not "accepted, but"
             recs = await r.run(6)
+            # the trip was a safe state: fuel stays cut (lockout) until the operator re-admits it
+            assert recs[-1]["state"] == "lockout"
+            capsys.readouterr()
+            assert await shell("status", "--socket", str(sock)) == 0
+            forced = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("OUTPUTS FORCED")]
+            assert len(forced) == 1 and "lockout" in forced[0] and "`shsts-rt set resume`" in forced[0]
+            assert await shell("set", "resume", "--socket", str(sock)) == 0
+            recs = await r.run(6)
             assert recs[-1]["state"] == "normal"
             capsys.readouterr()
             assert await shell("status", "--socket", str(sock)) == 0
