@@ -54,6 +54,8 @@ from .predictor import (
 from .rbf_smc import RbfSlidingMode
 
 MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
+DELAY_DEADBAND = 0.2  # ticks: the predictor takes a new dead-time estimate only beyond this change
+GAIN_DEADBAND = 0.03  # relative: ... and a new gain estimate
 RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
 
@@ -297,12 +299,15 @@ class RigLoop:
         whatever the filter; the record tells the dead time within a few moves."""
         for ch, bounds in (("fuel", self._fuel_bounds), ("air", self._air_bounds)):
             pred = getattr(self, ch).predictor
-            if isinstance(pred, ModelPredictor) and bounds.excited and len(bounds.kept) == 1:
-                pred.set_delay(bounds.kept[0])
+            # with a dead band: an estimate that moves with the noise must not move the prediction (the
+            # model's history re-read at another delay each tick is noise passed into the command)
+            if isinstance(pred, ModelPredictor) and bounds.delay_estimate is not None:
+                if abs(bounds.delay_estimate - (pred.d + pred.d_frac)) > DELAY_DEADBAND:
+                    pred.set_delay(bounds.delay_estimate)
             # the lag channel's gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded,
             # 2.0 unloaded); the feed-forward's static inverse uses the same estimate
             g = bounds.gain_estimate()
-            if g is not None and bounds.kind == "lag":
+            if g is not None and bounds.kind == "lag" and abs(g / self._gain_est[ch] - 1.0) > GAIN_DEADBAND:
                 self._gain_est[ch] = g
                 if isinstance(pred, ModelPredictor):
                     pred.set_gain(g)
@@ -628,6 +633,6 @@ class RigLoop:
         comps["coord.air_noise"] = self._air_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
-        comps["fuel.d"] = float(getattr(fuel.predictor, "d", 0))
-        comps["air.d"] = float(getattr(air.predictor, "d", 0))
+        comps["fuel.d"] = float(getattr(fuel.predictor, "d", 0)) + float(getattr(fuel.predictor, "d_frac", 0.0))
+        comps["air.d"] = float(getattr(air.predictor, "d", 0)) + float(getattr(air.predictor, "d_frac", 0.0))
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))

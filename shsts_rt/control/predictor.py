@@ -199,6 +199,7 @@ class ModelPredictor:
         self.trend_filter = trend_filter
         self.x = np.zeros(len(self.Bd))
         self.d_max = self.d + MAX_DELAY_ADAPT
+        self.d_frac = 0.0  # the dead time's part beyond d ticks (set_delay)
         self._ym: deque[float] = deque(maxlen=self.d_max + 1)
         self._resid = 0.0
         self._trend = 0.0
@@ -240,12 +241,17 @@ class ModelPredictor:
         self.x = self.Ad @ self.x + self.Bd * u_in
         ym_now = float(self.C @ self.x)
         self._ym.append(ym_now)
-        resid = y - self._ym[-1 - self.d]  # y(k) - y_m(k-d)
+        # y(k) - y_m(k - d), d possibly between two ticks (the reading interpolates between them)
+        resid = y - self._ym_delayed()
         diff = resid - self._resid
         self._resid = resid
         self._trend = self.trend_filter * self._trend + (1.0 - self.trend_filter) * diff
         self._resid_f += self.resid_alpha * (resid - self._resid_f)
         return ym_now + self._resid_f + self.trend_gain * self._trend * self.d
+
+    def _ym_delayed(self) -> float:
+        """y_m(k - d), d possibly between two ticks (the reading interpolates linearly between them)."""
+        return (1.0 - self.d_frac) * self._ym[-1 - self.d] + self.d_frac * self._ym[-2 - self.d]
 
     @property
     def gain(self) -> float:
@@ -260,18 +266,21 @@ class ModelPredictor:
         f = g / self.gain
         if abs(f - 1.0) < 1e-9:
             return
-        old_d = self._ym[-1 - self.d]
+        old_d = self._ym_delayed()
         self._ym = deque((v * f for v in self._ym), maxlen=self._ym.maxlen)
         self.C = self.C * f
-        shift = old_d - self._ym[-1 - self.d]
+        shift = old_d - self._ym_delayed()
         self._resid += shift
         self._resid_f += shift
         self._gain_factor *= f
 
-    def set_delay(self, d: int) -> None:
-        """Use a dead time of d ticks from now on (the rig loop's dead-time estimate, FlowBounds); the
-        model history is kept long enough for any d up to the configured one + MAX_DELAY_ADAPT."""
-        self.d = max(0, min(int(d), self.d_max))
+    def set_delay(self, d: float) -> None:
+        """Use a dead time of d ticks from now on (the rig loop's dead-time estimate, FlowBounds; it may
+        lie between two ticks); the model history is kept long enough for any d up to the configured one
+        + MAX_DELAY_ADAPT."""
+        d = max(0.0, min(float(d), float(self.d_max - 1)))
+        self.d = int(math.floor(d + 1e-9))
+        self.d_frac = d - self.d if d - self.d > 1e-6 else 0.0
 
     def next_delta(self, u: float) -> float:
         """Model change of the output over the next period if u is applied now (y_hat(k+1) - y_hat(k))."""
@@ -439,6 +448,7 @@ class FlowBounds:
     REL_MARGIN = 0.005  # relative widening of both bounds: lag and noise-level errors of the model
     BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     BIAS_FILTER = 0.6  # EWMA factor of the integrating channel's unexplained rate (as the predictor's trend)
+    PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
 
@@ -479,6 +489,8 @@ class FlowBounds:
         self._bias_lo = self._bias_hi = 0.0
         n = self.d_hi - self.d_lo + 1
         self._bias_rates = np.zeros(n)
+        self._sx12 = np.zeros(max(0, n - 1))
+        self.delay_estimate = None
         self._n_info = 0.0
         self._g_static: float | None = None
         self._sxx = np.zeros(n)
@@ -578,11 +590,15 @@ class FlowBounds:
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
         lam = self.LAMBDA
+        dms = []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
+            dms.append(dm)
             self._sxx[i] = lam * self._sxx[i] + dm * dm
             self._sxy[i] = lam * self._sxy[i] + dm * dy
             self._syy[i] = lam * self._syy[i] + dy * dy
+        for i in range(len(dms) - 1):  # adjacent pairs: a dead time between two ticks
+            self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
         resid = np.empty(len(self._sxx))
         gains = np.empty(len(self._sxx))
         for i in range(len(self._sxx)):
@@ -590,7 +606,29 @@ class FlowBounds:
             g = min(max(g, self.prior_lo), self.prior_hi)
             gains[i] = g
             resid[i] = max(0.0, self._syy[i] - 2.0 * g * self._sxy[i] + g * g * self._sxx[i])
+        # A dead time between two ticks d and d + 1 (the reading interpolates: y = (1 - f) F(k - d) +
+        # f F(k - d - 1)): a two-regressor fit per adjacent pair, a = g (1 - f), b = g f, both >= 0.
+        pair_best: tuple[float, int, float, float] | None = None  # (residual, i, gain, f)
+        for i in range(len(self._sx12)):
+            s11, s22, s12 = self._sxx[i], self._sxx[i + 1], self._sx12[i]
+            det = s11 * s22 - s12 * s12
+            if det <= 1e-12 * max(s11 * s22, 1e-30):
+                continue
+            a = (s22 * self._sxy[i] - s12 * self._sxy[i + 1]) / det
+            b = (s11 * self._sxy[i + 1] - s12 * self._sxy[i]) / det
+            if a < 0 or b < 0 or a + b <= 0:
+                continue
+            r = self._syy[i] - 2 * (a * self._sxy[i] + b * self._sxy[i + 1])
+            r += a * a * s11 + 2 * a * b * s12 + b * b * s22
+            r = max(0.0, r)
+            if pair_best is None or r < pair_best[0]:
+                g = min(max(a + b, self.prior_lo), self.prior_hi)
+                pair_best = (r, i, g, b / (a + b))
         best = float(resid.min())
+        frac: tuple[int, float, float] | None = None  # (i, gain, f) when a pair fits clearly better
+        if pair_best is not None and pair_best[0] < self.PAIR_GAIN * best:
+            frac = (pair_best[1], pair_best[2], pair_best[3])
+            best = pair_best[0]
         limit = max(self.reject_ratio * best, best + self.noise_floor)
         # enough excitation: the model's moves explain far more than the reading's noise could, over
         # several informative ticks (one big move fits anything); once trusted, the fits stay trusted
@@ -610,12 +648,13 @@ class FlowBounds:
                 lo = max(self.prior_lo, static * (1.0 - self.estimate_margin))
                 hi = min(self.prior_hi, static * (1.0 + self.estimate_margin))
                 self.g_ranges[i] = (min(lo, hi), max(lo, hi))
-            if excited and resid[i] > limit:
+            in_pair = frac is not None and i in (frac[0], frac[0] + 1)
+            if excited and resid[i] > limit and not in_pair:
                 ranges.append(self.g_ranges[i])
                 continue
             kept.append(d)
             if excited:
-                g = gains[i]
+                g = frac[1] if in_pair and frac is not None else gains[i]
                 lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
                 ranges.append((min(lo, hi), max(lo, hi)))
@@ -624,6 +663,14 @@ class FlowBounds:
         self.kept, self.g_ranges = kept, ranges
         self.excited = excited
         self.best_delay = self.d_lo + int(np.argmin(resid))
+        # the dead time the record shows, in ticks (fractional between two ticks), or None
+        if not excited:
+            self.delay_estimate: float | None = None
+        elif frac is not None:
+            self.delay_estimate = self.d_lo + frac[0] + frac[2]
+            self.best_delay = self.d_lo + frac[0] + (1 if frac[2] >= 0.5 else 0)
+        else:
+            self.delay_estimate = float(self.best_delay) if len(kept) == 1 else None
         used = [ranges[d - self.d_lo] for d in kept]
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)

@@ -247,11 +247,14 @@ def causal_windows(
 ) -> list[tuple[float, float]]:
     """[t_d, t_d + θ + T] after every disturbance start (θ: the disturbed channel's measurement delay):
     until then the flows are those of commands computed before any reading showed the upset, whatever
-    the controller (the same arithmetic as ``ratio_error_floor_pct``, Fig. 7)."""
+    the controller (the same arithmetic as ``ratio_error_floor_pct``, Fig. 7), in whole ticks."""
     if dead_times_s is None:
         return []
     dist = sc.disturbances if run.disturbances is None else run.disturbances
-    return [(d.t_s, d.t_s + dead_times_s[d.channel] + sc.period_s) for d in dist]
+    # whole ticks: a reading is taken on the tick grid, so a fractional dead time shows the upset at the
+    # next tick (ceil), whose command moves the flow by the tick after (+ T)
+    T = sc.period_s
+    return [(d.t_s, d.t_s + math.ceil(dead_times_s[d.channel] / T - 1e-9) * T + T) for d in dist]
 
 
 def robustness_metrics(
