@@ -301,9 +301,13 @@ class RigLoop:
             pred = getattr(self, ch).predictor
             # with a dead band: an estimate that moves with the noise must not move the prediction (the
             # model's history re-read at another delay each tick is noise passed into the command)
-            if isinstance(pred, ModelPredictor) and bounds.delay_estimate is not None:
-                if abs(bounds.delay_estimate - (pred.d + pred.d_frac)) > DELAY_DEADBAND:
-                    pred.set_delay(bounds.delay_estimate)
+            d_est = bounds.delay_estimate
+            if (
+                isinstance(pred, ModelPredictor)
+                and d_est is not None
+                and abs(d_est - (pred.d + pred.d_frac)) > DELAY_DEADBAND
+            ):
+                pred.set_delay(d_est)
             # the lag channel's gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded,
             # 2.0 unloaded); the feed-forward's static inverse uses the same estimate
             g = bounds.gain_estimate()
@@ -633,6 +637,6 @@ class RigLoop:
         comps["coord.air_noise"] = self._air_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
-        comps["fuel.d"] = float(getattr(fuel.predictor, "d", 0)) + float(getattr(fuel.predictor, "d_frac", 0.0))
-        comps["air.d"] = float(getattr(air.predictor, "d", 0)) + float(getattr(air.predictor, "d_frac", 0.0))
+        for ch, obj in (("fuel", fuel), ("air", air)):
+            comps[f"{ch}.d"] = float(getattr(obj.predictor, "d", 0)) + float(getattr(obj.predictor, "d_frac", 0.0))
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))

@@ -490,7 +490,7 @@ class FlowBounds:
         n = self.d_hi - self.d_lo + 1
         self._bias_rates = np.zeros(n)
         self._sx12 = np.zeros(max(0, n - 1))
-        self.delay_estimate = None
+        self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
         self._n_info = 0.0
         self._g_static: float | None = None
         self._sxx = np.zeros(n)
@@ -665,7 +665,7 @@ class FlowBounds:
         self.best_delay = self.d_lo + int(np.argmin(resid))
         # the dead time the record shows, in ticks (fractional between two ticks), or None
         if not excited:
-            self.delay_estimate: float | None = None
+            self.delay_estimate = None
         elif frac is not None:
             self.delay_estimate = self.d_lo + frac[0] + frac[2]
             self.best_delay = self.d_lo + frac[0] + (1 if frac[2] >= 0.5 else 0)
