@@ -638,5 +638,6 @@ class RigLoop:
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
         for ch, obj in (("fuel", fuel), ("air", air)):
-            comps[f"{ch}.d"] = float(getattr(obj.predictor, "d", 0)) + float(getattr(obj.predictor, "d_frac", 0.0))
+            pred = obj.predictor
+            comps[f"{ch}.d"] = float(getattr(pred, "d", 0)) + float(getattr(pred, "d_frac", 0.0))
         return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))
