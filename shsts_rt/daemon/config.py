@@ -166,6 +166,9 @@ class DaemonConfig:
     log: LogSection = field(default_factory=LogSection)
     control: ControlConfig = field(default_factory=ControlConfig)
     state_dir: str = ""  # "" = $STATE_DIRECTORY, else ./state
+    # a channel-model fragment (`shsts-rt identify` model.yaml: control: {fuel: {model: ...}, ...}) merged
+    # over the control section; relative paths are relative to this file; "" = none
+    model_file: str = ""
     # the file this came from: set by the loader, never a key of the file itself
     source: str = field(default="", compare=False, metadata={"internal": True})
 
@@ -207,6 +210,7 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
     p = Path(path) if path is not None else DEFAULT_CONFIG
     data = configutil.load_yaml(p)
     data = {} if data is None else data
+    data = merge_model_file(data, p)
     cfg = configutil.build(DaemonConfig, data, source=str(p))
     import dataclasses
 
@@ -215,6 +219,39 @@ def load_daemon_config(path: str | Path | None = None) -> DaemonConfig:
     if problems:
         raise ConfigError(problems, str(p))
     return cfg
+
+
+def model_file_path(model_file: str, config_path: str | Path) -> Path:
+    mp = Path(model_file)
+    return mp if mp.is_absolute() else Path(config_path).resolve().parent / mp
+
+
+def load_model_fragment(path: str | Path) -> dict[str, Any]:
+    """A ``model_file`` (``shsts-rt identify``'s model.yaml): its ``control`` mapping, validated on its own
+    (ConfigError naming the fragment's keys and file)."""
+    frag = configutil.load_yaml(path)
+    if not isinstance(frag, dict) or set(frag) != {"control"} or not isinstance(frag["control"], dict):
+        raise ConfigError([Problem("", "a model file holds exactly one mapping, control: {...}")], str(path))
+    configutil.build(ControlConfig, frag["control"], source=str(path), path="control")
+    return frag["control"]
+
+
+def deep_merge(base: Any, over: Any) -> Any:
+    """``over`` on top of ``base`` (mappings merged key by key, anything else replaced)."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for k, v in over.items():
+            out[k] = deep_merge(base.get(k), v)
+        return out
+    return over
+
+
+def merge_model_file(data: Any, config_path: str | Path) -> Any:
+    """The configuration mapping with its ``model_file`` fragment merged over ``control`` (if any)."""
+    if not isinstance(data, dict) or not data.get("model_file") or not isinstance(data["model_file"], str):
+        return data
+    frag = load_model_fragment(model_file_path(data["model_file"], config_path))
+    return {**data, "control": deep_merge(data.get("control") or {}, frag)}
 
 
 def cross_check(cfg: DaemonConfig) -> list[tuple[str, str]]:

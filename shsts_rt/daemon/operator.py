@@ -44,6 +44,12 @@ REQUEST_FIELDS: dict[str, frozenset[str]] = {
     "status": frozenset({"cmd"}),
     "set": frozenset({"cmd", "what", "value", "unit", "voltage"}),
 }
+try:  # `shsts-rt identify`'s requests: last-tick, model, load-model (shsts_rt/identify/daemon_side.py)
+    from ..identify import daemon_side as _identify
+
+    REQUEST_FIELDS.update(_identify.REQUESTS)
+except ImportError:  # pragma: no cover - a build without the identify package
+    _identify = None  # type: ignore[assignment]
 
 
 def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float) -> float:
@@ -202,6 +208,8 @@ class OperatorServer:
                 }
         if cmd == "status":
             return {"ok": True, "message": "status", "status": self.loop.status()}
+        if _identify is not None and cmd in _identify.REQUESTS:
+            return _identify.handle(self.loop, req)
         if cmd != "set":
             return {"ok": False, "message": f"refused: unknown command {cmd!r} (status, set)"}
         what = str(req.get("what", "")).lower()

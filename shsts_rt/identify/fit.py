@@ -184,9 +184,8 @@ def detect_quantum(y: np.ndarray) -> float:
         return 0.0
     for n in range(1, 7):
         q = 10.0**-n
-        if np.all(np.abs(y / q - np.round(y / q)) < 1e-3):
-            if len(np.unique(np.round(y / q))) > 1:
-                return q
+        if np.all(np.abs(y / q - np.round(y / q)) < 1e-3) and len(np.unique(np.round(y / q))) > 1:
+            return q
     return 0.0
 
 
