@@ -118,16 +118,16 @@ def load_model(loop: ControlLoop, path: Any) -> dict[str, Any]:
     loop.cfg = dataclasses.replace(loop.cfg, control=new_control)
     loop.controller = controller
     loop._reinit_pending = True  # bumpless: initialise from the actuators' commands at the next tick
-    kept = bool(loop.cfg.model_file) and bool(loop.cfg.source) and (
-        model_file_path(loop.cfg.model_file, loop.cfg.source).resolve() == p.resolve()
+    kept = (
+        bool(loop.cfg.model_file)
+        and bool(loop.cfg.source)
+        and (model_file_path(loop.cfg.model_file, loop.cfg.source).resolve() == p.resolve())
     )
     changes = []
     for ch in ("fuel", "air"):
         a, b = getattr(old, ch).model, getattr(new_control, ch).model
         if a != b:
-            changes.append(
-                f"{ch} gain {a.gain:.4g} -> {b.gain:.4g}, delay {a.delay_s:g} -> {b.delay_s:g} s"
-            )
+            changes.append(f"{ch} gain {a.gain:.4g} -> {b.gain:.4g}, delay {a.delay_s:g} -> {b.delay_s:g} s")
     loop.log.info("model loaded", path=str(p), changes=changes, controller=name, persistent=kept)
     persist = (
         "kept across restarts (model_file)"

@@ -153,7 +153,11 @@ def write_plot(path: str | Path, fits: Mapping[str, ChannelFit], records: Mappin
 
     chans = [ch for ch in fits if ch in records]
     fig, axes = plt.subplots(
-        2 * len(chans), 1, figsize=(9, 3.6 * len(chans)), sharex=False, squeeze=False,
+        2 * len(chans),
+        1,
+        figsize=(9, 3.6 * len(chans)),
+        sharex=False,
+        squeeze=False,
         gridspec_kw={"height_ratios": [3, 1] * len(chans)},
     )
     for i, ch in enumerate(chans):

@@ -1,0 +1,359 @@
+"""``identify --live``: a commissioning test through the running daemon's operator socket.
+
+Sequence (one channel is tested):
+
+1. Preflight: the daemon is ``normal`` with no alarm, the channel is in auto with a GOOD reading; the
+   running model, the envelope's afr_min, the command ranges and the manual-step limit are read (``model``
+   request). ``--amplitude`` must fit in half the manual-step limit (a full swing is one change).
+2. The channel goes to manual at its present command u0 (no jump) for a short baseline. During an air
+   test the fuel is held in manual at its present command too (a decision): left in auto, the
+   coordinator makes the fuel follow the air doublets up, and when the air comes back the fuel lags, so
+   the rich-command guard acted in every trial (``env.fuel_cmd`` 90-110 ticks into the test on the
+   emulator), which aborts the test; held, the fuel flow stays put (a lag channel: a constant command is
+   a constant flow) and the air, never below its start level, only makes the mixture leaner. During a
+   fuel test the air stays in auto: an integrating valve held at a fixed voltage drifts with any
+   mismatch between that voltage and the one that holds it still (measured: -5 % in 115 s, which
+   tripped the envelope), while in auto it holds its setpoint.
+3. Test signal around u0:
+   * fuel: a maximum-length PRBS (``scipy.signal.max_len_seq``) with a clock of 3 ticks between
+     u0 - A and u0 + A_up. A_up is recomputed every tick so that the fuel flow never exceeds what the
+     *measured* air burns at afr_min (with a 3 % margin): the flow per volt is taken from the baseline
+     (reading / command: the pump gives no flow at 0 V) and from the running model, whichever is larger
+     (the higher gain is the rich side). With the mixture already at afr_min the signal only goes down.
+   * air: doublets u0 + A for m ticks then u0 - A for m ticks (m = 1..4), gaps between them: the valve
+     integrates, so every doublet returns the flow to where it started, and the positive half comes
+     first (more air: leaner, never richer). The present command u0 is not exactly the one that holds
+     the valve still (the auto command jitters with the noise): held open loop, a 0.002 V error drifted
+     the air down 5 % in 110 s on the emulator (AFR to 13.97). So the test holds the level with a slow
+     proportional correction -Kp (y - y_start), Kp = 0.05 / (k' T) V per kg/s (a 20 s level loop, the
+     model's k'), small against the doublets (a 0.0008 kg/s reading noise moves the command 0.15 mV):
+     the record stays a valid open-loop-like record (the fit uses the command actually written).
+4. Every tick the daemon's last tick record is checked; the test aborts at once (and hands back) on a
+   state other than ``normal``, any alarm, an AFR-guard or envelope action (``limited``: ``env.*``,
+   anything ``rich``/``guard``), a measured AFR below afr_min, a setpoint or mode change by someone else,
+   a command other than the one asked for, or a missed tick.
+5. Hand-back: ``set mode auto`` for the tested channel, then the held fuel (bumpless: the controller
+   tracked the manual voltages), always, also on an abort or an exception.
+
+Waiting for the next tick is injected (``wait_tick``): the CLI polls ``last-tick`` on the wall clock, the
+tests step the lockstep daemon (never a wall-clock sleep).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import signal
+
+from .fit import Record
+
+Progress = Callable[[int, int, dict[str, Any]], None]
+READING = {"fuel": "fuel_lpm", "air": "air_kg_s"}
+COMMAND = {"fuel": "fuel_cmd_v", "air": "air_cmd_v"}
+DEFAULT_AMPLITUDE_V = {"fuel": 0.2, "air": 0.08}
+BASELINE_TICKS = 6
+SETTLE_TICKS = {"fuel": 8, "air": 5}
+AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the air / afr_min limit
+LEVEL_HOLD_RATE = 0.05  # 1/s: the air test's level correction (a 20 s loop on the integrating valve)
+
+
+class LiveError(ValueError):
+    """The live test cannot start (bad request, daemon not ready); one sentence."""
+
+
+@dataclass
+class LiveResult:
+    channel: str
+    record: Record
+    aborted: str | None
+    ticks: int
+    u0: float
+    handed_back: bool
+    hand_back_message: str = ""
+    log: list[str] = field(default_factory=list)
+
+
+class SocketSession:
+    """One persistent connection to the operator socket (one JSON object per line each way)."""
+
+    def __init__(self, path: str | Path, timeout_s: float = 5.0) -> None:
+        self.path = Path(path)
+        self.timeout_s = timeout_s
+        self._rw: tuple[asyncio.StreamReader, asyncio.StreamWriter] | None = None
+
+    async def __aenter__(self) -> SocketSession:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def request(self, req: dict[str, Any]) -> dict[str, Any]:
+        for attempt in (0, 1):  # the server closes a connection idle for 10 s: reconnect once
+            if self._rw is None:
+                self._rw = await asyncio.wait_for(
+                    asyncio.open_unix_connection(str(self.path)), self.timeout_s
+                )
+            reader, writer = self._rw
+            try:
+                writer.write((json.dumps(req) + "\n").encode())
+                await writer.drain()
+                line = await asyncio.wait_for(reader.readline(), self.timeout_s)
+                if not line:
+                    raise ConnectionResetError("the daemon closed the connection")
+                reply = json.loads(line)
+                return reply if isinstance(reply, dict) else {"ok": False, "message": "bad reply"}
+            except (ConnectionError, BrokenPipeError):
+                await self.close()
+                if attempt:
+                    raise
+        raise ConnectionError("unreachable")  # pragma: no cover
+
+    async def close(self) -> None:
+        if self._rw is not None:
+            _, writer = self._rw
+            self._rw = None
+            writer.close()
+            with contextlib.suppress(ConnectionError, OSError):
+                await writer.wait_closed()
+
+
+def poll_wait_tick(session: SocketSession, poll_s: float = 0.05) -> Callable[[], Awaitable[None]]:
+    """The CLI's tick wait: poll ``last-tick`` (wall clock: production only) until its k moves."""
+    state: dict[str, Any] = {"k": None}
+
+    async def wait() -> None:
+        if state["k"] is None:
+            r = await session.request({"cmd": "last-tick"})
+            state["k"] = (r.get("tick") or {}).get("k")
+        while True:
+            await asyncio.sleep(poll_s)
+            r = await session.request({"cmd": "last-tick"})
+            k = (r.get("tick") or {}).get("k")
+            if k is not None and k != state["k"]:
+                state["k"] = k
+                return
+
+    return wait
+
+
+# ---------------------------------------------------------------------------------------------- signal
+def fuel_pattern(n: int, clock: int = 3) -> np.ndarray:
+    """+1 / -1 PRBS (maximum-length sequence, 6 bits: 63 chips) held ``clock`` ticks, length n."""
+    seq = signal.max_len_seq(6)[0].astype(float) * 2.0 - 1.0
+    chips = np.repeat(seq, clock)
+    reps = int(math.ceil(n / len(chips)))
+    return np.tile(chips, reps)[:n]
+
+
+def air_pattern(n: int) -> np.ndarray:
+    """Doublets +1 (m ticks) then -1 (m ticks), m cycling 1..4, with gaps of 2-3 ticks; length n."""
+    out = np.zeros(n)
+    widths = (2, 1, 3, 2, 4, 1, 3, 2)
+    gaps = (3, 2, 3)
+    k, i = 0, 0
+    while True:
+        m = widths[i % len(widths)]
+        if k + 2 * m > n:
+            break
+        out[k : k + m] = 1.0
+        out[k + m : k + 2 * m] = -1.0
+        k += 2 * m + gaps[i % len(gaps)]
+        i += 1
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ test
+class LiveTest:
+    def __init__(
+        self,
+        session: Any,
+        channel: str,
+        wait_tick: Callable[[], Awaitable[None]],
+        *,
+        amplitude_v: float | None = None,
+        duration_s: float = 180.0,
+        progress: Progress | None = None,
+    ) -> None:
+        if channel not in ("fuel", "air"):
+            raise LiveError(f"--channel must be fuel or air, got {channel!r}")
+        self.session = session
+        self.channel = channel
+        self.wait_tick = wait_tick
+        self.amplitude_v = DEFAULT_AMPLITUDE_V[channel] if amplitude_v is None else float(amplitude_v)
+        self.duration_s = float(duration_s)
+        self.progress = progress
+        self.model: dict[str, Any] = {}
+
+    async def _req(self, req: dict[str, Any]) -> dict[str, Any]:
+        return await self.session.request(req)
+
+    async def _tick(self) -> dict[str, Any]:
+        r = await self._req({"cmd": "last-tick"})
+        if not r.get("ok"):
+            raise LiveError(f"the daemon gives no tick record: {r.get('message')}")
+        return dict(r["tick"])
+
+    async def preflight(self) -> dict[str, Any]:
+        ch = self.channel
+        r = await self._req({"cmd": "model"})
+        if not r.get("ok"):
+            raise LiveError(f"the daemon does not answer the model request: {r.get('message')}")
+        self.model = r["model"]
+        step = float(self.model["max_manual_step_v"])
+        if not (math.isfinite(self.amplitude_v) and 0 < self.amplitude_v <= step / 2):
+            raise LiveError(
+                f"--amplitude {self.amplitude_v:g} V must be above 0 and at most half the daemon's manual "
+                f"step limit ({step / 2:g} V)"
+            )
+        period = float(self.model["period_s"])
+        ticks = int(round(self.duration_s / period))
+        if not 60 <= ticks <= 3600:
+            raise LiveError(f"--duration {self.duration_s:g} s must be 60 .. 3600 ticks of {period:g} s")
+        tick = await self._tick()
+        if tick.get("state") != "normal":
+            raise LiveError(f"the daemon is in state {tick.get('state')!r}, not normal: no test now")
+        if tick.get("alarms"):
+            raise LiveError(f"the daemon has active alarms ({tick['alarms']}): clear them first")
+        for c in ("fuel", "air"):
+            if tick.get(f"mode_{c}") != "auto":
+                raise LiveError(f"the {c} channel is in {tick.get(f'mode_{c}')} mode: put it in auto first")
+        if tick.get(f"q_{ch}") != "GOOD" or tick.get(READING[ch]) is None:
+            raise LiveError(f"the {ch} reading is not GOOD: no test now")
+        return tick
+
+    def _fuel_cap(self, tick: dict[str, Any], u0: float, y0: float) -> float:
+        """Highest fuel command whose flow the measured air burns at afr_min (with the margin)."""
+        air = tick.get("air_kg_s")
+        if air is None or not math.isfinite(air):
+            return u0
+        afr_min, density = float(self.model["afr_min"]), float(self.model["density_kg_l"])
+        f_allow = air / afr_min * 60.0 / density * (1.0 - AFR_MARGIN)  # L/min
+        gains = [float(self.model["fuel"]["gain"])]
+        if u0 > 1e-3 and y0 > 0:
+            gains.append(y0 / u0)
+        return f_allow / max(gains)
+
+    def _abort_reason(
+        self, tick: dict[str, Any], asked: dict[str, float], sp0: tuple[Any, ...]
+    ) -> str | None:
+        if tick.get("state") != "normal":
+            return f"the daemon left normal operation (state {tick.get('state')})"
+        if tick.get("alarms"):
+            return f"alarm: {tick['alarms']}"
+        limited = [x for x in str(tick.get("limited") or "").split(",") if x]
+        guard = [x for x in limited if x.startswith("env.") or "rich" in x or "guard" in x]
+        if guard:
+            return f"the AFR envelope / guard acted ({', '.join(guard)})"
+        for ch, v in asked.items():
+            if tick.get(f"mode_{ch}") != "manual":
+                return f"the {ch} channel was put back in {tick.get(f'mode_{ch}')} by someone else"
+            u = tick.get(COMMAND[ch])
+            if u is None or abs(float(u) - v) > 1e-4:
+                return f"the daemon wrote {u} V on {ch}, not the test's {v:.4g} V"
+            if tick.get(f"q_{ch}") != "GOOD":
+                return f"the {ch} reading went BAD"
+        if (tick.get("sp_fuel_lpm"), tick.get("sp_air_kg_s"), tick.get("sp_afr")) != sp0:
+            return "the setpoints were changed during the test"
+        fuel, air = tick.get("fuel_lpm"), tick.get("air_kg_s")
+        afr_min, density = float(self.model["afr_min"]), float(self.model["density_kg_l"])
+        if fuel is not None and air is not None and fuel * density / 60.0 > 1e-4:
+            afr = air / (fuel * density / 60.0)
+            if afr < afr_min:
+                return f"the measured AFR {afr:.2f} fell below afr_min {afr_min:g}"
+        return None
+
+    async def run(self) -> LiveResult:
+        ch = self.channel
+        other = "air" if ch == "fuel" else "fuel"
+        tick = await self.preflight()
+        period = float(self.model["period_s"])
+        n = int(round(self.duration_s / period))
+        u0 = float(tick[COMMAND[ch]])
+        u_other = float(tick[COMMAND[other]])
+        lo, hi = (float(v) for v in self.model[f"{ch}_cmd_range_v"])
+        sp0 = (tick.get("sp_fuel_lpm"), tick.get("sp_air_kg_s"), tick.get("sp_afr"))
+        a = self.amplitude_v
+        n_sig = max(n - BASELINE_TICKS - SETTLE_TICKS[ch], 0)
+        pattern = fuel_pattern(n_sig) if ch == "fuel" else air_pattern(n_sig)
+        offsets = np.concatenate([np.zeros(BASELINE_TICKS), pattern, np.zeros(n - BASELINE_TICKS - n_sig)])
+        ts: list[float] = []
+        us: list[float] = []
+        ys: list[float] = []
+        log: list[str] = []
+        aborted: str | None = None
+        y_base: list[float] = []
+        k_prev: int | None = None
+        manual: list[str] = []
+        asked = {other: u_other} if ch == "air" else {}  # the fuel is held during an air test
+        try:
+            if asked:
+                r = await self._req(
+                    {"cmd": "set", "what": "mode", "value": "manual", "unit": other, "voltage": u_other}
+                )
+                if r.get("ok"):
+                    manual.append(other)
+                else:
+                    aborted = f"the daemon refused to hold the {other} channel: {r.get('message')}"
+            for i in range(n if aborted is None else 0):
+                # the voltage for this tick
+                v = u0
+                if offsets[i] < 0:
+                    v = u0 - a
+                elif offsets[i] > 0:
+                    v = u0 + a
+                    if ch == "fuel":  # never richer than the measured air allows at afr_min
+                        y0 = float(np.mean(y_base)) if y_base else float(tick[READING[ch]])
+                        cap = self._fuel_cap(tick, u0, y0)
+                        v = u0 if cap <= u0 else min(v, cap)
+                if ch == "air" and len(y_base) >= BASELINE_TICKS and ys:
+                    kp = LEVEL_HOLD_RATE / (float(self.model["air"]["gain"]) * period)
+                    v -= kp * (ys[-1] - float(np.mean(y_base)))
+                v = min(max(v, lo), hi)
+                if i == 0 or abs(v - us[-1]) > 1e-9:
+                    r = await self._req(
+                        {"cmd": "set", "what": "mode", "value": "manual", "unit": ch, "voltage": v}
+                    )
+                    if ch not in manual:
+                        manual.insert(0, ch)
+                    if not r.get("ok"):
+                        aborted = f"the daemon refused the test voltage {v:.4g} V: {r.get('message')}"
+                        break
+                await self.wait_tick()
+                tick = await self._tick()
+                k = int(tick["k"])
+                if k_prev is not None and k != k_prev + 1:
+                    aborted = f"missed {k - k_prev - 1} tick(s): the record would have a gap"
+                    break
+                k_prev = k
+                reason = self._abort_reason(tick, {ch: v, **asked}, sp0)
+                if reason is not None:
+                    aborted = reason
+                    break
+                y = tick.get(READING[ch])
+                # the tick's record: the reading it read and the command it wrote (the fit's convention)
+                ts.append(float(tick.get("t") or k * period))
+                us.append(float(tick[COMMAND[ch]]))
+                ys.append(float(y) if y is not None else math.nan)
+                if i < BASELINE_TICKS:
+                    y_base.append(ys[-1])
+                if self.progress is not None:
+                    self.progress(i + 1, n, tick)
+        finally:
+            msgs = []
+            handed = True
+            for c in manual:  # the tested channel first, then the held one
+                r = await self._req({"cmd": "set", "what": "mode", "value": "auto", "unit": c})
+                handed = handed and bool(r.get("ok"))
+                msgs.append(str(r.get("message", "")))
+        if aborted:
+            log.append(f"aborted: {aborted}")
+        rec = Record(ch, np.array(ts), np.array(us), np.array(ys), period_s=period, source="live test")
+        return LiveResult(ch, rec, aborted, len(ys), u0, handed, "; ".join(msgs), log)
