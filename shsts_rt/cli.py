@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     bn.add_argument("--quick", action="store_true")
     bn.add_argument("--out", required=True)
     bn.set_defaults(handler="shsts_rt.bench:bench_cli")
+
+    from .identify.cli import add_parser as add_identify_parser  # shsts-rt identify (docs/identify.md)
+
+    add_identify_parser(sub)
     return p
 
 

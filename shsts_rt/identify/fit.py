@@ -316,6 +316,11 @@ def fit_channel(
                 warnings.append(
                     f"{rec.channel} {name} = {p[idx]:.4g} s is poorly determined (95 % CI +-{ci[name]:.2g} s)"
                 )
+    if float(np.std(y[val_sl])) < 3.0 * max(sigma, quantum):
+        warnings.append(
+            f"the validation part (last {n - split} ticks) is hardly excited (its spread is within 3 sigma "
+            "of the noise): its NRMSE measures the noise, not the model"
+        )
     fit = ChannelFit(
         channel=rec.channel,
         kind=kind,
