@@ -45,10 +45,10 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import optimize
 
 from ..control.config import ModelConfig
-from ..control.predictor import discrete_model, levinson_fit
+from ..control.predictor import levinson_fit
 
 Kind = Literal["lag", "integrating"]
 CHANNEL_KIND: dict[str, Kind] = {"fuel": "lag", "air": "integrating"}
@@ -137,10 +137,30 @@ def _sig(v: float, digits: int) -> float:
 
 
 # ------------------------------------------------------------------------------------------- simulation
-def _tf(kind: Kind, gain: float, taus: tuple[float, ...], dt: float) -> tuple[np.ndarray, np.ndarray]:
-    Ad, Bd, C = discrete_model(ModelConfig(kind=kind, gain=gain, time_constants_s=taus), dt)
-    num, den = signal.ss2tf(Ad, Bd.reshape(-1, 1), C.reshape(1, -1), np.zeros((1, 1)))
-    return np.atleast_1d(np.squeeze(num)), den
+def step_response(kind: Kind, gain: float, taus: tuple[float, ...], n: int, dt: float = 1.0) -> np.ndarray:
+    """S(m), m = 0..n-1: the model's response at t = m dt to a unit step of u at t = 0.
+
+    With a zero-order hold the sampled response to a step equals the continuous step response at the
+    sample instants, so this is the exact ZOH model (the same as iterating
+    :func:`shsts_rt.control.predictor.discrete_model`), in closed form: a chain of lags with distinct time
+    constants has s(t)/gain = 1 - sum_i c_i exp(-t / tau_i),
+    c_i = tau_i^(n-1) / prod_(j != i) (tau_i - tau_j);
+    behind an integrator, s(t)/gain = t - sum_i c_i tau_i (1 - exp(-t / tau_i)). Nearly equal time constants
+    are separated by 1e-4 relative (a response change far below any reading's resolution)."""
+    ts = sorted((float(t) for t in taus if t > 0), reverse=True)
+    for i in range(1, len(ts)):
+        if ts[i - 1] - ts[i] < 1e-4 * ts[i - 1]:
+            ts[i] = ts[i - 1] * (1 - 1e-4)
+    t = np.arange(n) * dt
+    c = [
+        ti ** (len(ts) - 1) / np.prod([ti - tj for j, tj in enumerate(ts) if j != i])
+        for i, ti in enumerate(ts)
+    ]
+    s: np.ndarray = np.ones(n) if kind == "lag" else t.astype(float)
+    for ci, ti in zip(c, ts, strict=True):
+        s = s - (ci * np.exp(-t / ti) if kind == "lag" else ci * ti * (1.0 - np.exp(-t / ti)))
+    s[0] = 0.0
+    return gain * s
 
 
 def simulate(
@@ -154,21 +174,26 @@ def simulate(
     u_bias: float = 0.0,
     y0: float = 0.0,
 ) -> np.ndarray:
-    """The model's reading y_m(k) = C x(k - d) over the record (convention of the module docstring).
+    """The model's reading y_m(k) = C x(k - d) over the record (convention of the module docstring),
+    as the superposition of the step responses of the command's moves.
 
     ``lag``: starts at rest under u[0] (the lags settled); ``integrating``: starts still at ``y0``, driven
-    by u - u_bias."""
+    by u - u_bias from rest."""
     u = np.asarray(u, dtype=float)
-    num, den = _tf(kind, gain, taus, dt)
+    n = len(u)
     if kind == "lag":
-        w = signal.lfilter(num, den, u - u[0]) + gain * u[0]
+        v = u - u[0]
+        base = gain * u[0]
     else:
-        w = signal.lfilter(num, den, u - u_bias) + y0
+        v = u - u_bias
+        base = y0
+    dv = np.diff(v, prepend=0.0)
+    w = np.convolve(dv, step_response(kind, gain, taus, n, dt))[:n] + base
     if d <= 0:
         return np.asarray(w)
     out = np.empty_like(w)
     out[:d] = w[0]
-    out[d:] = w[: len(w) - d]
+    out[d:] = w[: n - d]
     return out
 
 
@@ -267,25 +292,66 @@ def fit_channel(
         q = decode(p)
         return simulate(kind, q["gain"], q["taus"], d, u, dt, u_bias=q["u_bias"], y0=q["y0"])
 
+    # Variable projection for the dead-time search: the model is linear in the gain (and, integrating, in
+    # the start level and gain x bias), so for each candidate d only the lag(s) are searched and the
+    # linear parameters solved by least squares inside; the kept d is then polished with every parameter
+    # free (its Jacobian gives the confidence intervals).
+    n_tau = len(x0) - 1 if kind == "lag" else 1
+    ones = np.ones_like(u)
+
+    def basis(taus: tuple[float, ...], d: int) -> np.ndarray:
+        if kind == "lag":
+            return simulate("lag", 1.0, taus, d, u, dt)[:, None]
+        return np.column_stack(
+            [
+                ones,
+                simulate("integrating", 1.0, taus, d, u, dt),
+                -simulate("integrating", 1.0, taus, d, ones, dt),
+            ]
+        )
+
+    def vp_resid(tp: np.ndarray, d: int) -> np.ndarray:
+        A = basis(tuple(float(t) for t in tp) + (fixed if kind == "lag" else ()), d)[fit_sl]
+        coef, *_ = np.linalg.lstsq(A, y[fit_sl], rcond=None)
+        return A @ coef - y[fit_sl]
+
+    def full_params(tp: np.ndarray, d: int) -> np.ndarray:
+        taus = tuple(float(t) for t in tp) + (fixed if kind == "lag" else ())
+        coef, *_ = np.linalg.lstsq(basis(taus, d)[fit_sl], y[fit_sl], rcond=None)
+        if kind == "lag":
+            return np.concatenate([[coef[0]], tp])
+        g = coef[1] if abs(coef[1]) > 1e-12 else 1e-12
+        return np.array([g, tp[0], coef[2] / g, coef[0]])
+
     best: tuple[float, int, Any] | None = None
     costs: dict[int, dict[str, float]] = {}
     for d in delays:
         try:
-            res = optimize.least_squares(
-                lambda p, d=d: sim(p, d)[fit_sl] - y[fit_sl], x0, bounds=(lb, ub), x_scale="jac"
+            r0 = optimize.least_squares(
+                lambda tp, d=d: vp_resid(tp, d),
+                x0[1 : 1 + n_tau],
+                bounds=(lb[1 : 1 + n_tau], ub[1 : 1 + n_tau]),
             )
+            pd = full_params(r0.x, d)
         except (ValueError, np.linalg.LinAlgError) as exc:  # pragma: no cover - degenerate records
             costs[d] = {"fit_rms": math.inf, "validation_rms": math.inf, "error": str(exc)}  # type: ignore[dict-item]
             continue
-        ym = sim(res.x, d)
+        ym = sim(pd, d)
         fit_rms = float(np.sqrt(np.mean((ym[fit_sl] - y[fit_sl]) ** 2)))
         val_rms = float(np.sqrt(np.mean((ym[val_sl] - y[val_sl]) ** 2)))
         costs[d] = {"fit_rms": fit_rms, "validation_rms": val_rms}
         if best is None or val_rms < best[0]:
-            best = (val_rms, d, res)
+            best = (val_rms, d, pd)
     if best is None:
         raise FitError(f"the {rec.channel} fit failed for every dead-time candidate")
-    _, d, res = best
+    _, d, pd = best
+    if kind == "lag" or pd[0] > 0:
+        start = np.clip(pd, lb + 1e-12, np.where(np.isfinite(ub), ub - 1e-12, np.inf))
+    else:
+        start = x0
+    res = optimize.least_squares(
+        lambda p: sim(p, d)[fit_sl] - y[fit_sl], start, bounds=(lb, ub), x_scale="jac"
+    )
     p = res.x
     q = decode(p)
     ym = sim(p, d)
