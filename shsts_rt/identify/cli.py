@@ -159,6 +159,7 @@ async def identify_async(
                     "aborted": res.aborted,
                     "handed_back": res.handed_back,
                     "hand_back": res.hand_back_message,
+                    "envelope_ticks": res.envelope_ticks,
                 }
             }
             if not res.handed_back:

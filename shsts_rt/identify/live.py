@@ -15,7 +15,7 @@ Sequence (one channel is tested):
    mismatch between that voltage and the one that holds it still (measured: -5 % in 115 s, which
    tripped the envelope), while in auto it holds its setpoint.
 3. Test signal around u0:
-   * fuel: a maximum-length PRBS (``scipy.signal.max_len_seq``) with a clock of 3 ticks between
+   * fuel: a maximum-length PRBS (``scipy.signal.max_len_seq``) with a clock of 5 ticks between
      u0 - A and u0 + A_up. A_up is recomputed every tick so that the fuel flow never exceeds what the
      *measured* air burns at afr_min (with a 3 % margin): the flow per volt is taken from the baseline
      (reading / command: the pump gives no flow at 0 V) and from the running model, whichever is larger
@@ -29,8 +29,8 @@ Sequence (one channel is tested):
      model's k'), small against the doublets (a 0.0008 kg/s reading noise moves the command 0.15 mV):
      the record stays a valid open-loop-like record (the fit uses the command actually written).
 4. Every tick the daemon's last tick record is checked; the test aborts at once (and hands back) on a
-   state other than ``normal``, any alarm, an AFR-guard or envelope action (``limited``: ``env.*``,
-   anything ``rich``/``guard``), a measured AFR below afr_min, a setpoint or mode change by someone else,
+   state other than ``normal``, any alarm, an AFR-guard action (``limited``: see GUARD_FLAGS), a
+   measured AFR below afr_min, a setpoint or mode change by someone else,
    a command other than the one asked for, or a missed tick.
 5. Hand-back: ``set mode auto`` for the tested channel, then the held fuel (bumpless: the controller
    tracked the manual voltages), always, also on an abort or an exception.
@@ -58,10 +58,29 @@ from .fit import Record
 Progress = Callable[[int, int, dict[str, Any]], None]
 READING = {"fuel": "fuel_lpm", "air": "air_kg_s"}
 COMMAND = {"fuel": "fuel_cmd_v", "air": "air_cmd_v"}
-DEFAULT_AMPLITUDE_V = {"fuel": 0.2, "air": 0.08}
+# Default amplitudes. Fuel: a flow step of 0.12 L/min (2.3 % of the 5.23 L/min operating point, 40x the
+# reading's noise sigma), at most 0.1 V, with the larger of the model's and the measured (reading/command)
+# flow per volt. The limit is the daemon's reading-noise check (RMS of the residual's steps over 6 ticks
+# <= quality.fuel_noise_max_lpm, 0.2 L/min): on a plant whose dead time differs from the model's by one
+# tick every step of the test signal becomes a one-tick residual pulse of its own size, and a 1.3x pump
+# with a 4 s delay went to hold with 0.2 V steps and with 0.1 V steps (0.2 L/min) on a 3-tick PRBS clock
+# (measured); 0.12 L/min on a 5-tick clock keeps that RMS near 0.07 L/min. Air 0.08 V (0.021 kg/s per
+# tick on the valve integrator).
+DEFAULT_AMPLITUDE_V = {"fuel": 0.1, "air": 0.08}
+FUEL_STEP_LPM = 0.12
+PRBS_CLOCK = 5
 BASELINE_TICKS = 6
 SETTLE_TICKS = {"fuel": 8, "air": 5}
 AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the air / afr_min limit
+# The guards (a limit on a command because the mixture is, or is about to be, rich): the loop's measured-
+# AFR guard, the hold's fuel cap and the controller's rich-command guard. Any of them aborts the test.
+# The envelope's selects on the *references* (env.fuel_rich, env.air_rich, ...) do not: they are computed
+# with the running model's estimate of the actual fuel, which on the mismatched plant being identified is
+# off by the very error the test is for (a 4 s pump behind a 3 s model puts a transient of the test's step
+# size into it), they only ever make the mixture leaner (air up, fuel reference down) and they do not
+# touch a channel in manual. They are counted (identify.json: live.envelope_ticks). The test's own fuel
+# cap (measured air / afr_min) and the measured-AFR check keep the mixture lean.
+GUARD_FLAGS = frozenset({"rich_guard_fuel", "rich_guard_air", "hold_fuel_rich", "env.fuel_cmd"})
 LEVEL_HOLD_RATE = 0.05  # 1/s: the air test's level correction (a 20 s loop on the integrating valve)
 
 
@@ -78,6 +97,7 @@ class LiveResult:
     u0: float
     handed_back: bool
     hand_back_message: str = ""
+    envelope_ticks: int = 0
     log: list[str] = field(default_factory=list)
 
 
@@ -145,7 +165,7 @@ def poll_wait_tick(session: SocketSession, poll_s: float = 0.05) -> Callable[[],
 
 
 # ---------------------------------------------------------------------------------------------- signal
-def fuel_pattern(n: int, clock: int = 3) -> np.ndarray:
+def fuel_pattern(n: int, clock: int = PRBS_CLOCK) -> np.ndarray:
     """+1 / -1 PRBS (maximum-length sequence, 6 bits: 63 chips) held ``clock`` ticks, length n."""
     seq = signal.max_len_seq(6)[0].astype(float) * 2.0 - 1.0
     chips = np.repeat(seq, clock)
@@ -187,10 +207,12 @@ class LiveTest:
         self.session = session
         self.channel = channel
         self.wait_tick = wait_tick
+        self.amplitude_given = amplitude_v is not None
         self.amplitude_v = DEFAULT_AMPLITUDE_V[channel] if amplitude_v is None else float(amplitude_v)
         self.duration_s = float(duration_s)
         self.progress = progress
         self.model: dict[str, Any] = {}
+        self.envelope_ticks = 0
 
     async def _req(self, req: dict[str, Any]) -> dict[str, Any]:
         return await self.session.request(req)
@@ -218,13 +240,17 @@ class LiveTest:
         if not 60 <= ticks <= 3600:
             raise LiveError(f"--duration {self.duration_s:g} s must be 60 .. 3600 ticks of {period:g} s")
         tick = await self._tick()
-        if tick.get("state") != "normal":
-            raise LiveError(f"the daemon is in state {tick.get('state')!r}, not normal: no test now")
-        if tick.get("alarms"):
-            raise LiveError(f"the daemon has active alarms ({tick['alarms']}): clear them first")
+        st = (await self._req({"cmd": "status"})).get("status") or {}  # the present state and modes
+        if st.get("state") != "normal" or tick.get("state") != "normal":
+            raise LiveError(f"the daemon is in state {st.get('state')!r}, not normal: no test now")
+        if st.get("alarms") or tick.get("alarms"):
+            raise LiveError(
+                f"the daemon has active alarms ({', '.join(st.get('alarms') or {})}): clear them first"
+            )
         for c in ("fuel", "air"):
-            if tick.get(f"mode_{c}") != "auto":
-                raise LiveError(f"the {c} channel is in {tick.get(f'mode_{c}')} mode: put it in auto first")
+            mode = (st.get("modes") or {}).get(c)
+            if mode != "auto" or tick.get(f"mode_{c}") != "auto":
+                raise LiveError(f"the {c} channel is in {mode} mode: put it in auto first")
         if tick.get(f"q_{ch}") != "GOOD" or tick.get(READING[ch]) is None:
             raise LiveError(f"the {ch} reading is not GOOD: no test now")
         return tick
@@ -249,9 +275,10 @@ class LiveTest:
         if tick.get("alarms"):
             return f"alarm: {tick['alarms']}"
         limited = [x for x in str(tick.get("limited") or "").split(",") if x]
-        guard = [x for x in limited if x.startswith("env.") or "rich" in x or "guard" in x]
+        guard = [x for x in limited if x in GUARD_FLAGS]
         if guard:
-            return f"the AFR envelope / guard acted ({', '.join(guard)})"
+            return f"the AFR guard acted ({', '.join(guard)})"
+        self.envelope_ticks += any(x.startswith("env.") for x in limited)
         for ch, v in asked.items():
             if tick.get(f"mode_{ch}") != "manual":
                 return f"the {ch} channel was put back in {tick.get(f'mode_{ch}')} by someone else"
@@ -280,6 +307,10 @@ class LiveTest:
         u_other = float(tick[COMMAND[other]])
         lo, hi = (float(v) for v in self.model[f"{ch}_cmd_range_v"])
         sp0 = (tick.get("sp_fuel_lpm"), tick.get("sp_air_kg_s"), tick.get("sp_afr"))
+        if ch == "fuel" and not self.amplitude_given:
+            y_now = float(tick[READING[ch]])
+            gain = max(float(self.model["fuel"]["gain"]), y_now / u0 if u0 > 1e-3 else 0.0)
+            self.amplitude_v = min(self.amplitude_v, FUEL_STEP_LPM / gain)
         a = self.amplitude_v
         n_sig = max(n - BASELINE_TICKS - SETTLE_TICKS[ch], 0)
         pattern = fuel_pattern(n_sig) if ch == "fuel" else air_pattern(n_sig)
@@ -339,7 +370,7 @@ class LiveTest:
                     break
                 y = tick.get(READING[ch])
                 # the tick's record: the reading it read and the command it wrote (the fit's convention)
-                ts.append(float(tick.get("t") or k * period))
+                ts.append(k * period)
                 us.append(float(tick[COMMAND[ch]]))
                 ys.append(float(y) if y is not None else math.nan)
                 if i < BASELINE_TICKS:
@@ -356,4 +387,4 @@ class LiveTest:
         if aborted:
             log.append(f"aborted: {aborted}")
         rec = Record(ch, np.array(ts), np.array(us), np.array(ys), period_s=period, source="live test")
-        return LiveResult(ch, rec, aborted, len(ys), u0, handed, "; ".join(msgs), log)
+        return LiveResult(ch, rec, aborted, len(ys), u0, handed, "; ".join(msgs), self.envelope_ticks, log)
