@@ -40,7 +40,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--live", action="store_true", help="run a commissioning test through the daemon")
     p.add_argument("--channel", choices=("fuel", "air", "both"), default=None, help="default: both")
     p.add_argument("--amplitude", type=float, default=None, help="live: test amplitude, V")
-    p.add_argument("--duration", type=float, default=180.0, help="live: test length, s (default 180)")
+    p.add_argument("--duration", type=float, default=None, help="live: test length, s (fuel 300, air 180)")
     p.add_argument("--out", default="identify", help="output directory (default ./identify)")
     p.add_argument("--config", default=None, help="daemon configuration (the prior model)")
     p.add_argument("--ar", action="store_true", help="write the fitted AR coefficients into model.yaml")
@@ -77,7 +77,7 @@ def _check_args(ns: argparse.Namespace) -> None:
         raise BadInput(f"--ar-order must be 1 .. 32, got {ns.ar_order}")
     if ns.last is not None and ns.last < 40:
         raise BadInput(f"--last must be at least 40 ticks, got {ns.last}")
-    if not (math.isfinite(ns.duration) and ns.duration > 0):
+    if ns.duration is not None and not (math.isfinite(ns.duration) and ns.duration > 0):
         raise BadInput(f"--duration must be a positive number of seconds, got {ns.duration:g}")
 
 

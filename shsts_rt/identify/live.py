@@ -15,7 +15,7 @@ Sequence (one channel is tested):
    mismatch between that voltage and the one that holds it still (measured: -5 % in 115 s, which
    tripped the envelope), while in auto it holds its setpoint.
 3. Test signal around u0:
-   * fuel: a maximum-length PRBS (``scipy.signal.max_len_seq``) with a clock of 5 ticks between
+   * fuel: a maximum-length PRBS (``scipy.signal.max_len_seq``) with a clock of 6 ticks between
      u0 - A and u0 + A_up. A_up is recomputed every tick so that the fuel flow never exceeds what the
      *measured* air burns at afr_min (with a 3 % margin): the flow per volt is taken from the baseline
      (reading / command: the pump gives no flow at 0 V) and from the running model, whichever is larger
@@ -26,7 +26,9 @@ Sequence (one channel is tested):
      the valve still (the auto command jitters with the noise): held open loop, a 0.002 V error drifted
      the air down 5 % in 110 s on the emulator (AFR to 13.97). So the test holds the level with a slow
      proportional correction -Kp (y - y_start), Kp = 0.05 / (k' T) V per kg/s (a 20 s level loop, the
-     model's k'), small against the doublets (a 0.0008 kg/s reading noise moves the command 0.15 mV):
+     model's k'), updated only in the gaps between doublets once the last doublet has passed through
+     the dead time (6-7 tick gaps, the correction held during a doublet): corrected during a doublet,
+     it answered the doublet's own excursion and pushed the flow 2 % below its start (measured);
      the record stays a valid open-loop-like record (the fit uses the command actually written).
 4. Every tick the daemon's last tick record is checked; the test aborts at once (and hands back) on a
    state other than ``normal``, any alarm, an AFR-guard action (``limited``: see GUARD_FLAGS), a
@@ -58,17 +60,21 @@ from .fit import Record
 Progress = Callable[[int, int, dict[str, Any]], None]
 READING = {"fuel": "fuel_lpm", "air": "air_kg_s"}
 COMMAND = {"fuel": "fuel_cmd_v", "air": "air_cmd_v"}
-# Default amplitudes. Fuel: a flow step of 0.12 L/min (2.3 % of the 5.23 L/min operating point, 40x the
-# reading's noise sigma), at most 0.1 V, with the larger of the model's and the measured (reading/command)
-# flow per volt. The limit is the daemon's reading-noise check (RMS of the residual's steps over 6 ticks
-# <= quality.fuel_noise_max_lpm, 0.2 L/min): on a plant whose dead time differs from the model's by one
-# tick every step of the test signal becomes a one-tick residual pulse of its own size, and a 1.3x pump
-# with a 4 s delay went to hold with 0.2 V steps and with 0.1 V steps (0.2 L/min) on a 3-tick PRBS clock
-# (measured); 0.12 L/min on a 5-tick clock keeps that RMS near 0.07 L/min. Air 0.08 V (0.021 kg/s per
-# tick on the valve integrator).
-DEFAULT_AMPLITUDE_V = {"fuel": 0.1, "air": 0.08}
-FUEL_STEP_LPM = 0.12
-PRBS_CLOCK = 5
+# Default amplitudes. Fuel: down by a flow step of 0.2 L/min (4 % of the 5.23 L/min operating point), at
+# most 0.2 V, with the larger of the model's and the measured (reading/command) flow per volt; up by what
+# the AFR allows (about 0.1 L/min at the 14.7 target). Two limits meet here. (1) The dominant lag: at 1 s
+# sampling a 0.25 s lag (a1 0.7x) moves the first sample after a step by 2 % of the step, so +-15 % on
+# it at 2x noise needs steps of about 0.3 L/min and 25+ of them (0.12 L/min steps gave 27 % errors,
+# measured). (2) The daemon's reading-noise check (RMS of the residual's steps over 6 ticks <=
+# quality.fuel_noise_max_lpm, 0.2 L/min): on a plant whose dead time differs from the model's, every
+# step of the test becomes a residual pulse of its own size (a 1.3x pump with a 4 s delay went to hold
+# with 0.2 V steps on a 3-tick PRBS clock, measured). With a 6-tick clock a 6-tick window holds at most
+# one step's pulse (RMS 0.58 x step = 0.17 L/min for a 0.3 L/min step). Hence the 6-tick clock and the
+# 300 s default for the fuel (50 chips). Air 0.08 V (0.021 kg/s per tick on the valve integrator).
+DEFAULT_AMPLITUDE_V = {"fuel": 0.2, "air": 0.08}
+DEFAULT_DURATION_S = {"fuel": 300.0, "air": 180.0}
+FUEL_STEP_LPM = 0.2
+PRBS_CLOCK = 6
 BASELINE_TICKS = 6
 SETTLE_TICKS = {"fuel": 8, "air": 5}
 AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the air / afr_min limit
@@ -81,7 +87,9 @@ AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the ai
 # touch a channel in manual. They are counted (identify.json: live.envelope_ticks). The test's own fuel
 # cap (measured air / afr_min) and the measured-AFR check keep the mixture lean.
 GUARD_FLAGS = frozenset({"rich_guard_fuel", "rich_guard_air", "hold_fuel_rich", "env.fuel_cmd"})
+START_AFR_MARGIN = 0.03  # the test starts only with the measured AFR at least this much leaner than afr_min
 LEVEL_HOLD_RATE = 0.05  # 1/s: the air test's level correction (a 20 s loop on the integrating valve)
+LEVEL_QUIET_TICKS = 4  # ... updated only this many ticks after the last doublet (dead time + lag)
 
 
 class LiveError(ValueError):
@@ -174,10 +182,10 @@ def fuel_pattern(n: int, clock: int = PRBS_CLOCK) -> np.ndarray:
 
 
 def air_pattern(n: int) -> np.ndarray:
-    """Doublets +1 (m ticks) then -1 (m ticks), m cycling 1..4, with gaps of 2-3 ticks; length n."""
+    """Doublets +1 (m ticks) then -1 (m ticks), m cycling 1..4, with gaps of 6-7 ticks; length n."""
     out = np.zeros(n)
     widths = (2, 1, 3, 2, 4, 1, 3, 2)
-    gaps = (3, 2, 3)
+    gaps = (6, 7, 6)
     k, i = 0, 0
     while True:
         m = widths[i % len(widths)]
@@ -199,7 +207,7 @@ class LiveTest:
         wait_tick: Callable[[], Awaitable[None]],
         *,
         amplitude_v: float | None = None,
-        duration_s: float = 180.0,
+        duration_s: float | None = None,
         progress: Progress | None = None,
     ) -> None:
         if channel not in ("fuel", "air"):
@@ -209,7 +217,7 @@ class LiveTest:
         self.wait_tick = wait_tick
         self.amplitude_given = amplitude_v is not None
         self.amplitude_v = DEFAULT_AMPLITUDE_V[channel] if amplitude_v is None else float(amplitude_v)
-        self.duration_s = float(duration_s)
+        self.duration_s = DEFAULT_DURATION_S[channel] if duration_s is None else float(duration_s)
         self.progress = progress
         self.model: dict[str, Any] = {}
         self.envelope_ticks = 0
@@ -253,6 +261,13 @@ class LiveTest:
                 raise LiveError(f"the {c} channel is in {mode} mode: put it in auto first")
         if tick.get(f"q_{ch}") != "GOOD" or tick.get(READING[ch]) is None:
             raise LiveError(f"the {ch} reading is not GOOD: no test now")
+        afr = self._afr(tick)
+        afr_min = float(self.model["afr_min"])
+        if afr is not None and afr < afr_min * (1.0 + START_AFR_MARGIN):
+            raise LiveError(
+                f"the measured mixture (AFR {afr:.2f}) is within {100 * START_AFR_MARGIN:g} % of afr_min "
+                f"{afr_min:g} or richer: no test now (let the loop settle at its AFR target)"
+            )
         return tick
 
     def _fuel_cap(self, tick: dict[str, Any], u0: float, y0: float) -> float:
@@ -289,13 +304,17 @@ class LiveTest:
                 return f"the {ch} reading went BAD"
         if (tick.get("sp_fuel_lpm"), tick.get("sp_air_kg_s"), tick.get("sp_afr")) != sp0:
             return "the setpoints were changed during the test"
-        fuel, air = tick.get("fuel_lpm"), tick.get("air_kg_s")
-        afr_min, density = float(self.model["afr_min"]), float(self.model["density_kg_l"])
-        if fuel is not None and air is not None and fuel * density / 60.0 > 1e-4:
-            afr = air / (fuel * density / 60.0)
-            if afr < afr_min:
-                return f"the measured AFR {afr:.2f} fell below afr_min {afr_min:g}"
+        afr, afr_min = self._afr(tick), float(self.model["afr_min"])
+        if afr is not None and afr < afr_min:
+            return f"the measured AFR {afr:.2f} fell below afr_min {afr_min:g}"
         return None
+
+    def _afr(self, tick: dict[str, Any]) -> float | None:
+        fuel, air = tick.get("fuel_lpm"), tick.get("air_kg_s")
+        density = float(self.model["density_kg_l"])
+        if fuel is None or air is None or not fuel * density / 60.0 > 1e-4:
+            return None
+        return float(air) / (float(fuel) * density / 60.0)
 
     async def run(self) -> LiveResult:
         ch = self.channel
@@ -323,6 +342,7 @@ class LiveTest:
         y_base: list[float] = []
         k_prev: int | None = None
         manual: list[str] = []
+        correction, last_pulse = 0.0, -(10**6)
         asked = {other: u_other} if ch == "air" else {}  # the fuel is held during an air test
         try:
             if asked:
@@ -345,8 +365,13 @@ class LiveTest:
                         cap = self._fuel_cap(tick, u0, y0)
                         v = u0 if cap <= u0 else min(v, cap)
                 if ch == "air" and len(y_base) >= BASELINE_TICKS and ys:
-                    kp = LEVEL_HOLD_RATE / (float(self.model["air"]["gain"]) * period)
-                    v -= kp * (ys[-1] - float(np.mean(y_base)))
+                    quiet = i - last_pulse > LEVEL_QUIET_TICKS and offsets[i] == 0
+                    if quiet:  # between doublets, once the last one has passed the dead time
+                        kp = LEVEL_HOLD_RATE / (float(self.model["air"]["gain"]) * period)
+                        correction = -kp * (ys[-1] - float(np.mean(y_base)))
+                    v += correction
+                if offsets[i] != 0:
+                    last_pulse = i
                 v = min(max(v, lo), hi)
                 if i == 0 or abs(v - us[-1]) > 1e-9:
                     r = await self._req(

@@ -1,0 +1,453 @@
+"""Identification accuracy and predictor comparison on emulator plants drawn from the robustness ranges.
+
+``python -m shsts_rt.identify.bench [--draws N] [--seed S] [--out DIR]`` writes ``identify-bench.json``
+and ``identify-bench.md``.
+
+Per draw (uniform, seeded): fuel gain 0.7-1.5x, air gain 0.7-1.3x, fuel a1 0.7-1.3x, fuel dead time
+2, 3 or 4 s, air reading delay 1 or 2 s (whole ticks: "dead time exact" is defined for those), sensor
+noise 1-2x (both flowmeters). For each draw the shipping daemon loop (default configuration, NSMPC)
+runs in lockstep with the emulator over Modbus/TCP loopback, settled at 0.068 kg/s fuel / 1.0 kg/s air;
+``identify --live`` (:class:`shsts_rt.identify.live.LiveTest` through the real operator socket, default
+amplitude, 180 s) tests the fuel channel, then the air channel, and each record is fitted.
+
+Truth: the fuel static gain b0/a0 and the dominant pole of eq 1 with the drawn a1; the air integrator
+gain k' (eq 10, choked; the operating point is choked) and the servo lag T_v; the drawn delays.
+Checks (issue 11): gain within +-5 %, dead time exact, dominant lag within +-15 %.
+
+Predictors (on the fuel test records, the validation part, target the reading d ticks ahead, i.e. the
+flow entering the combustor now): none (y itself), the paper's printed AR coefficients, AR coefficients
+fitted by Levinson-Durbin on the record's fit part, the model predictor with the nominal model and with
+the fitted one (Smith form, :class:`shsts_rt.control.predictor.ModelPredictor`); also one step ahead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import dataclasses
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import configutil
+from ..control.config import PAPER_FUEL_AR, ModelConfig
+from ..control.predictor import ArPredictor, ModelPredictor
+from .fit import ChannelFit, Record, fit_ar, fit_channel
+
+FUEL_068 = 0.068 * 60 / 0.78
+RANGES = {
+    "fuel.gain_scale": (0.7, 1.5),
+    "air.gain_scale": (0.7, 1.3),
+    "fuel.a1_scale": (0.7, 1.3),
+}
+FUEL_DELAYS = (2.0, 3.0, 4.0)
+AIR_DELAYS = (1.0, 2.0)
+NOISE = (1.0, 2.0)
+LIMITS = {"gain_pct": 5.0, "lag_pct": 15.0}
+
+
+def draw(rng: np.random.Generator) -> dict[str, float]:
+    d = {k: float(rng.uniform(*r)) for k, r in RANGES.items()}
+    d["fuel.delay_s"] = float(rng.choice(FUEL_DELAYS))
+    d["air.delay_s"] = float(rng.choice(AIR_DELAYS))
+    d["noise_scale"] = float(rng.uniform(*NOISE))
+    return d
+
+
+def plant_for(d: dict[str, float]) -> Any:
+    from ..plant import load_plant_config
+
+    cfg = load_plant_config()
+    for k, v in d.items():
+        if k != "noise_scale":
+            cfg = configutil.replace_path(cfg, k, v)
+    s = d.get("noise_scale", 1.0)
+    cfg = configutil.replace_path(cfg, "sensors.fuel_sigma_lpm", cfg.sensors.fuel_sigma_lpm * s)
+    return configutil.replace_path(cfg, "sensors.air_sigma_kg_s", cfg.sensors.air_sigma_kg_s * s)
+
+
+def truth(plant_cfg: Any) -> dict[str, dict[str, float]]:
+    from ..plant import Plant
+
+    p = Plant(plant_cfg, seed=0)
+    c = p.fuel_coefficients
+    poles = np.roots([c.a2, c.a1, c.a0])
+    return {
+        "fuel": {
+            "gain": float(p.fuel_static_gain_lpm_per_v),
+            "lag_s": float(1.0 / np.min(np.abs(poles))),
+            "delay_s": float(plant_cfg.fuel.delay_s),
+        },
+        "air": {
+            "gain": float(p.air_integrator_gain),
+            "lag_s": float(plant_cfg.air.T_v_s),
+            "delay_s": float(plant_cfg.air.delay_s),
+        },
+    }
+
+
+async def live_records(
+    plant_cfg: Any, seed: int, duration_s: float | None, state: Path, cfg: Any, preidentify: bool = True
+) -> dict[str, Any]:
+    """The commissioning sequence on one rig: (1) a closed-loop fuel setpoint step down and back in auto,
+    identified from the loop's records and loaded with ``identify --apply``'s code path (compared with
+    the running model first); (2) ``identify --live`` on the fuel, then the air. {channel: LiveResult}.
+
+    Step (1) is needed on a pump weaker than the model: the daemon refuses manual mode at the present
+    fuel command when the *model's* flow for it would be rich (``ControlLoop._manual_fuel_rich`` uses
+    control.fuel.model.gain), which is the case below about 0.95x of the model gain."""
+    import io
+
+    from ..daemon.logsetup import RecordingLog
+    from ..daemon.operator import OperatorServer
+    from ..daemon.testing import lockstep_rig
+    from .cli import apply
+    from .live import LiveTest, SocketSession
+    from .outputs import write_model_yaml
+    from .records import records_from_rows
+
+    out: dict[str, Any] = {}
+    async with lockstep_rig(
+        state, settle=(FUEL_068, 1.0), plant_cfg=plant_cfg, plant_seed=seed, cfg=cfg, log=RecordingLog()
+    ) as rig:
+        await rig.run(30)
+        server = OperatorServer(rig.loop, state / "op.sock")
+        await server.start()
+
+        async def wait_tick() -> None:
+            await rig.loop.run(ticks=1)
+
+        try:
+            async with SocketSession(state / "op.sock") as s:
+                if preidentify:
+                    k0 = len(rig.records)
+                    rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 0.4)
+                    await rig.run(40)
+                    rig.loop.set_setpoints(fuel_lpm=FUEL_068)
+                    await rig.run(50)
+                    try:
+                        recs = records_from_rows(rig.records[k0:], ["fuel"])
+                        pre = fit_channel(recs["fuel"], prior=cfg.control.fuel.model)
+                        path = write_model_yaml(state / "model.yaml", {"fuel": pre})
+                        buf = io.StringIO()
+                        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+                            rc = await apply(s, {"fuel": pre}, recs, path)
+                        out["pre"] = {
+                            "gain": pre.gain,
+                            "delay_s": pre.delay_s,
+                            "applied": rc == 0,
+                            "message": buf.getvalue().strip().splitlines()[-1:],
+                        }
+                    except Exception as exc:  # recorded, the live tests still run
+                        out["pre"] = {"error": str(exc)}
+                for ch in ("fuel", "air"):
+                    await settle(rig)  # back to steady state between the tests
+                    try:
+                        out[ch] = await LiveTest(s, ch, wait_tick, duration_s=duration_s).run()
+                    except Exception as exc:  # a preflight refusal (daemon not normal, ...): recorded
+                        out[ch] = exc
+            out["states"] = sorted({r["state"] for r in rig.records})
+        finally:
+            await asyncio.sleep(0)
+            await server.close()
+    return out
+
+
+async def settle(rig: Any, max_ticks: int = 150, within: float = 0.01, run_ticks: int = 10) -> int:
+    """Run the loop until the measured AFR has been within ``within`` of its target for ``run_ticks``
+    ticks in a row (at most ``max_ticks``, at least 20); the ticks it took."""
+    inside = 0
+    for n in range(1, max_ticks + 1):
+        r = (await rig.run(1))[0]
+        fuel_kg_s = float(r["fuel_lpm"]) * 0.78 / 60.0
+        ok = (
+            r["state"] == "normal"
+            and fuel_kg_s > 0
+            and abs(float(r["air_kg_s"]) / fuel_kg_s / float(r["sp_afr"]) - 1.0) < within
+        )
+        inside = inside + 1 if ok else 0
+        if n >= 20 and inside >= run_ticks:
+            return n
+    return max_ticks
+
+
+def _pct(a: float, b: float) -> float:
+    return 100.0 * (a - b) / b
+
+
+def score(fit: ChannelFit, tr: dict[str, float]) -> dict[str, Any]:
+    g = _pct(fit.gain, tr["gain"])
+    lag = _pct(fit.time_constants_s[0], tr["lag_s"])
+    ok = {
+        "gain": abs(g) <= LIMITS["gain_pct"],
+        "delay": fit.delay_s == tr["delay_s"],
+        "lag": abs(lag) <= LIMITS["lag_pct"],
+    }
+    return {
+        "gain": fit.gain,
+        "gain_err_pct": g,
+        "lag_s": fit.time_constants_s[0],
+        "lag_err_pct": lag,
+        "delay_s": fit.delay_s,
+        "noise_sigma": fit.noise_sigma,
+        "nrmse_validation": fit.nrmse_validation,
+        "ci95_gain": fit.ci95.get("gain"),
+        "ci95_lag": fit.ci95.get("tau1_s"),
+        "pass": ok,
+        "passed": all(ok.values()),
+    }
+
+
+def predictor_errors(rec: Record, fit: ChannelFit, d: int, nominal: ModelConfig) -> dict[str, Any]:
+    """RMS of (prediction - reading d ticks later) on the validation part, each predictor run over the
+    whole record (its state warm), for horizon d (the dead time) and horizon 1."""
+    y, u = rec.y, rec.u
+    split = fit.split
+    ar_fit = fit_ar(y[:split], len(PAPER_FUEL_AR))["coeffs"]
+    out: dict[str, Any] = {"ar_fitted_coeffs": ar_fit, "ar_fitted_sum": float(np.sum(ar_fit))}
+    for h_name, h in (("dead_time", d), ("one_step", 1)):
+        preds: dict[str, list[float]] = {
+            k: [] for k in ("none", "ar_paper", "ar_fitted", "model_nominal", "model_fitted")
+        }
+        makers: dict[str, Any] = {
+            "ar_paper": ArPredictor(PAPER_FUEL_AR, h),
+            "ar_fitted": ArPredictor(ar_fit, h),
+            # the model predictor predicts its own dead time ahead; for horizon 1 a one-tick model delay
+            "model_nominal": ModelPredictor(dataclasses.replace(nominal, delay_s=float(h)), rec.period_s),
+            "model_fitted": ModelPredictor(dataclasses.replace(fit.model(), delay_s=float(h)), rec.period_s),
+        }
+        for k in range(len(y)):
+            preds["none"].append(y[k])
+            for name, p in makers.items():
+                u_prev = u[k - 1] if k > 0 else u[0]
+                if k == 0:
+                    p.reset(y[0], u[0])
+                preds[name].append(p.update(y[k], u_prev))
+        idx = np.arange(max(split, 10), len(y) - h)
+        target = y[idx + h]
+        out[h_name] = {
+            name: float(np.sqrt(np.mean((np.asarray(v)[idx] - target) ** 2))) for name, v in preds.items()
+        }
+        out[h_name]["horizon"] = h
+    return out
+
+
+def bench_config(residual_check: bool = True) -> Any:
+    from ..daemon.config import load_daemon_config
+
+    cfg = load_daemon_config()
+    if not residual_check:
+        cfg = dataclasses.replace(cfg, quality=dataclasses.replace(cfg.quality, residual_check=False))
+    return cfg
+
+
+def run(
+    draws: int,
+    seed: int,
+    duration_s: float | None,
+    progress: bool = True,
+    residual_check: bool = True,
+    preidentify: bool = True,
+) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)
+    cfg = bench_config(residual_check)
+    nominal = _fuel_nominal()
+    results = []
+    t0 = time.perf_counter()
+    for i in range(draws):
+        d = draw(rng)
+        pc = plant_for(d)
+        tr = truth(pc)
+        with tempfile.TemporaryDirectory(prefix="idb", dir="/tmp") as tmp:
+            live = asyncio.run(live_records(pc, seed + i, duration_s, Path(tmp), cfg, preidentify))
+        entry: dict[str, Any] = {"draw": d, "truth": tr, "states": live.get("states"), "pre": live.get("pre")}
+        for ch in ("fuel", "air"):
+            res = live.get(ch)
+            if isinstance(res, Exception) or res is None:
+                entry[ch] = {"error": str(res), "passed": False}
+                continue
+            if res.aborted:
+                entry[ch] = {"aborted": res.aborted, "ticks": res.ticks, "passed": False}
+                continue
+            fit = fit_channel(res.record, ar_order=6 if ch == "fuel" else None)
+            entry[ch] = score(fit, tr[ch])
+            entry[ch]["envelope_ticks"] = res.envelope_ticks
+            if ch == "fuel":
+                entry["predictors"] = predictor_errors(res.record, fit, int(tr["fuel"]["delay_s"]), nominal)
+        results.append(entry)
+        if progress:
+            print(
+                f"draw {i + 1}/{draws}: fuel {_word(entry['fuel'])}; air {_word(entry['air'])}",
+                file=sys.stderr,
+                flush=True,
+            )
+    return {
+        "draws": draws,
+        "seed": seed,
+        "duration_s": duration_s,
+        "wall_s": time.perf_counter() - t0,
+        "residual_check": residual_check,
+        "preidentify": preidentify,
+        "limits": LIMITS,
+        "results": results,
+        "summary": summarise(results),
+    }
+
+
+def _word(e: dict[str, Any]) -> str:
+    if e.get("passed"):
+        return "pass"
+    return "FAIL " + str(e.get("aborted") or e.get("error") or e.get("pass"))[:100]
+
+
+def _fuel_nominal() -> ModelConfig:
+    from ..control.config import FuelModelConfig
+
+    f = FuelModelConfig()
+    return ModelConfig(
+        kind=f.kind,
+        gain=f.gain,
+        time_constants_s=f.time_constants_s,
+        delay_s=f.delay_s,
+        noise_sigma=f.noise_sigma,
+    )
+
+
+def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
+    s: dict[str, Any] = {}
+    for ch in ("fuel", "air"):
+        rows = [r[ch] for r in results]
+        done = [x for x in rows if "gain_err_pct" in x]
+        s[ch] = {
+            "runs": len(rows),
+            "completed": len(done),
+            "aborted": [x.get("aborted") or x.get("error") for x in rows if "gain_err_pct" not in x],
+            "passed": sum(1 for x in done if x["passed"]),
+            "gain_ok": sum(1 for x in done if x["pass"]["gain"]),
+            "delay_ok": sum(1 for x in done if x["pass"]["delay"]),
+            "lag_ok": sum(1 for x in done if x["pass"]["lag"]),
+            "gain_err_pct_max_abs": max((abs(x["gain_err_pct"]) for x in done), default=math.nan),
+            "gain_err_pct_p95_abs": float(np.percentile([abs(x["gain_err_pct"]) for x in done], 95))
+            if done
+            else math.nan,
+            "lag_err_pct_max_abs": max((abs(x["lag_err_pct"]) for x in done), default=math.nan),
+            "lag_err_pct_p95_abs": float(np.percentile([abs(x["lag_err_pct"]) for x in done], 95))
+            if done
+            else math.nan,
+        }
+    preds = [r["predictors"] for r in results if "predictors" in r]
+    if preds:
+        s["predictors"] = {
+            h: {
+                name: float(np.median([p[h][name] for p in preds]))
+                for name in preds[0][h]
+                if name != "horizon"
+            }
+            for h in ("dead_time", "one_step")
+        }
+        s["predictors"]["ar_fitted_sum_range"] = [
+            float(min(p["ar_fitted_sum"] for p in preds)),
+            float(max(p["ar_fitted_sum"] for p in preds)),
+        ]
+    return s
+
+
+def command(obj: dict[str, Any]) -> str:
+    c = f"python -m shsts_rt.identify.bench --draws {obj['draws']} --seed {obj['seed']}"
+    if obj["duration_s"] is not None:
+        c += f" --duration {obj['duration_s']:g}"
+    if not obj["residual_check"]:
+        c += " --no-residual-check"
+    if not obj["preidentify"]:
+        c += " --no-preidentify"
+    return c
+
+
+def _dur(d: float | None) -> str:
+    return "fuel 300 s / air 180 s" if d is None else f"{d:g} s"
+
+
+def markdown(obj: dict[str, Any]) -> str:
+    s = obj["summary"]
+    lines = [
+        "# identify --live accuracy on emulator plants",
+        "",
+        f"{obj['draws']} draws (seed {obj['seed']}), {_dur(obj['duration_s'])} per test, "
+        f"{obj['wall_s']:.0f} s wall. Command: `{command(obj)}`.",
+        "",
+        "| channel | completed | passed all | gain +-5 % | dead time exact | lag +-15 % "
+        "| max abs gain err | p95 | max abs lag err | p95 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for ch in ("fuel", "air"):
+        c = s[ch]
+        lines.append(
+            f"| {ch} | {c['completed']}/{c['runs']} | {c['passed']} | {c['gain_ok']} | {c['delay_ok']} | "
+            f"{c['lag_ok']} | {c['gain_err_pct_max_abs']:.2f} % | {c['gain_err_pct_p95_abs']:.2f} % | "
+            f"{c['lag_err_pct_max_abs']:.1f} % | {c['lag_err_pct_p95_abs']:.1f} % |"
+        )
+    for ch in ("fuel", "air"):
+        for a in s[ch]["aborted"]:
+            lines.append(f"\n- {ch} test not completed: {a}")
+    if "predictors" in s:
+        p = s["predictors"]
+        lines += [
+            "",
+            "## Fuel predictors (median RMS over the draws, L/min; validation part of the fuel test record)",
+            "",
+            "| target | none (y) | AR, paper coefficients | AR, fitted (Levinson) | model, nominal "
+            "| model, fitted |",
+            "|---|---|---|---|---|---|",
+        ]
+        for h, label in (
+            ("dead_time", "d ticks ahead (d = the plant's dead time)"),
+            ("one_step", "one tick ahead"),
+        ):
+            q = p[h]
+            lines.append(
+                f"| {label} | {q['none']:.4f} | {q['ar_paper']:.4f} | {q['ar_fitted']:.4f} | "
+                f"{q['model_nominal']:.4f} | {q['model_fitted']:.4f} |"
+            )
+        lo, hi = p["ar_fitted_sum_range"]
+        lines.append(f"\nFitted AR coefficient sums: {lo:.5f} .. {hi:.5f} (paper: {sum(PAPER_FUEL_AR):.5f}).")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m shsts_rt.identify.bench")
+    ap.add_argument("--draws", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--duration", type=float, default=None, help="per test, s (default: fuel 300, air 180)")
+    ap.add_argument("--out", default="identify-bench")
+    ap.add_argument("--no-residual-check", action="store_true", help="quality.residual_check off")
+    ap.add_argument("--no-preidentify", action="store_true", help="no closed-loop step + --apply first")
+    ns = ap.parse_args(argv)
+    if ns.draws < 1:
+        print("python -m shsts_rt.identify.bench: --draws must be at least 1", file=sys.stderr)
+        return 2
+    obj = run(
+        ns.draws,
+        ns.seed,
+        ns.duration,
+        residual_check=not ns.no_residual_check,
+        preidentify=not ns.no_preidentify,
+    )
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    from ..hil.outputs import clean
+
+    (out / "identify-bench.json").write_text(json.dumps(clean(obj), indent=1) + "\n")
+    (out / "identify-bench.md").write_text(markdown(obj))
+    print(markdown(obj))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
