@@ -71,9 +71,9 @@ async def test_live_fuel_test_identifies_a_high_gain_pump_and_hands_back_bumples
         after = await rig.run(4)
     assert res.aborted is None and res.handed_back and res.ticks == 150 and seen[-1] == 150
     # the signal: around the present command, downwards by the amplitude, upwards only within the AFR room
-    a = 0.12 / (1.3 * 1.553)  # the default: a 0.12 L/min flow step with the measured flow per volt
+    a = 0.2 / (1.3 * 1.553)  # the default: a 0.2 L/min flow step with the measured flow per volt
     assert min(res.record.u) == pytest.approx(res.u0 - a, rel=0.02)
-    assert res.u0 < max(res.record.u) <= res.u0 + a * 1.02
+    assert res.u0 < max(res.record.u) < res.u0 + a  # up: only the ~2 % the AFR target leaves
     # never a rich mixture, measured or actual (the plant state entering the combustor)
     assert _actual_afr_min(act) >= 14.0
     assert all(r["state"] == "normal" for r in rig.records)

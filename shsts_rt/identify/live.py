@@ -25,10 +25,11 @@ Sequence (one channel is tested):
      first (more air: leaner, never richer). The present command u0 is not exactly the one that holds
      the valve still (the auto command jitters with the noise): held open loop, a 0.002 V error drifted
      the air down 5 % in 110 s on the emulator (AFR to 13.97). So the test holds the level with a slow
-     proportional correction -Kp (y - y_start), Kp = 0.05 / (k' T) V per kg/s (a 20 s level loop, the
-     model's k'), updated only in the gaps between doublets once the last doublet has passed through
-     the dead time (6-7 tick gaps, the correction held during a doublet): corrected during a doublet,
-     it answered the doublet's own excursion and pushed the flow 2 % below its start (measured);
+     PI correction -Kp (e + 0.15 sum e), e = y - y_start, Kp = 0.05 / (k' T) V per kg/s (a 20 s level
+     loop on the model's k'; P alone left a 1 % offset and one AFR abort, measured), updated only in
+     the gaps between doublets once the last doublet has passed through the dead time (6-7 tick gaps,
+     the correction held during a doublet): corrected during a doublet, it answered the doublet's own
+     excursion and pushed the flow 2 % below its start (measured);
      the record stays a valid open-loop-like record (the fit uses the command actually written).
 4. Every tick the daemon's last tick record is checked; the test aborts at once (and hands back) on a
    state other than ``normal``, any alarm, an AFR-guard action (``limited``: see GUARD_FLAGS), a
@@ -89,6 +90,7 @@ AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the ai
 GUARD_FLAGS = frozenset({"rich_guard_fuel", "rich_guard_air", "hold_fuel_rich", "env.fuel_cmd"})
 START_AFR_MARGIN = 0.03  # the test starts only with the measured AFR at least this much leaner than afr_min
 LEVEL_HOLD_RATE = 0.05  # 1/s: the air test's level correction (a 20 s loop on the integrating valve)
+LEVEL_HOLD_I = 0.15  # ... with an integral part (per quiet tick): the bias left by P alone was 1 % of air
 LEVEL_QUIET_TICKS = 4  # ... updated only this many ticks after the last doublet (dead time + lag)
 
 
@@ -342,7 +344,7 @@ class LiveTest:
         y_base: list[float] = []
         k_prev: int | None = None
         manual: list[str] = []
-        correction, last_pulse = 0.0, -(10**6)
+        correction, last_pulse, level_sum = 0.0, -(10**6), 0.0
         asked = {other: u_other} if ch == "air" else {}  # the fuel is held during an air test
         try:
             if asked:
@@ -368,7 +370,9 @@ class LiveTest:
                     quiet = i - last_pulse > LEVEL_QUIET_TICKS and offsets[i] == 0
                     if quiet:  # between doublets, once the last one has passed the dead time
                         kp = LEVEL_HOLD_RATE / (float(self.model["air"]["gain"]) * period)
-                        correction = -kp * (ys[-1] - float(np.mean(y_base)))
+                        err = ys[-1] - float(np.mean(y_base))
+                        level_sum += err
+                        correction = -kp * (err + LEVEL_HOLD_I * level_sum)
                     v += correction
                 if offsets[i] != 0:
                     last_pulse = i
