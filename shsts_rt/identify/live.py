@@ -2,7 +2,9 @@
 
 Sequence (one channel is tested):
 
-1. Preflight: the daemon is ``normal`` with no alarm, the channel is in auto with a GOOD reading; the
+1. Preflight: the daemon is ``normal`` with no alarm, both channels in auto, the reading GOOD and the
+   measured AFR at least 3 % leaner than afr_min; the loop is observed for 10 ticks in auto (their mean
+   commands hold the flows still, their mean reading is the level the air test holds); the
    running model, the envelope's afr_min, the command ranges and the manual-step limit are read (``model``
    request). ``--amplitude`` must fit in half the manual-step limit (a full swing is one change).
 2. The channel goes to manual at its present command u0 (no jump) for a short baseline. During an air
@@ -77,6 +79,7 @@ DEFAULT_DURATION_S = {"fuel": 300.0, "air": 180.0}
 FUEL_STEP_LPM = 0.2
 PRBS_CLOCK = 6
 BASELINE_TICKS = 6
+OBSERVE_TICKS = 10  # ticks in auto before the test: mean commands and level
 SETTLE_TICKS = {"fuel": 8, "air": 5}
 AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the air / afr_min limit
 # The guards (a limit on a command because the mixture is, or is about to be, rich): the loop's measured-
@@ -285,7 +288,7 @@ class LiveTest:
         return f_allow / max(gains)
 
     def _abort_reason(
-        self, tick: dict[str, Any], asked: dict[str, float], sp0: tuple[Any, ...]
+        self, tick: dict[str, Any], asked: dict[str, float], sp0: tuple[Any, ...], auto: bool = False
     ) -> str | None:
         if tick.get("state") != "normal":
             return f"the daemon left normal operation (state {tick.get('state')})"
@@ -296,6 +299,8 @@ class LiveTest:
         if guard:
             return f"the AFR guard acted ({', '.join(guard)})"
         self.envelope_ticks += any(x.startswith("env.") for x in limited)
+        if auto and (tick.get("mode_fuel"), tick.get("mode_air")) != ("auto", "auto"):
+            return "a channel was put in manual by someone else"
         for ch, v in asked.items():
             if tick.get(f"mode_{ch}") != "manual":
                 return f"the {ch} channel was put back in {tick.get(f'mode_{ch}')} by someone else"
@@ -324,25 +329,37 @@ class LiveTest:
         tick = await self.preflight()
         period = float(self.model["period_s"])
         n = int(round(self.duration_s / period))
-        u0 = float(tick[COMMAND[ch]])
-        u_other = float(tick[COMMAND[other]])
-        lo, hi = (float(v) for v in self.model[f"{ch}_cmd_range_v"])
         sp0 = (tick.get("sp_fuel_lpm"), tick.get("sp_air_kg_s"), tick.get("sp_afr"))
+        # observe the loop in auto first: the mean commands are what holds the flows where they are (a
+        # single tick's command jitters with the noise, and a held air valve integrates that error)
+        pre: list[dict[str, Any]] = []
+        for _ in range(OBSERVE_TICKS):
+            await self.wait_tick()
+            t = await self._tick()
+            reason = self._abort_reason(t, {}, sp0, auto=True)
+            if reason is None and pre and int(t["k"]) != int(pre[-1]["k"]) + 1:
+                reason = "missed a tick while observing the loop"
+            if reason is not None:
+                raise LiveError(f"the loop is not steady enough for a test: {reason}")
+            pre.append(t)
+        tick = pre[-1]
+        u0 = float(np.mean([float(t[COMMAND[ch]]) for t in pre]))
+        u_other = float(np.mean([float(t[COMMAND[other]]) for t in pre]))
+        y_ref = float(np.mean([float(t[READING[ch]]) for t in pre]))
+        lo, hi = (float(v) for v in self.model[f"{ch}_cmd_range_v"])
         if ch == "fuel" and not self.amplitude_given:
-            y_now = float(tick[READING[ch]])
-            gain = max(float(self.model["fuel"]["gain"]), y_now / u0 if u0 > 1e-3 else 0.0)
+            gain = max(float(self.model["fuel"]["gain"]), y_ref / u0 if u0 > 1e-3 else 0.0)
             self.amplitude_v = min(self.amplitude_v, FUEL_STEP_LPM / gain)
         a = self.amplitude_v
         n_sig = max(n - BASELINE_TICKS - SETTLE_TICKS[ch], 0)
         pattern = fuel_pattern(n_sig) if ch == "fuel" else air_pattern(n_sig)
         offsets = np.concatenate([np.zeros(BASELINE_TICKS), pattern, np.zeros(n - BASELINE_TICKS - n_sig)])
-        ts: list[float] = []
-        us: list[float] = []
-        ys: list[float] = []
+        ts: list[float] = [int(t["k"]) * period for t in pre]  # the observed ticks are part of the record
+        us: list[float] = [float(t[COMMAND[ch]]) for t in pre]
+        ys: list[float] = [float(t[READING[ch]]) for t in pre]
         log: list[str] = []
         aborted: str | None = None
-        y_base: list[float] = []
-        k_prev: int | None = None
+        k_prev: int | None = int(pre[-1]["k"])
         manual: list[str] = []
         correction, last_pulse, level_sum = 0.0, -(10**6), 0.0
         asked = {other: u_other} if ch == "air" else {}  # the fuel is held during an air test
@@ -363,14 +380,13 @@ class LiveTest:
                 elif offsets[i] > 0:
                     v = u0 + a
                     if ch == "fuel":  # never richer than the measured air allows at afr_min
-                        y0 = float(np.mean(y_base)) if y_base else float(tick[READING[ch]])
-                        cap = self._fuel_cap(tick, u0, y0)
+                        cap = self._fuel_cap(tick, u0, y_ref)
                         v = u0 if cap <= u0 else min(v, cap)
-                if ch == "air" and len(y_base) >= BASELINE_TICKS and ys:
+                if ch == "air":
                     quiet = i - last_pulse > LEVEL_QUIET_TICKS and offsets[i] == 0
                     if quiet:  # between doublets, once the last one has passed the dead time
                         kp = LEVEL_HOLD_RATE / (float(self.model["air"]["gain"]) * period)
-                        err = ys[-1] - float(np.mean(y_base))
+                        err = ys[-1] - y_ref
                         level_sum += err
                         correction = -kp * (err + LEVEL_HOLD_I * level_sum)
                     v += correction
@@ -402,8 +418,6 @@ class LiveTest:
                 ts.append(k * period)
                 us.append(float(tick[COMMAND[ch]]))
                 ys.append(float(y) if y is not None else math.nan)
-                if i < BASELINE_TICKS:
-                    y_base.append(ys[-1])
                 if self.progress is not None:
                     self.progress(i + 1, n, tick)
         finally:
