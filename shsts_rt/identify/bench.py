@@ -96,13 +96,16 @@ def truth(plant_cfg: Any) -> dict[str, dict[str, float]]:
 async def live_records(
     plant_cfg: Any, seed: int, duration_s: float | None, state: Path, cfg: Any, preidentify: bool = True
 ) -> dict[str, Any]:
-    """The commissioning sequence on one rig: (1) a closed-loop fuel setpoint step down and back in auto,
-    identified from the loop's records and loaded with ``identify --apply``'s code path (compared with
-    the running model first); (2) ``identify --live`` on the fuel, then the air. {channel: LiveResult}.
+    """The commissioning sequence on one rig: (1) closed-loop setpoint steps in auto (fuel down and back,
+    then air up and back: the lean side first), both channels identified from the loop's records and
+    loaded with ``identify --apply``'s code path (compared with the running model first); (2)
+    ``identify --live`` on the fuel, then the air. {channel: LiveResult}.
 
-    Step (1) is needed on a pump weaker than the model: the daemon refuses manual mode at the present
+    Step (1) is needed (a) on a pump weaker than the model: the daemon refuses manual mode at the present
     fuel command when the *model's* flow for it would be rich (``ControlLoop._manual_fuel_rich`` uses
-    control.fuel.model.gain), which is the case below about 0.95x of the model gain."""
+    control.fuel.model.gain), which is the case below about 0.95x of the model gain; (b) with a 2 s air
+    delay and a high valve gain the default loop cycles (issue 11) and its mixture dips rich, so the
+    live test's preflight (AFR at least 3 % leaner than afr_min) refuses to start."""
     import io
 
     from ..daemon.logsetup import RecordingLog
@@ -114,8 +117,9 @@ async def live_records(
     from .records import records_from_rows
 
     out: dict[str, Any] = {}
+    log = RecordingLog()
     async with lockstep_rig(
-        state, settle=(FUEL_068, 1.0), plant_cfg=plant_cfg, plant_seed=seed, cfg=cfg, log=RecordingLog()
+        state, settle=(FUEL_068, 1.0), plant_cfg=plant_cfg, plant_seed=seed, cfg=cfg, log=log
     ) as rig:
         await rig.run(30)
         server = OperatorServer(rig.loop, state / "op.sock")
@@ -128,20 +132,24 @@ async def live_records(
             async with SocketSession(state / "op.sock") as s:
                 if preidentify:
                     k0 = len(rig.records)
-                    rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 0.4)
-                    await rig.run(40)
-                    rig.loop.set_setpoints(fuel_lpm=FUEL_068)
-                    await rig.run(50)
+                    for fuel, air in (
+                        (FUEL_068 - 0.4, 1.0),
+                        (FUEL_068, 1.0),
+                        (FUEL_068, 1.05),
+                        (FUEL_068, 1.0),
+                    ):
+                        rig.loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air)  # lean side first, then back
+                        await rig.run(45)
                     try:
-                        recs = records_from_rows(rig.records[k0:], ["fuel"])
-                        pre = fit_channel(recs["fuel"], prior=cfg.control.fuel.model)
-                        path = write_model_yaml(state / "model.yaml", {"fuel": pre})
+                        recs = records_from_rows(rig.records[k0:], ["fuel", "air"])
+                        pre = {ch: fit_channel(recs[ch], prior=getattr(cfg.control, ch).model) for ch in recs}
+                        path = write_model_yaml(state / "model.yaml", pre)
                         buf = io.StringIO()
                         with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-                            rc = await apply(s, {"fuel": pre}, recs, path)
+                            rc = await apply(s, pre, recs, path)
                         out["pre"] = {
-                            "gain": pre.gain,
-                            "delay_s": pre.delay_s,
+                            **{f"{ch}_gain": f.gain for ch, f in pre.items()},
+                            **{f"{ch}_delay_s": f.delay_s for ch, f in pre.items()},
                             "applied": rc == 0,
                             "message": buf.getvalue().strip().splitlines()[-1:],
                         }
@@ -154,6 +162,11 @@ async def live_records(
                     except Exception as exc:  # a preflight refusal (daemon not normal, ...): recorded
                         out[ch] = exc
             out["states"] = sorted({r["state"] for r in rig.records})
+            out["alarms"] = [
+                {"tick": e.get("tick"), "alarm": e.get("alarm"), "reason": e.get("reason")}
+                for e in log.events
+                if e.get("event") == "alarm raised"
+            ][:20]
         finally:
             await asyncio.sleep(0)
             await server.close()
@@ -267,7 +280,13 @@ def run(
         tr = truth(pc)
         with tempfile.TemporaryDirectory(prefix="idb", dir="/tmp") as tmp:
             live = asyncio.run(live_records(pc, seed + i, duration_s, Path(tmp), cfg, preidentify))
-        entry: dict[str, Any] = {"draw": d, "truth": tr, "states": live.get("states"), "pre": live.get("pre")}
+        entry: dict[str, Any] = {
+            "draw": d,
+            "truth": tr,
+            "states": live.get("states"),
+            "pre": live.get("pre"),
+            "alarms": live.get("alarms"),
+        }
         for ch in ("fuel", "air"):
             res = live.get(ch)
             if isinstance(res, Exception) or res is None:

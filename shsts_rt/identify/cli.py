@@ -247,7 +247,8 @@ def summary_line(f: Any) -> str:
 
 
 async def apply(session: Any, fits: dict[str, Any], records: dict[str, Any], model_path: Path) -> int:
-    """Compare with the running model on the validation part; write and load (bumpless) if not worse."""
+    """Compare each channel's fit with the running model on the validation part of its record; write the
+    channels that are not worse and load them (bumpless); refused (exit 1) when none is better."""
     from ..control.config import ModelConfig
     from ..daemon.config import deep_merge, load_model_fragment, model_file_path
     from . import outputs
@@ -270,9 +271,13 @@ async def apply(session: Any, fits: dict[str, Any], records: dict[str, Any], mod
                 f"the fitted {ch} model fits the record worse than the running one (validation RMS "
                 f"{rms_new:.4g} > {rms_old:.4g} {UNITS[ch]})"
             )
-    if worse:
+    keep = {ch: f for ch, f in fits.items() if not any(w.startswith(f"the fitted {ch} ") for w in worse)}
+    if not keep:
         _err("--apply refused: " + "; ".join(worse))
         return EXIT_FAILED
+    if worse:  # per channel: a channel whose fit is worse keeps its running model
+        _err("--apply: not applied: " + "; ".join(worse))
+    fits = keep
     target = model_path.resolve()
     frag = outputs.model_fragment(fits, ar_coeffs=False)
     if running.get("model_file") and running.get("config"):
