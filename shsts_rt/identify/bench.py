@@ -39,7 +39,7 @@ import numpy as np
 from .. import configutil
 from ..control.config import PAPER_FUEL_AR, ModelConfig
 from ..control.predictor import ArPredictor, ModelPredictor
-from .fit import ChannelFit, Record, fit_ar, fit_channel
+from .fit import ChannelFit, Record, fit_ar, fit_channel, simulate
 
 FUEL_068 = 0.068 * 60 / 0.78
 RANGES = {
@@ -218,36 +218,47 @@ def score(fit: ChannelFit, tr: dict[str, float]) -> dict[str, Any]:
     }
 
 
+PREDICTORS = ("none", "ar_paper", "ar_paper_h5", "ar_fitted", "model_nominal", "model_fitted")
+
+
 def predictor_errors(rec: Record, fit: ChannelFit, d: int, nominal: ModelConfig) -> dict[str, Any]:
-    """RMS of (prediction - reading d ticks later) on the validation part, each predictor run over the
-    whole record (its state warm), for horizon d (the dead time) and horizon 1."""
+    """RMS prediction errors of the fuel reading on the validation part of ``rec`` (each predictor run over
+    the whole record, so its state is warm).
+
+    ``dead_time``: the target is y(k + d), d the plant's dead time (the flow entering the combustor now,
+    what the controller's predictor stands in for): none (y(k)); the paper's AR coefficients with horizon
+    d and with the printed horizon 5 (the configuration's ar_horizon); AR coefficients fitted by
+    Levinson-Durbin on the record's fit part, horizon d; the model predictor (Smith form,
+    ModelPredictor) with the nominal model (its 3 s delay) and with the fitted model.
+    ``one_step``: the target is y(k + 1): the AR predictors with horizon 1; the model predictors as
+    y(k) + the model's own next increment of the (delayed) reading."""
     y, u = rec.y, rec.u
     split = fit.split
     ar_fit = fit_ar(y[:split], len(PAPER_FUEL_AR))["coeffs"]
     out: dict[str, Any] = {"ar_fitted_coeffs": ar_fit, "ar_fitted_sum": float(np.sum(ar_fit))}
+    fitted = fit.model()
     for h_name, h in (("dead_time", d), ("one_step", 1)):
-        preds: dict[str, list[float]] = {
-            k: [] for k in ("none", "ar_paper", "ar_fitted", "model_nominal", "model_fitted")
-        }
-        makers: dict[str, Any] = {
-            "ar_paper": ArPredictor(PAPER_FUEL_AR, h),
-            "ar_fitted": ArPredictor(ar_fit, h),
-            # the model predictor predicts its own dead time ahead; for horizon 1 a one-tick model delay
-            "model_nominal": ModelPredictor(dataclasses.replace(nominal, delay_s=float(h)), rec.period_s),
-            "model_fitted": ModelPredictor(dataclasses.replace(fit.model(), delay_s=float(h)), rec.period_s),
-        }
-        for k in range(len(y)):
-            preds["none"].append(y[k])
-            for name, p in makers.items():
-                u_prev = u[k - 1] if k > 0 else u[0]
-                if k == 0:
-                    p.reset(y[0], u[0])
-                preds[name].append(p.update(y[k], u_prev))
+        preds: dict[str, np.ndarray] = {"none": y.copy()}
+        ars = {"ar_paper": (PAPER_FUEL_AR, h), "ar_fitted": (ar_fit, h)}
+        if h_name == "dead_time":
+            ars["ar_paper_h5"] = (PAPER_FUEL_AR, 5)
+        for name, (coeffs, hz) in ars.items():
+            p = ArPredictor(coeffs, hz)
+            p.reset(y[0])
+            preds[name] = np.array([p.update(v) for v in y])
+        for name, m in (("model_nominal", nominal), ("model_fitted", fitted)):
+            if h_name == "dead_time":
+                mp = ModelPredictor(m, rec.period_s)
+                mp.reset(y[0], u[0])
+                preds[name] = np.array([mp.update(y[k], u[k - 1] if k else u[0]) for k in range(len(y))])
+            else:
+                dm = int(round(m.delay_s / rec.period_s))
+                sim = simulate("lag", m.gain, tuple(m.time_constants_s), dm, u, rec.period_s)
+                nxt = np.append(sim[1:], sim[-1])
+                preds[name] = y + (nxt - sim)
         idx = np.arange(max(split, 10), len(y) - h)
         target = y[idx + h]
-        out[h_name] = {
-            name: float(np.sqrt(np.mean((np.asarray(v)[idx] - target) ** 2))) for name, v in preds.items()
-        }
+        out[h_name] = {name: float(np.sqrt(np.mean((v[idx] - target) ** 2))) for name, v in preds.items()}
         out[h_name]["horizon"] = h
     return out
 
@@ -421,9 +432,10 @@ def markdown(obj: dict[str, Any]) -> str:
             "",
             "## Fuel predictors (median RMS over the draws, L/min; validation part of the fuel test record)",
             "",
-            "| target | none (y) | AR, paper coefficients | AR, fitted (Levinson) | model, nominal "
-            "| model, fitted |",
-            "|---|---|---|---|---|---|",
+            "| target | none (y) | AR paper, horizon d | AR paper, horizon 5 (printed) "
+            "| AR fitted (Levinson) "
+            "| model, nominal | model, fitted |",
+            "|---|---|---|---|---|---|---|",
         ]
         for h, label in (
             ("dead_time", "d ticks ahead (d = the plant's dead time)"),
@@ -431,8 +443,9 @@ def markdown(obj: dict[str, Any]) -> str:
         ):
             q = p[h]
             lines.append(
-                f"| {label} | {q['none']:.4f} | {q['ar_paper']:.4f} | {q['ar_fitted']:.4f} | "
-                f"{q['model_nominal']:.4f} | {q['model_fitted']:.4f} |"
+                f"| {label} | {q['none']:.4f} | {q['ar_paper']:.4f} | "
+                + (f"{q['ar_paper_h5']:.4f}" if "ar_paper_h5" in q else "-")
+                + f" | {q['ar_fitted']:.4f} | {q['model_nominal']:.4f} | {q['model_fitted']:.4f} |"
             )
         lo, hi = p["ar_fitted_sum_range"]
         lines.append(f"\nFitted AR coefficient sums: {lo:.5f} .. {hi:.5f} (paper: {sum(PAPER_FUEL_AR):.5f}).")
