@@ -152,7 +152,7 @@ async def test_cli_live_apply_loads_the_model_bumplessly(tmp_path, capsys):
     )
     cfg = dataclasses.replace(cfg, source=str(conf))
     async with live_rig(tmp_path, {"fuel.gain_scale": 1.3}, cfg=cfg) as (rig, sock, wait, act, _):
-        old_ctrl = rig.loop.controller
+        old_ctrl, old_quality = rig.loop.controller, rig.loop.quality
         ns = _ns(
             tmp_path, "--live", "--channel", "fuel", "--duration", "120", "--apply", "--socket", str(sock)
         )
@@ -168,6 +168,7 @@ async def test_cli_live_apply_loads_the_model_bumplessly(tmp_path, capsys):
         assert rig.loop.controller is not old_ctrl and rig.loop.controller.name == "nsmpc"
         assert rig.loop.cfg.control.fuel.model.gain == pytest.approx(1.3 * 1.553, rel=0.01)
         assert rig.loop.controller.fuel.predictor.model.gain == pytest.approx(1.3 * 1.553, rel=0.01)
+        assert rig.loop.quality is not old_quality  # the residual monitor is rebuilt on the new model
         u_before = rig.loop.cmd[0]
         after = await rig.run(6)
         assert all(r["state"] == "normal" for r in after)

@@ -118,6 +118,7 @@ def load_model(loop: ControlLoop, path: Any) -> dict[str, Any]:
     loop.cfg = dataclasses.replace(loop.cfg, control=new_control)
     loop.controller = controller
     loop._reinit_pending = True  # bumpless: initialise from the actuators' commands at the next tick
+    _rebuild_quality(loop, new_control)
     kept = (
         bool(loop.cfg.model_file)
         and bool(loop.cfg.source)
@@ -139,3 +140,36 @@ def load_model(loop: ControlLoop, path: Any) -> dict[str, Any]:
         "message": f"accepted: model {p} loaded ({'; '.join(changes) or 'no model change'}), "
         f"{name} re-initialised bumplessly; {persist}",
     }
+
+
+def _rebuild_quality(loop: ControlLoop, control: Any) -> None:
+    """The residual monitor and the stuck checks read the channel model too: rebuild them on the new one
+    (their models re-learn from the next readings, as after an operator reset); the PLC-freshness count
+    carries over. Two layouts of the quality configuration are handled: the models read from
+    ``control.<ch>.model`` (``InputQuality(cfg, period, control)``), or the older copies in
+    ``quality.*_model_*`` (updated here from the new models)."""
+    import inspect
+
+    from ..daemon.quality import InputQuality
+
+    old_q = loop.quality
+    q_cfg = loop.cfg.quality
+    if "control" in inspect.signature(InputQuality).parameters:
+        new_q = InputQuality(q_cfg, loop.cfg.loop.period_s, control)  # type: ignore[call-arg]
+    else:
+        keys = {
+            "fuel_model_gain_lpm_per_v": control.fuel.model.gain,
+            "fuel_model_time_constants_s": tuple(control.fuel.model.time_constants_s),
+            "fuel_model_delay_s": control.fuel.model.delay_s,
+            "air_model_gain_kg_s2_per_v": control.air.model.gain,
+            "air_model_time_constants_s": tuple(control.air.model.time_constants_s),
+            "air_model_delay_s": control.air.model.delay_s,
+        }
+        present = {f.name for f in dataclasses.fields(q_cfg)}
+        q_cfg = dataclasses.replace(q_cfg, **{k: v for k, v in keys.items() if k in present})
+        loop.cfg = dataclasses.replace(loop.cfg, quality=q_cfg)
+        new_q = InputQuality(q_cfg, loop.cfg.loop.period_s)
+    for attr in ("_last_cycle", "cycle_unchanged"):
+        if hasattr(old_q, attr):
+            setattr(new_q, attr, getattr(old_q, attr))
+    loop.quality = new_q
