@@ -263,6 +263,71 @@ def predictor_errors(rec: Record, fit: ChannelFit, d: int, nominal: ModelConfig)
     return out
 
 
+ACCEPTANCE: dict[
+    str, dict[str, Any]
+] = {  # issue 11 / the controller issue: nominal acceptance limits of the step responses
+    "fuel": {"initial": {"fuel_lpm": 1.0, "air_kg_s": 1.0}, "step": {"fuel_lpm": 1.5}, "settle_s": 20.0},
+    "air": {"initial": {"fuel_lpm": 1.0, "air_kg_s": 0.8}, "step": {"air_kg_s": 1.0}, "settle_s": 30.0},
+}
+
+
+def acceptance(d: dict[str, float], fits: dict[str, ChannelFit], tmp: Path) -> dict[str, Any]:
+    """The Fig. 10 / Fig. 11 steps (fuel 1 -> 1.5 L/min, air 0.8 -> 1.0 kg/s, sensor noise on) on the
+    drawn plant through the HIL runner (the shipping loop, Modbus/TCP), with the default model and with
+    the identified one (``control.<ch>.model`` overridden): overshoot <= 1 %, settling <= 20 s / 30 s.
+    The runner uses the shipping daemon configuration (a scenario overrides ``control`` only), so the
+    quality checks are on here whatever the bench's ``--no-residual-check``."""
+    import yaml
+
+    from ..hil.runner import run_scenario
+
+    plant = {k: v for k, v in d.items() if k != "noise_scale"}
+    plant["sensors.noise"] = True
+    plant["sensors.fuel_sigma_lpm"] = 0.003 * d.get("noise_scale", 1.0)
+    plant["sensors.air_sigma_kg_s"] = 0.0008 * d.get("noise_scale", 1.0)
+    ctl: dict[str, Any] = {}
+    for ch, f in fits.items():
+        for k, v in f.model_dict().items():
+            ctl[f"{ch}.model.{k}"] = v
+    out: dict[str, Any] = {}
+    for ch, a in ACCEPTANCE.items():
+        sc = {
+            "title": f"identify bench: {ch} step after --apply",
+            "duration_s": 100,
+            "seed": 3,
+            "initial": a["initial"],
+            "setpoints": [{"t_s": 0, **a["initial"], "afr": 14.7}, {"t_s": 10, **a["step"]}],
+            "plant": plant,
+            "metrics": {"step_signal": "noise_free_reading"},
+            "runs": [{"name": "identified", "control": ctl}, {"name": "default_model"}],
+            "checks": [
+                {"metric": f"{ch}.overshoot_pct", "max": 1.0, "run": r}
+                for r in ("identified", "default_model")
+            ]
+            + [
+                {"metric": f"{ch}.settling_time_s", "max": a["settle_s"], "run": r}
+                for r in ("identified", "default_model")
+            ],
+        }
+        path = tmp / f"accept_{ch}.yaml"
+        path.write_text(yaml.safe_dump(sc, sort_keys=False))
+        try:
+            res = run_scenario(path)
+        except Exception as exc:  # a scenario the runner refuses: recorded
+            out[ch] = {"error": str(exc)}
+            continue
+        rows: dict[str, Any] = {}
+        for c in res.checks:
+            key = c["metric"].split(".")[-1]
+            run = str(c.get("run"))
+            rows.setdefault(run, {})[key] = c["value"]
+            rows[run][key + "_ok"] = c["passed"]
+        for r in rows.values():
+            r["passed"] = all(v for k, v in r.items() if k.endswith("_ok"))
+        out[ch] = rows
+    return out
+
+
 def bench_config(residual_check: bool = True) -> Any:
     from ..daemon.config import load_daemon_config
 
@@ -279,6 +344,7 @@ def run(
     progress: bool = True,
     residual_check: bool = True,
     preidentify: bool = True,
+    with_acceptance: bool = True,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     cfg = bench_config(residual_check)
@@ -291,6 +357,12 @@ def run(
         tr = truth(pc)
         with tempfile.TemporaryDirectory(prefix="idb", dir="/tmp") as tmp:
             live = asyncio.run(live_records(pc, seed + i, duration_s, Path(tmp), cfg, preidentify))
+            fitted: dict[str, ChannelFit] = {}
+            for ch in ("fuel", "air"):
+                res = live.get(ch)
+                if res is not None and not isinstance(res, Exception) and not res.aborted:
+                    fitted[ch] = fit_channel(res.record, ar_order=6 if ch == "fuel" else None)
+            accept = acceptance(d, fitted, Path(tmp)) if with_acceptance and fitted else None
         entry: dict[str, Any] = {
             "draw": d,
             "truth": tr,
@@ -306,11 +378,12 @@ def run(
             if res.aborted:
                 entry[ch] = {"aborted": res.aborted, "ticks": res.ticks, "passed": False}
                 continue
-            fit = fit_channel(res.record, ar_order=6 if ch == "fuel" else None)
+            fit = fitted[ch]
             entry[ch] = score(fit, tr[ch])
             entry[ch]["envelope_ticks"] = res.envelope_ticks
             if ch == "fuel":
                 entry["predictors"] = predictor_errors(res.record, fit, int(tr["fuel"]["delay_s"]), nominal)
+        entry["acceptance"] = accept
         results.append(entry)
         if progress:
             print(
@@ -372,6 +445,26 @@ def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:
             if done
             else math.nan,
         }
+    acc: dict[str, Any] = {}
+    for ch in ("fuel", "air"):
+        for run in ("identified", "default_model"):
+            rows = [
+                r["acceptance"][ch][run]
+                for r in results
+                if r.get("acceptance") and run in (r["acceptance"].get(ch) or {})
+            ]
+            if rows:
+                acc[f"{ch}.{run}"] = {
+                    "runs": len(rows),
+                    "passed": sum(1 for x in rows if x.get("passed")),
+                    "overshoot_pct_max": max(float(x.get("overshoot_pct") or 0.0) for x in rows),
+                    "settling_time_s_max": max(
+                        (float(x["settling_time_s"]) for x in rows if x.get("settling_time_s") is not None),
+                        default=math.nan,
+                    ),
+                    "settling_none": sum(1 for x in rows if x.get("settling_time_s") is None),
+                }
+    s["acceptance"] = acc
     preds = [r["predictors"] for r in results if "predictors" in r]
     if preds:
         s["predictors"] = {
@@ -426,6 +519,24 @@ def markdown(obj: dict[str, Any]) -> str:
     for ch in ("fuel", "air"):
         for a in s[ch]["aborted"]:
             lines.append(f"\n- {ch} test not completed: {a}")
+    if s.get("acceptance"):
+        lines += [
+            "",
+            "## Step acceptance after --apply (Fig. 10 fuel 1 -> 1.5 L/min, Fig. 11 air 0.8 -> 1.0 kg/s)",
+            "",
+            "Limits: overshoot <= 1 %; 2 % settling <= 20 s (fuel) / 30 s (air); on the drawn plant, NSMPC,",
+            "with the identified model and with the default one.",
+            "",
+            "| step | model | passed | max overshoot | max settling | never settled |",
+            "|---|---|---|---|---|---|",
+        ]
+        for key, a in s["acceptance"].items():
+            ch, run = key.split(".")
+            lines.append(
+                f"| {ch} | {run.replace('_', ' ')} | {a['passed']}/{a['runs']} "
+                f"| {a['overshoot_pct_max']:.2f} % | "
+                f"{a['settling_time_s_max']:.0f} s | {a['settling_none']} |"
+            )
     if "predictors" in s:
         p = s["predictors"]
         lines += [
