@@ -223,3 +223,22 @@ async def test_load_model_request_refusals_change_nothing(tmp_path):
             assert r["ok"] and r["tick"]["k"] == rig.loop.k - 1 and r["tick"]["state"] == "normal"
         assert rig.loop.controller is ctrl and rig.loop.cfg is cfg
         assert not math.isnan(rig.loop.cmd[0])
+
+
+async def test_cli_live_abort_is_exit_1_with_the_reason(tmp_path, capsys):
+    async with live_rig(tmp_path) as (rig, sock, wait, act, hooks):
+        hooks[rig.loop.k + 40] = lambda: rig.loop.set_setpoints(air_kg_s=1.05)
+        ns = _ns(tmp_path, "--live", "--channel", "air", "--socket", str(sock))
+        rc = await identify_async(ns, wait_tick=wait)
+        err = capsys.readouterr().err
+        assert rc == 1
+        assert "live test aborted after" in err and "setpoints were changed" in err
+        assert "handed back to auto" in err
+        assert rig.loop.modes == {"fuel": "auto", "air": "auto"}
+        assert not (tmp_path / "out" / "model.yaml").exists()  # nothing fitted from a broken test
+
+
+async def test_cli_live_without_a_daemon_is_exit_1(tmp_path, capsys):
+    ns = _ns(tmp_path, "--live", "--channel", "fuel", "--socket", str(tmp_path / "none.sock"))
+    assert await identify_async(ns) == 1
+    assert "no daemon answers on" in capsys.readouterr().err
