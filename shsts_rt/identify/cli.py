@@ -171,7 +171,9 @@ async def identify_async(
         else:
             src = ns.input if ns.input is not None else ns.state_dir
             try:
-                records = load_input(src, channels, since=ns.since, last_ticks=ns.last)
+                records = load_input(
+                    src, channels, since=ns.since, last_ticks=ns.last, period_s=cfg.loop.period_s
+                )
             except RecordError as exc:
                 _err(str(exc))
                 return EXIT_BAD_INPUT

@@ -1,8 +1,8 @@
 """Records for the fit: the daemon's historian (SQLite) and a HIL ``trend.csv``.
 
-Both hold one row per tick with the reading the tick read (``fuel_lpm``, ``air_kg_s``) and the command it
-wrote (``fuel_cmd_v``, ``air_cmd_v``). A row is usable for a channel when its reading and command are
-finite, the reading was GOOD (``q_<channel>``), the link was up and the write reached the PLC
+Both hold one row per tick (``k``) with the reading the tick read (``fuel_lpm``, ``air_kg_s``) and the
+command it wrote (``fuel_cmd_v``, ``air_cmd_v``). A row is usable for a channel when its reading and
+command are finite, the reading was GOOD (``q_<channel>``), the link was up and the write reached the PLC
 (``written``); the fit takes the longest run of consecutive usable ticks (a gap would break the model's
 state), optionally restricted to ``since`` (unix time) or the last ``last_ticks`` ticks.
 """
@@ -71,7 +71,9 @@ def records_from_rows(
     since: float | None = None,
     last_ticks: int | None = None,
 ) -> dict[str, Record]:
-    """{channel: Record} from tick rows (oldest first); RecordError when a channel has no usable run."""
+    """{channel: Record} from tick rows (oldest first); RecordError when a channel has no usable run.
+    ``period_s``: the control period (the historian: the daemon configuration's loop.period_s); None:
+    the median step of ``time_key``."""
     rows = list(rows)
     if since is not None:
         rows = [r for r in rows if _float(r.get("time", r.get(time_key))) >= since]
@@ -112,9 +114,13 @@ def records_from_rows(
                 f"{source or 'the input'} holds no usable {ch} ticks (GOOD reading, written command)"
             )
         seg = rows[a:b]
+        kk = np.array([_float(r.get("k")) for r in seg])
+        # the time axis: tick numbers x the control period when the rows carry them (the historian's t is
+        # the monotonic clock, which a lockstep run with --wall-period paces differently)
+        t = kk * period_s if np.all(np.isfinite(kk)) else np.array([_float(r.get(time_key)) for r in seg])
         out[ch] = Record(
             ch,
-            t=np.array([_float(r.get(time_key)) for r in seg]),
+            t=t,
             u=np.array([_float(r[COMMAND[ch]]) for r in seg]),
             y=np.array([_float(r[READING[ch]]) for r in seg]),
             period_s=period_s,
@@ -170,6 +176,7 @@ def load_input(path: str | Path, channels: Iterable[str] = ("fuel", "air"), **kw
     """Dispatch on the input: a directory or ``.sqlite``/``.db`` -> historian; ``.csv`` -> trend.csv."""
     p = Path(path)
     if p.suffix.lower() == ".csv":
+        kw.pop("period_s", None)  # a trend.csv carries its scenario's period in t_s
         return load_trend_csv(p, channels, **kw)
     if p.is_dir() or p.suffix.lower() in (".sqlite", ".sqlite3", ".db"):
         return load_historian(p, channels, **kw)
