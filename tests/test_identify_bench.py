@@ -40,3 +40,10 @@ def test_score_and_predictors_on_a_synthetic_record():
     assert dt["model_fitted"] < dt["model_nominal"]
     assert abs(1 + p["ar_fitted_sum"]) < 0.01
     assert p["one_step"]["model_fitted"] < p["one_step"]["none"]
+
+
+def test_live_test_ignores_only_the_advisory_model_alarms():
+    from shsts_rt.identify.live import _hard_alarms
+
+    assert _hard_alarms(["model_residual_fuel", "model_mismatch_fuel", ""]) == []
+    assert _hard_alarms(["model_residual_fuel", "fuel_bad", "fallback_hold"]) == ["fallback_hold", "fuel_bad"]

@@ -34,7 +34,8 @@ Sequence (one channel is tested):
      excursion and pushed the flow 2 % below its start (measured);
      the record stays a valid open-loop-like record (the fit uses the command actually written).
 4. Every tick the daemon's last tick record is checked; the test aborts at once (and hands back) on a
-   state other than ``normal``, any alarm, an AFR-guard action (``limited``: see GUARD_FLAGS), a
+   state other than ``normal``, any alarm (but the advisory model-error ones, see _hard_alarms), an
+   AFR-guard action (``limited``: see GUARD_FLAGS), a
    measured AFR below afr_min, a setpoint or mode change by someone else,
    a command other than the one asked for, or a missed tick.
 5. Hand-back: ``set mode auto`` for the tested channel, then the held fuel (bumpless: the controller
@@ -91,6 +92,7 @@ AFR_MARGIN = 0.03  # the fuel's upper excursion stays this fraction below the ai
 # touch a channel in manual. They are counted (identify.json: live.envelope_ticks). The test's own fuel
 # cap (measured air / afr_min) and the measured-AFR check keep the mixture lean.
 GUARD_FLAGS = frozenset({"rich_guard_fuel", "rich_guard_air", "hold_fuel_rich", "env.fuel_cmd"})
+ADVISORY_ALARMS = ("model_residual", "model_mismatch")  # do not abort (see _hard_alarms)
 START_AFR_MARGIN = 0.03  # the test starts only with the measured AFR at least this much leaner than afr_min
 LEVEL_HOLD_RATE = 0.05  # 1/s: the air test's level correction (a 20 s loop on the integrating valve)
 LEVEL_HOLD_I = 0.15  # ... with an integral part (per quiet tick): the bias left by P alone was 1 % of air
@@ -177,6 +179,14 @@ def poll_wait_tick(session: SocketSession, poll_s: float = 0.05) -> Callable[[],
     return wait
 
 
+def _hard_alarms(names: list[str]) -> list[str]:
+    """Every alarm but the advisory model-error ones (``model_residual_*``, ``model_mismatch_*``: soft
+    evidence that the model is off, whose hint is to run identify; they never cut fuel). Aborting the
+    test that fixes the model because the model is off would make it impossible (measured: 1 of 40
+    drawn plants raised model_residual_fuel during its fuel test)."""
+    return sorted({a for a in (x.strip() for x in names) if a and not a.startswith(ADVISORY_ALARMS)})
+
+
 # ---------------------------------------------------------------------------------------------- signal
 def fuel_pattern(n: int, clock: int = PRBS_CLOCK) -> np.ndarray:
     """+1 / -1 PRBS (maximum-length sequence, 6 bits: 63 chips) held ``clock`` ticks, length n."""
@@ -256,10 +266,9 @@ class LiveTest:
         st = (await self._req({"cmd": "status"})).get("status") or {}  # the present state and modes
         if st.get("state") != "normal" or tick.get("state") != "normal":
             raise LiveError(f"the daemon is in state {st.get('state')!r}, not normal: no test now")
-        if st.get("alarms") or tick.get("alarms"):
-            raise LiveError(
-                f"the daemon has active alarms ({', '.join(st.get('alarms') or {})}): clear them first"
-            )
+        hard = _hard_alarms(list(st.get("alarms") or {}) + str(tick.get("alarms") or "").split(","))
+        if hard:
+            raise LiveError(f"the daemon has active alarms ({', '.join(hard)}): clear them first")
         for c in ("fuel", "air"):
             mode = (st.get("modes") or {}).get(c)
             if mode != "auto" or tick.get(f"mode_{c}") != "auto":
@@ -292,8 +301,9 @@ class LiveTest:
     ) -> str | None:
         if tick.get("state") != "normal":
             return f"the daemon left normal operation (state {tick.get('state')})"
-        if tick.get("alarms"):
-            return f"alarm: {tick['alarms']}"
+        hard = _hard_alarms(str(tick.get("alarms") or "").split(","))
+        if hard:
+            return f"alarm: {', '.join(hard)}"
         limited = [x for x in str(tick.get("limited") or "").split(",") if x]
         guard = [x for x in limited if x in GUARD_FLAGS]
         if guard:
