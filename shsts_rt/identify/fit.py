@@ -378,6 +378,13 @@ def fit_channel(
     for name in names:
         if name.startswith("tau") and name in ci:
             idx = names.index(name)
+            if name == "tau1_s" and 0.1 * abs(p[idx]) < ci[name] <= 0.5 * abs(p[idx]):
+                warnings.append(
+                    f"{rec.channel} dominant lag {p[idx]:.4g} s: 95 % CI "
+                    f"+-{100 * ci[name] / abs(p[idx]):.0f} % "
+                    "(a longer record or larger steps narrow it: the CI shrinks with the square root of the "
+                    "number of steps)"
+                )
             if ci[name] > 0.5 * abs(p[idx]):
                 warnings.append(
                     f"{rec.channel} {name} = {p[idx]:.4g} s is poorly determined (95 % CI +-{ci[name]:.2g} s)"
