@@ -32,7 +32,14 @@ class BadInput(ValueError):
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("identify", help="fit the channel models from recorded data or a live test")
+    p = sub.add_parser(
+        "identify",
+        help="fit the channel models from recorded data or a live test",
+        description="Fit each channel's model (gain, lags, dead time, noise) and the Levinson AR "
+        "coefficients from the historian, a HIL trend.csv or a live commissioning test through the "
+        "running daemon; write model.yaml, identify.json and identify.png, and with --apply load the "
+        "model into the daemon (docs/identify.md).",
+    )
     p.add_argument(
         "input", nargs="?", default=None, help="historian (.sqlite or state directory) or trend.csv"
     )
@@ -46,13 +53,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--ar", action="store_true", help="write the fitted AR coefficients into model.yaml")
     p.add_argument("--ar-order", type=int, default=None, help="AR order (default: the configured one)")
     p.add_argument("--max-delay", type=int, default=10, help="dead-time candidates 0..N ticks (default 10)")
-    p.add_argument("--validation", type=float, default=0.3, help="validation share of the record (0.3)")
+    p.add_argument(
+        "--validation", type=float, default=0.3, help="validation share of the record (default 0.3)"
+    )
     p.add_argument("--fuel-lags", type=int, choices=(1, 2), default=1, help="fuel lags fitted (default 1)")
     p.add_argument("--last", type=int, default=None, help="only the last N ticks of the record")
     p.add_argument("--since", type=float, default=None, help="historian rows with time >= T (unix s)")
     p.add_argument("--apply", action="store_true", help="load the fitted model into the running daemon")
     p.add_argument("--socket", default=None, help="operator socket path")
-    p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--no-plot", action="store_true", help="do not draw identify.png")
     p.set_defaults(handler="shsts_rt.identify.cli:identify_cli")
     return p
 
