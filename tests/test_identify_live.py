@@ -242,3 +242,16 @@ async def test_cli_live_without_a_daemon_is_exit_1(tmp_path, capsys):
     ns = _ns(tmp_path, "--live", "--channel", "fuel", "--socket", str(tmp_path / "none.sock"))
     assert await identify_async(ns) == 1
     assert "no daemon answers on" in capsys.readouterr().err
+
+
+async def test_live_test_cancelled_midway_still_hands_back(tmp_path):
+    """Ctrl-C (asyncio.run cancels the task): the finally block hands both channels back to auto."""
+    async with live_rig(tmp_path) as (rig, sock, wait, act, hooks):
+        async with SocketSession(sock) as s:
+            task = asyncio.ensure_future(LiveTest(s, "air", wait).run())
+            hooks[rig.loop.k + 25] = task.cancel
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            assert rig.loop.modes == {"fuel": "auto", "air": "auto"}
+        after = await rig.run(3)
+        assert all(r["state"] == "normal" and r["mode_air"] == "auto" for r in after)
