@@ -161,3 +161,14 @@ def test_simulate_is_the_exact_zoh_model_of_the_predictor(kind, gain, taus):
     assert np.max(np.abs(ym - np.array(ref))) < 1e-9
     d2 = simulate(kind, gain, taus, 2, u)
     assert np.allclose(d2[2:], ym[:-2]) and d2[0] == d2[1] == ym[0]
+
+
+def test_two_lag_fuel_fit_reports_both_and_their_intervals():
+    n = 240
+    u = 3.0 + 0.25 * fuel_pattern(n, clock=2)
+    y = _noisy(simulate("lag", 1.6, (0.5, 0.05), 3, u), 0.001, 0.001, seed=4)
+    f = fit_channel(Record("fuel", np.arange(n), u, y), fuel_lags=2)
+    assert f.fitted_lags == 2 and len(f.time_constants_s) == 2
+    assert f.delay_s == 3.0 and f.gain == pytest.approx(1.6, rel=0.005)
+    assert f.time_constants_s[0] == pytest.approx(0.5, rel=0.15)
+    assert "tau2_s" in f.ci95 and f.ci95["tau2_s"] > 0
