@@ -340,6 +340,10 @@ def build_parser(full_help: bool = True) -> argparse.ArgumentParser:
     bn.add_argument("--quick", action="store_true", help="short runs (a minute instead of several)")
     bn.add_argument("--out", required=True, metavar="DIR", help="output folder (required)")
     bn.set_defaults(handler="shsts_rt.bench:bench_cli")
+
+    from .identify.cli import add_parser as add_identify_parser  # shsts-rt identify (docs/identify.md)
+
+    add_identify_parser(sub)
     return p
 
 
