@@ -288,9 +288,13 @@ class ControlLoop:
         return Reply(True, f"accepted: {channel} back in auto (bumpless)")
 
     def _manual_fuel_rich(self, fuel_v: float) -> str | None:
-        """A manual fuel voltage whose steady-state flow (control.fuel.model.gain, L/min per V) with the
-        measured air would be richer than control.envelope.afr_min: refuse it (never command rich)."""
-        gain = getattr(getattr(getattr(self.cfg.control, "fuel", None), "model", None), "gain", None)
+        """A manual fuel voltage whose steady-state flow with the measured air would be richer than
+        control.envelope.afr_min: refuse it (never command rich). The flow per volt is the pump gain the
+        controller has learnt from the record when it has one (a pump weaker than the model had every
+        manual voltage refused, even the present one), else control.fuel.model.gain."""
+        gain = self._fuel_gain_learnt or getattr(
+            getattr(getattr(self.cfg.control, "fuel", None), "model", None), "gain", None
+        )
         air = self.last_inputs.get("air_flow")
         if gain is None or air is None or not math.isfinite(air):
             return None
