@@ -40,6 +40,10 @@ from .config import CoordinatorConfig
 from .fuzzy import mamdani
 
 
+NOISE_STEP = 3.0  # sigmas: a change of the followed air deviation beyond this is an upset, followed at once
+SMALL_STEP_GAIN = 0.3  # ... a smaller one is smoothed with this gain per tick
+
+
 class FuzzyPiCoordinator:
     def __init__(self, cfg: CoordinatorConfig) -> None:
         self.cfg = cfg
@@ -49,6 +53,7 @@ class FuzzyPiCoordinator:
         self._gains = (self.cfg.kp0_fuel, self.cfg.ki0_fuel, self.cfg.kp0_air, self.cfg.ki0_air)
         self.integral = 0.0
         self._dev_a_f: float | None = None
+        self._dev_a_s: float | None = None
         self.e_prev: float | None = None
         self.last: dict[str, float] = dict.fromkeys(
             ("e_sync", "ec", "kp_f", "ki_f", "kp_a", "ki_a", "fuel_corr", "air_corr"), 0.0
@@ -103,6 +108,18 @@ class FuzzyPiCoordinator:
         return 0.0 if abs(x) <= d else x - math.copysign(d, x)
 
     def fuel_correction(self, dev_a: float, own_f: float) -> float:
+        # noise-adaptive smoothing of the followed air deviation: a move beyond NOISE_STEP sigmas of the
+        # air estimate's noise (an upset) is followed at once, a smaller one (noise) at SMALL_STEP_GAIN.
+        # Decision, measured: the dead band alone let the noise through 1:1 whenever the air sat just
+        # beyond it (actual fuel sigma above 2 x the PI baseline's in 40 % of the robustness draws); on a
+        # noise-free reading (Figs 7, 8) nothing changes
+        noise = getattr(self, "_noise", 0.0)
+        prev = self._dev_a_s
+        if prev is None or noise <= 0 or abs(dev_a - prev) > NOISE_STEP * noise:
+            self._dev_a_s = dev_a
+        else:
+            self._dev_a_s = prev + SMALL_STEP_GAIN * (dev_a - prev)
+        dev_a = self._dev_a_s
         if self.cfg.follow_filter > 0:  # EWMA against the air reading's noise (the fuel would follow it)
             a = self.cfg.follow_filter
             self._dev_a_f = dev_a if self._dev_a_f is None else a * self._dev_a_f + (1 - a) * dev_a
