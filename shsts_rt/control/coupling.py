@@ -39,7 +39,6 @@ import math
 from .config import CoordinatorConfig
 from .fuzzy import mamdani
 
-
 NOISE_STEP = 3.0  # sigmas: a change of the followed air deviation beyond this is an upset, followed at once
 SMALL_STEP_GAIN = 0.3  # ... a smaller one is smoothed with this gain per tick
 
