@@ -73,7 +73,11 @@ def test_historian_to_model_yaml_json_png(tmp_path, capsys):
         main(["identify", "--state-dir", str(state), "--channel", "fuel", "--out", str(out2), "--no-plot"])
         == 0
     )
-    assert set(configutil.load_yaml(out2 / "model.yaml")["control"]) == {"fuel"}
+    frag2 = configutil.load_yaml(out2 / "model.yaml")["control"]
+    assert set(frag2) == {"fuel", "envelope"}
+    # identification narrows the guard's gain range to the fit (never wider than the default prior)
+    lo, hi = frag2["envelope"]["fuel_gain_factors"]
+    assert 0.7 <= lo < 1.0 < hi <= 1.5 and hi - lo < 0.8 and frag2["envelope"]["fuel_delay_margin_s"] == 1.0
     recs = load_historian(state / "historian.sqlite", ["fuel"], last_ticks=120)
     assert len(recs["fuel"]) == 120
 

@@ -24,12 +24,35 @@ from .fit import ChannelFit, Record
 UNITS = {"fuel": ("fuel flow", "L/min", "L/min per V"), "air": ("air flow", "kg/s", "kg/s per s per V")}
 
 
+# the envelope's gain range after identification: the fitted gain +- max(MIN_GAIN_MARGIN, 3 x its 95 %
+# half-width), never wider than the unidentified default (control/config.py EnvelopeConfig)
+MIN_GAIN_MARGIN = 0.05
+PRIOR_GAIN_FACTORS = {"fuel": (0.7, 1.5), "air": (0.7, 1.3)}
+
+
+def envelope_margins(ch: str, f: ChannelFit) -> dict[str, Any]:
+    """What identification tells the guard (issue 11): the rig's gain within a few per cent, so the
+    envelope's gain range narrows to it (the dominant conservatism of the unidentified guard). The dead
+    time is fitted in whole ticks while the rig's may lie between two, so the dead-time margin stays one
+    period: the guard's hypothesis bank keeps the neighbours and fits the fraction online."""
+    ci = f.ci95.get("gain", math.nan)
+    m = MIN_GAIN_MARGIN if not math.isfinite(ci) or f.gain <= 0 else max(MIN_GAIN_MARGIN, 3.0 * ci / f.gain)
+    lo, hi = PRIOR_GAIN_FACTORS[ch]
+    return {
+        f"{ch}_gain_factors": [round(max(lo, 1.0 - m), 4), round(min(hi, 1.0 + m), 4)],
+        f"{ch}_delay_margin_s": float(f.period_s) if hasattr(f, "period_s") else 1.0,
+    }
+
+
 def model_fragment(fits: Mapping[str, ChannelFit], ar_coeffs: bool = False) -> dict[str, Any]:
     control: dict[str, Any] = {}
+    envelope: dict[str, Any] = {}
     for ch, f in fits.items():
         control[ch] = {"model": f.model_dict()}
         if ar_coeffs and ch == "fuel" and f.ar is not None:
             control[ch]["predictor"] = {"ar_coeffs": [float(f"{a:.6g}") for a in f.ar["coeffs"]]}
+        envelope.update(envelope_margins(ch, f))
+    control["envelope"] = envelope
     return {"control": control}
 
 
