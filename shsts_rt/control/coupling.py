@@ -39,6 +39,7 @@ import math
 from .config import CoordinatorConfig
 from .fuzzy import mamdani
 
+INTEGRAL_LEAK_S = 30.0  # s: the synchronisation error's integral forgets with this time constant
 NOISE_STEP = 3.0  # sigmas: a change of the followed air deviation beyond this is an upset, followed at once
 SMALL_STEP_GAIN = 0.3  # ... a smaller one is smoothed with this gain per tick
 
@@ -84,7 +85,11 @@ class FuzzyPiCoordinator:
         EC = max(-1.0, min(1.0, ec / c.ec_range))
         self._gains = self.gains(E, EC)
         if not freeze:
-            self.integral += e * dt
+            # integrated beyond the noise's dead band and forgotten over INTEGRAL_LEAK_S. Decision,
+            # measured: the plain integral kept a standing -13 % s from an upset's transient, and the fuzzy
+            # Delta-K_I (its inputs are noisy) multiplied it into a correction that flickered with the air
+            # reading's noise (actual fuel sigma 2-4 x the PI baseline's after an upset)
+            self.integral = self.integral * max(0.0, 1.0 - dt / INTEGRAL_LEAK_S) + self._db(e) * dt
         ki_max = max(self._gains[1], self._gains[3], 1e-12)
         lim = c.max_corr / ki_max  # the integral's share alone cannot exceed the correction bound
         self.integral = max(-lim, min(lim, self.integral))
