@@ -11,7 +11,9 @@ sensor noise off (deterministic; the reading is the delayed actual flow, so over
 the actual flow's, shifted by the dead time); the air "inside +-2.5 g/s" check runs with the plant's
 default sensor noise on and is evaluated on the actual air flow (what the combustor sees) and, for
 information, on the noisy reading; coordination metrics use the actual flows entering the combustor.
-The fuel-step runs keep the air at 1 kg/s (the envelope allows no fuel without air).
+The fuel-step runs keep the air at 1 kg/s (the envelope allows no fuel without air). The cases are the
+paper's, so they run as the HIL paper scenarios do: with the identified model's envelope margins
+(``config.identified``); the default, unidentified configuration is measured by the robustness campaign.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 from .. import configutil
 from . import metrics as M
 from .api import Setpoints
-from .config import CONTROLLER_NAMES, ControlConfig
+from .config import CONTROLLER_NAMES, ControlConfig, identified
 from .sim import simulate
 
 PAPER_FUEL_LPM = 0.068 / 0.78 * 60.0  # 0.068 kg/s of kerosene at 780 kg/m^3 = 5.2308 L/min
@@ -220,7 +222,7 @@ CASES: dict[str, Callable[[ControlConfig, str], dict[str, Any]]] = {
 def measure(
     cfg: ControlConfig | None = None, names: tuple[str, ...] = CONTROLLER_NAMES
 ) -> dict[str, dict[str, Any]]:
-    cfg = cfg or ControlConfig()
+    cfg = cfg or identified(ControlConfig())  # the paper's cases: a controller that knows its plant
     table: dict[str, dict[str, Any]] = {}
     for n in names:
         table[n] = {}
@@ -282,7 +284,7 @@ def _with(cfg: ControlConfig, path: str, value: Any) -> ControlConfig:
 
 def ablation(cfg: ControlConfig | None = None) -> str:
     """Each undocumented-by-the-paper choice switched back, one at a time (markdown)."""
-    cfg = cfg or ControlConfig()
+    cfg = cfg or identified(ControlConfig())  # the paper's cases: a controller that knows its plant
     lines = [
         "| variant (NSMPC) | fuel step overshoot % | settling s | IAE / bound | fuel +0.1 V back in s |",
         "|---|---|---|---|---|",
@@ -304,7 +306,7 @@ def ablation(cfg: ControlConfig | None = None) -> str:
         "|---|---|---|---|---|",
     ]
     for label, c in [
-        ("default (trajectory 4 s, residual trend 1)", cfg),
+        ("default (trajectory 6 s, residual trend 1)", cfg),
         ("no reference trajectory", _with(cfg, "air.ref_tau_s", 0.0)),
         ("plain Smith predictor (trend 0)", _with(cfg, "air.predictor.trend_gain", 0.0)),
         ("Levinson predictor", _with(cfg, "air.predictor.kind", "levinson")),
