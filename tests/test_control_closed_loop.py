@@ -88,7 +88,9 @@ def test_fig8_fuel_upset_air_follows():
     unc = R.coordinated(CFG, "nsmpc", "fuel", coordinated=False)
     assert (
         np.sign(co["air_peak_dev_pct"]) == np.sign(co["fuel_peak_dev_pct"])
-        and abs(co["air_peak_dev_pct"]) > 0.1
+        # the air follows the fuel upset beyond the fuel reading's noise band only (0.042 %; 0.103 % with
+        # no band, when the air also followed the fuel reading's noise: coupling.air_correction)
+        and abs(co["air_peak_dev_pct"]) > 0.02
     )
     assert unc["air_peak_dev_pct"] == pytest.approx(0.0, abs=0.01)
     assert co["ratio_iae"] < unc["ratio_iae"]

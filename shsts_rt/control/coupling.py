@@ -96,19 +96,21 @@ class FuzzyPiCoordinator:
         kp_f, ki_f, kp_a, ki_a = self._gains
         self.last.update({"e_sync": e, "ec": ec, "kp_f": kp_f, "ki_f": ki_f, "kp_a": kp_a, "ki_a": ki_a})
 
-    def set_noise(self, rel_sigma: float) -> None:
-        """The air estimate's present noise, relative to its reference (the rig loop estimates it from the
-        reading): the dead band widens to ``deadband_sigmas`` of it."""
+    def set_noise(self, rel_sigma: float, fuel_rel_sigma: float = 0.0) -> None:
+        """The air (and fuel) readings' present noise, relative to their references (the rig loop
+        estimates it): each followed deviation's dead band widens to ``deadband_sigmas`` of its noise."""
         self._noise = max(0.0, rel_sigma)
+        self._fuel_noise = max(0.0, fuel_rel_sigma)
 
-    def _db(self, x: float) -> float:
+    def _db(self, x: float, noise: float | None = None) -> float:
         """Soft dead band on the followed air deviation: within +-max(deadband, deadband_sigmas x the air
         reading's estimated relative noise) the fuel does not follow. Decision, measured: a fixed band
         either let the air reading's noise into the fuel (actual fuel sigma 0.0074 L/min against the PI
         baseline's 0.0012 at band 0) or delayed the following of a real upset on a noise-free reading
         (Fig. 7 missed its causality floor at band 0.004); a band from the noise the reading shows does
         neither."""
-        d = max(self.cfg.deadband, self.cfg.deadband_sigmas * getattr(self, "_noise", 0.0))
+        n = getattr(self, "_noise", 0.0) if noise is None else noise
+        d = max(self.cfg.deadband, self.cfg.deadband_sigmas * n)
         return 0.0 if abs(x) <= d else x - math.copysign(d, x)
 
     def fuel_correction(self, dev_a: float, own_f: float) -> float:
@@ -143,6 +145,9 @@ class FuzzyPiCoordinator:
         the next period (after this tick's fuel command)."""
         _, _, kp_a, ki_a = self._gains
         c = self.cfg
+        # the fuel's expected deviation beyond its own reading's noise band (the air followed the fuel
+        # reading's noise otherwise: half the robustness draws' excess fuel sigma came back that way)
+        dev_f_next = self._db(dev_f_next, getattr(self, "_fuel_noise", 0.0))
         corr = max(
             -c.max_corr, min(c.max_corr, kp_a * (dev_f_next - c.self_weight * own_a) - ki_a * self.integral)
         )

@@ -207,9 +207,10 @@ class RigLoop:
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
         self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
-        self._resid_hist: deque[float] = deque(maxlen=3)
-        self._air_var = 0.0
+        self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
+        self._noise_var = {"fuel": 0.0, "air": 0.0}
         self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
+        self._fuel_noise = 0.0  # ... and of the fuel reading, L/min
         self._shift_model = {
             ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
         }
@@ -271,25 +272,29 @@ class RigLoop:
 
     NOISE_FILTER = 0.97  # EWMA factor of the air estimate's noise (about 30 ticks)
 
-    def _track_air_noise(self, a_hat_prev: float) -> None:
-        """Estimate the air reading's noise sigma from the model residual's second differences
+    def _track_noise(self) -> None:
+        """Estimate each reading's noise sigma from its model residual's second differences
         (r(k) - 2 r(k-1) + r(k-2): an offset and a ramp, i.e. an input disturbance on the integrating
-        channel, drop out; white noise gives 6 sigma^2), smoothed over ~30 ticks."""
-        pred = self.air.predictor
-        if not isinstance(pred, ModelPredictor):
-            return
-        r = pred.components()["resid"]
-        hist = self._resid_hist
-        hist.append(r)
-        if len(hist) == 3:
-            d2 = hist[2] - 2.0 * hist[1] + hist[0]
-            # winsorised at 3 sigma (the estimate's, or the model's while it is smaller): the one-tick
-            # kink an input disturbance makes at its onset is not noise (measured: Fig. 7's onset alone
-            # widened the dead band to 0.7 % for 30 s and the fuel stopped following the air early)
-            clip = 3.0 * math.sqrt(6.0) * max(self._air_noise, self.cfg.air.model.noise_sigma)
-            d2 = max(-clip, min(clip, d2))
-            self._air_var = self.NOISE_FILTER * self._air_var + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
-            self._air_noise = math.sqrt(self._air_var)
+        channel, drop out; white noise gives 6 sigma^2), smoothed over ~30 ticks (NOISE_FILTER)."""
+        for ch in ("fuel", "air"):
+            pred = getattr(self, ch).predictor
+            if not isinstance(pred, ModelPredictor):
+                continue
+            hist = self._resid_hist[ch]
+            hist.append(pred.components()["resid"])
+            if len(hist) == 3:
+                d2 = hist[2] - 2.0 * hist[1] + hist[0]
+                # winsorised at 3 sigma (the estimate's, or the model's while it is smaller): the one-tick
+                # kink an input disturbance makes at its onset is not noise (measured: Fig. 7's onset alone
+                # widened the dead band to 0.7 % for 30 s and the fuel stopped following the air early)
+                sigma = math.sqrt(self._noise_var[ch])
+                clip = 3.0 * math.sqrt(6.0) * max(sigma, getattr(self.cfg, ch).model.noise_sigma)
+                d2 = max(-clip, min(clip, d2))
+                self._noise_var[ch] = (
+                    self.NOISE_FILTER * self._noise_var[ch] + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
+                )
+        self._air_noise = math.sqrt(self._noise_var["air"])
+        self._fuel_noise = math.sqrt(self._noise_var["fuel"])
 
     def _adapt_delays(self) -> None:
         """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has
@@ -521,7 +526,7 @@ class RigLoop:
         self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
         self._air_lo = self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])[0]
         self._adapt_delays()
-        self._track_air_noise(a_hat_prev=self.air.y_hat if hasattr(self.air, "y_hat") else meas.air_kg_s)
+        self._track_noise()
         # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
         # seen before the late reading shows it; only ever tightens the fuel select)
         air_sel = min(meas.air_kg_s, self._air_bounds.nominal)
@@ -555,7 +560,7 @@ class RigLoop:
             if self._dev_prev is not None:
                 dev_a_lead = dev_a + self.cfg.coordinator.lead_s / dt * (dev_a - self._dev_prev[1])
             self._dev_prev = (dev_f, dev_a)
-            co.set_noise(self._air_noise / ar)
+            co.set_noise(self._air_noise / ar, self._fuel_noise / fr)
             co.begin(f_hat / fr - 1.0, a_hat / ar - 1.0 + dev_a_lead - dev_a, dt, freeze=self._env_acted)
             corr_f = co.fuel_correction(dev_a_lead, (f_hat - self._realised["fuel"]) / fr - 1.0)
         elif co is not None:
@@ -635,6 +640,7 @@ class RigLoop:
         comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
         comps["env.fuel_gain"] = self._fuel_bounds.gain_estimate() or 0.0  # 0: not learnt yet
         comps["coord.air_noise"] = self._air_noise
+        comps["coord.fuel_noise"] = self._fuel_noise
         comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
         comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
         for ch, obj in (("fuel", fuel), ("air", air)):
