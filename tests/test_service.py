@@ -51,21 +51,54 @@ def test_unit_file_passes_systemd_analyze_verify():
     assert "shsts-rt.service" not in res.stderr, res.stderr  # no warnings about our unit either
 
 
+def _unit(path: Path) -> dict[str, dict[str, list[str]]]:
+    """The unit file as {section: {key: [values, in order]}} (a key may repeat, e.g. SystemCallFilter)."""
+    units: dict[str, dict[str, list[str]]] = {}
+    section = None
+    for raw in path.read_text().splitlines():
+        line = raw.strip()
+        if not line or line.startswith(("#", ";")):
+            continue
+        if line.startswith("[") and line.endswith("]"):
+            section = units.setdefault(line[1:-1], {})
+            continue
+        assert section is not None and "=" in line, raw
+        key, _, value = line.partition("=")
+        section.setdefault(key.strip(), []).append(value.strip())
+    return units
+
+
 def test_unit_file_has_the_service_contract():
-    text = UNIT.read_text()
-    for line in (
-        "Type=notify",
-        "NotifyAccess=main",
-        "WatchdogSec=",
-        "Restart=on-failure",
-        "StartLimitIntervalSec=",
-        "StartLimitBurst=",
-        "ProtectSystem=strict",
-        "StateDirectory=shsts-rt",
-        "RuntimeDirectory=shsts-rt",
-        "NoNewPrivileges=true",
-    ):
-        assert line in text, line
+    unit = _unit(UNIT)
+    assert set(unit) == {"Unit", "Service", "Install"}
+    expected = {
+        "Unit": {"StartLimitIntervalSec": "300", "StartLimitBurst": "5", "After": "network-online.target"},
+        "Service": {
+            "Type": "notify",
+            "NotifyAccess": "main",
+            "WatchdogSec": "5s",
+            "Restart": "on-failure",
+            "RestartSec": "2s",
+            "TimeoutStopSec": "10s",
+            "KillMode": "mixed",
+            "User": "shsts-rt",
+            "Group": "shsts-rt",
+            "ProtectSystem": "strict",
+            "StateDirectory": "shsts-rt",
+            "RuntimeDirectory": "shsts-rt",
+            "WorkingDirectory": "/var/lib/shsts-rt",
+            "NoNewPrivileges": "true",
+            "CapabilityBoundingSet": "",
+            "IPAddressDeny": "any",
+        },
+        "Install": {"WantedBy": "multi-user.target"},
+    }
+    for section, keys in expected.items():
+        for key, value in keys.items():
+            assert unit[section].get(key) == [value], (section, key, unit[section].get(key))
+    exec_start = unit["Service"]["ExecStart"]
+    assert len(exec_start) == 1 and exec_start[0].split()[1:3] == ["/opt/shsts-rt/.venv/bin/shsts-rt", "run"]
+    assert unit["Service"]["SystemCallFilter"] == ["@system-service", "~@privileged @resources"]
 
 
 def _dgram(path: Path) -> socket.socket:
