@@ -8,8 +8,11 @@ Ticks to detect are counted from the tick *after* the injection: a fault written
 changes its input image at the next PLC scan, which in lockstep is the write of the following tick, so
 the first faulted value is read one tick after the injection (that PLC scan is part of the figure).
 
-Faults the daemon cannot see with its present checks (an in-range offset or drift, moderate noise) are
-written as strict xfail tests with the reason: they are the open gaps, measured, not hidden.
+The faults the range, rate and stuck checks cannot see (an in-span fuel offset or drift, moderate noise;
+the former open gaps) are tested against the residual monitor (``quality.ResidualMonitor``): a -1 L/min
+fuel offset is flagged and the actual AFR stays >= 14.0, a -0.05 L/min per tick drift is flagged, and a
+sigma 1 L/min noise burst raises an alarm. The limits it still has (fuel offsets below ~0.3 L/min, small
+air offsets) are in docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -255,7 +258,7 @@ async def test_sensor_fault_detected_handled_not_poisoning(rel_rig, case, ch):
     await _case(rel_rig, ch, inject, clear, n, within, per_tick, step)
 
 
-# ------------------------------------------------------------------------------------------ the open gaps
+# -------------------------------------------------------------------- the former gaps (residual monitor)
 async def test_fuel_meter_offset_reading_low_is_detected(rel_rig):
     spy = _spy()
     async with rel_rig(controller=spy) as (rig, _, log):

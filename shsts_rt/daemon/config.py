@@ -22,11 +22,7 @@ from typing import Any, ClassVar, Literal
 
 from .. import configutil, paths
 from ..configutil import ConfigError, Problem, rng
-
-try:  # the controllers' own configuration section (issue: controllers)
-    from ..control.config import ControlConfig
-except ImportError:  # pragma: no cover - only while shsts_rt.control.config has not landed
-    ControlConfig = dict  # type: ignore[misc,assignment]
+from ..control.config import ControlConfig  # the controllers' own configuration section
 
 DEFAULT_CONFIG = paths.default_file(paths.CONFIG_NAME)  # the packaged config/shsts-rt.yaml
 DEFAULT_SETPOINTS = paths.default_file(paths.SETPOINTS_SEED_NAME)

@@ -35,6 +35,7 @@ import yaml
 
 from .. import configutil
 from ..configutil import ConfigError, Problem
+from ..identify import daemon_side as _identify
 from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, afr_of, resolve_state_dir
 
 if TYPE_CHECKING:
@@ -48,12 +49,8 @@ REQUEST_FIELDS: dict[str, frozenset[str]] = {
     "status": frozenset({"cmd"}),
     "set": frozenset({"cmd", "what", "value", "unit", "voltage"}),
 }
-try:  # `shsts-rt identify`'s requests: last-tick, model, load-model (shsts_rt/identify/daemon_side.py)
-    from ..identify import daemon_side as _identify
-
-    REQUEST_FIELDS.update(_identify.REQUESTS)
-except ImportError:  # pragma: no cover - a build without the identify package
-    _identify = None  # type: ignore[assignment]
+# `shsts-rt identify`'s requests: last-tick, model, load-model (shsts_rt/identify/daemon_side.py)
+REQUEST_FIELDS.update(_identify.REQUESTS)
 
 
 def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float) -> float:
@@ -315,7 +312,7 @@ class OperatorServer:
                 }
         if cmd == "status":
             return {"ok": True, "message": "status", "status": operator_view(self.loop)}
-        if _identify is not None and cmd in _identify.REQUESTS:
+        if cmd in _identify.REQUESTS:
             return _identify.handle(self.loop, req)
         if cmd != "set":
             return {"ok": False, "message": f"refused: unknown command {cmd!r} (status, set)"}

@@ -39,7 +39,6 @@ import numpy as np
 from ..registers import STATUS_LOCAL_MANUAL, STATUS_WATCHDOG_TRIPPED
 from .config import QualitySection
 
-GOOD, BAD = "GOOD", "BAD"
 # a residual this many times its limit is alarmed at once (no persistence): a -1 L/min fuel offset made
 # the loop add fuel within the 3 ticks of persistence (actual AFR 13.65, measured); model mismatch of the
 # paper's variations stays far below (see docs/daemon.md, residual monitor)

@@ -74,31 +74,19 @@ def default_daemon_config() -> Any:
 def override_problems(sc: Scenario) -> list[Problem]:
     """Every plant/control override of every run, tried against the default configurations."""
     problems: list[Problem] = []
-    try:
-        from ..plant.config import load_plant_config
+    from ..plant.config import load_plant_config
 
-        plant_base: Any = load_plant_config()
-    except ImportError:
-        plant_base = None
-    try:
-        control_base: Any = default_daemon_config()
-    except ImportError:
-        control_base = None
+    plant_base: Any = load_plant_config()
+    control_base: Any = default_daemon_config()
     for i, run in enumerate(sc.runs):
-        if plant_base is not None:
-            cfg, p = _apply(plant_base, dict(sc.plant), "plant")
-            problems += p if i == 0 else []
-            _, p = _apply(cfg, dict(run.plant), f"runs[{i}].plant")
-            problems += p
-        if control_base is not None:
-            cfg, p = _apply(control_base, _prefixed(dict(sc.control)), "daemon")
-            problems += (
-                [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p]
-                if i == 0
-                else []
-            )
-            _, p = _apply(cfg, _prefixed(dict(run.control)), "daemon")
-            problems += [
-                Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p
-            ]
+        cfg, p = _apply(plant_base, dict(sc.plant), "plant")
+        problems += p if i == 0 else []
+        _, p = _apply(cfg, dict(run.plant), f"runs[{i}].plant")
+        problems += p
+        cfg, p = _apply(control_base, _prefixed(dict(sc.control)), "daemon")
+        problems += (
+            [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p] if i == 0 else []
+        )
+        _, p = _apply(cfg, _prefixed(dict(run.control)), "daemon")
+        problems += [Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p]
     return problems

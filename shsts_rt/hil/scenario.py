@@ -410,9 +410,7 @@ def _natural(p: Path) -> list[Any]:
     return [int(tok) if tok.isdigit() else tok for tok in re.split(r"(\d+)", p.stem)]
 
 
-def _controller_names() -> tuple[str, ...] | None:
-    try:
-        from ..control.config import CONTROLLER_NAMES
-    except ImportError:
-        return None
+def _controller_names() -> tuple[str, ...]:
+    from ..control.config import CONTROLLER_NAMES
+
     return tuple(CONTROLLER_NAMES)

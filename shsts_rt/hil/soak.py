@@ -73,8 +73,10 @@ Decisions:
   include that one scan). A fault counts as detected when a tick shows it: link down, a BAD quality flag,
   the loop not in ``normal``, or any alarm. Ticks to recover count from the tick the fault was removed to
   the first tick back in ``normal`` with GOOD inputs and the link up.
-* ``drift`` and ``offset`` within the flowmeter span are not detectable by the daemon's checks (no model
-  residual check exists yet); the soak reports their detection rate honestly instead of hiding them.
+* ``drift`` and ``offset`` within the flowmeter span are seen only by the residual monitor
+  (``quality.ResidualMonitor``), and only beyond its limits: the soak's fuel offsets (+-0.5 L/min) and fuel
+  ramps are caught, its air offsets (+-0.05 kg/s, below the 0.1 kg/s limit) and short air ramps are not.
+  The soak reports the detection rate per class honestly instead of hiding the misses.
 """
 
 from __future__ import annotations
