@@ -22,15 +22,10 @@ is reported by name in ``limited``.
 
 from __future__ import annotations
 
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 from .config import EnvelopeConfig
 
-
-def lpm_to_kg_s(lpm: float, density_kg_per_l: float) -> float:
-    return lpm * density_kg_per_l / 60.0
-
-
-def kg_s_to_lpm(kg_s: float, density_kg_per_l: float) -> float:
-    return kg_s * 60.0 / density_kg_per_l
+__all__ = ["kg_s_to_lpm", "lpm_to_kg_s"]  # re-exported: the conversions live in shsts_rt.units
 
 
 def clamp(u: float, lo: float, hi: float) -> float:

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..units import lpm_to_kg_s
+
 
 def _window(t: np.ndarray, t0: float, t1: float | None = None) -> np.ndarray:
     m = t >= t0 - 1e-9
@@ -89,7 +91,7 @@ def ratio_error(
     fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr: float | np.ndarray, density_kg_per_l: float = 0.78
 ) -> np.ndarray:
     """(air / fuel mass flow - AFR) / AFR per sample (nan where there is no fuel)."""
-    fuel_kg = np.asarray(fuel_lpm) * density_kg_per_l / 60.0
+    fuel_kg = lpm_to_kg_s(np.asarray(fuel_lpm), density_kg_per_l)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(fuel_kg > 0, np.asarray(air_kg_s) / fuel_kg, np.nan)
     return (ratio - afr) / afr
@@ -112,7 +114,7 @@ def rich_time_s(
     fuel_lpm: np.ndarray, air_kg_s: np.ndarray, afr_min: float, density_kg_per_l: float = 0.78, T: float = 1.0
 ) -> float:
     """Seconds with the actual AFR below afr_min."""
-    fuel_kg = np.asarray(fuel_lpm) * density_kg_per_l / 60.0
+    fuel_kg = lpm_to_kg_s(np.asarray(fuel_lpm), density_kg_per_l)
     rich = (fuel_kg > 0) & (np.asarray(air_kg_s) < afr_min * fuel_kg)
     return float(np.sum(rich) * T)
 

@@ -31,12 +31,14 @@ from ..configutil import ConfigError
 from ..io.modbus import ModbusPort
 from ..io.port import PlcPort
 from ..registers import RegisterMap
+from ..units import lpm_to_kg_s
 from . import logsetup
 from .config import (
     SETPOINTS_NAME,
     SOCKET_NAME,
     DaemonConfig,
     SetpointsFile,
+    envelope,
     load_daemon_config,
     validate_setpoints,
 )
@@ -48,8 +50,8 @@ from .operator import OperatorServer, SetpointStore, install_exception_handler
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_UNREACHABLE = 0, 1, 2, 3
 
 
-def tick_line(rec: dict[str, Any]) -> str:
-    """The readable per-tick console line of ``run`` (stdout)."""
+def tick_line(rec: dict[str, Any], density_kg_per_l: float) -> str:
+    """The readable per-tick console line of ``run`` (stdout); the AFR at the configured fuel density."""
 
     def f(v: Any, fmt: str) -> str:
         try:
@@ -59,7 +61,7 @@ def tick_line(rec: dict[str, Any]) -> str:
 
     afr = "-"
     try:
-        fuel_kg_s = float(rec["fuel_lpm"]) * 0.78 / 60.0
+        fuel_kg_s = lpm_to_kg_s(float(rec["fuel_lpm"]), density_kg_per_l)
         if fuel_kg_s > 1e-4:
             afr = f"{float(rec['air_kg_s']) / fuel_kg_s:.1f}"
     except (TypeError, ValueError, KeyError):
@@ -159,7 +161,8 @@ async def run_daemon(
                     file=sys.stderr,
                 )
                 return EXIT_UNREACHABLE
-        on_tick = None if quiet else (lambda rec: print(tick_line(rec), flush=True))
+        density = envelope(cfg)[1]
+        on_tick = None if quiet else (lambda rec: print(tick_line(rec, density), flush=True))
         loop = ControlLoop(
             cfg,
             port,

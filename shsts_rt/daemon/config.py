@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Literal
 from .. import configutil, paths
 from ..configutil import ConfigError, Problem, rng
 from ..control.config import ControlConfig  # the controllers' own configuration section
+from ..units import afr_of  # re-exported: loop, operator and tests import it from here
 
 DEFAULT_CONFIG = paths.default_file(paths.CONFIG_NAME)  # the packaged config/shsts-rt.yaml
 DEFAULT_SETPOINTS = paths.default_file(paths.SETPOINTS_SEED_NAME)
@@ -395,12 +396,6 @@ def envelope(cfg: DaemonConfig) -> tuple[float, float]:
     """(afr_min, fuel density kg/L) from the controllers' envelope section."""
     env = getattr(cfg.control, "envelope", None)
     return (float(getattr(env, "afr_min", 14.0)), float(getattr(env, "fuel_density_kg_per_l", 0.78)))
-
-
-def afr_of(fuel_lpm: float, air_kg_s: float, density_kg_l: float) -> float:
-    """Air/fuel mass ratio of a (fuel L/min, air kg/s) pair; inf when there is no fuel."""
-    fuel_kg_s = fuel_lpm * density_kg_l / 60.0
-    return math.inf if fuel_kg_s <= 0 else air_kg_s / fuel_kg_s
 
 
 def validate_setpoints(cfg: DaemonConfig, fuel_lpm: float, air_kg_s: float, afr: float) -> list[str]:

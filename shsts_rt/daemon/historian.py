@@ -27,6 +27,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from ..units import lpm_to_kg_s
 from .config import HISTORIAN_NAME, resolve_state_dir
 
 FILE_MODE = 0o640  # owner read/write, the operators' group read, nothing for others
@@ -261,7 +262,7 @@ def _iso(t: Any) -> str:
 
 def _afr(fuel: Any, air: Any, density: float) -> str:
     try:
-        fuel_kg_s = float(fuel) * density / 60.0
+        fuel_kg_s = lpm_to_kg_s(float(fuel), density)
         return "" if fuel_kg_s <= 1e-4 else f"{float(air) / fuel_kg_s:.3f}"
     except (TypeError, ValueError):
         return ""

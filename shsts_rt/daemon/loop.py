@@ -63,6 +63,7 @@ from ..registers import (
     STATUS_WATCHDOG_TRIPPED,
     RegisterMap,
 )
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 from .config import DaemonConfig, SetpointsFile, afr_of, envelope, validate_setpoints
 from .fallback import Decision, Fallback, Verdict
 from .historian import Historian
@@ -843,7 +844,7 @@ class ControlLoop:
         ``fallback.resume_ramp_lpm_per_s``, never above what the measured air burns at afr_min."""
         if self._ramp_ref is None:
             return self.sp
-        air_allows = max(0.0, meas.air_kg_s) / self._afr_min * 60.0 / self._density  # L/min
+        air_allows = kg_s_to_lpm(max(0.0, meas.air_kg_s) / self._afr_min, self._density)  # L/min
         target = min(self.sp.fuel_lpm, air_allows)
         ref = self._ramp_ref = min(self._ramp_ref, target)  # a later rise of the air never steps it
         if ref >= self.sp.fuel_lpm - 1e-9:
@@ -886,7 +887,7 @@ class ControlLoop:
             air = prev_a + math.copysign(lim.air_slew_v_per_tick, air - prev_a)
             limited.append("air_slew")
         # measured-AFR guard: while the measured mixture is rich, fuel may not rise and air may not fall
-        fuel_kg_s = meas.fuel_lpm * self._density / 60.0
+        fuel_kg_s = lpm_to_kg_s(meas.fuel_lpm, self._density)
         if (
             fuel_kg_s > lim.guard_min_fuel_kg_s
             and afr_of(meas.fuel_lpm, meas.air_kg_s, self._density) < lim.afr_guard

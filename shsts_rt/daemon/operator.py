@@ -36,6 +36,7 @@ import yaml
 from .. import configutil
 from ..configutil import ConfigError, Problem
 from ..identify import daemon_side as _identify
+from ..units import kg_s_to_lpm
 from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, afr_of, resolve_state_dir
 
 if TYPE_CHECKING:
@@ -72,7 +73,7 @@ def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float)
         if u in ("", *FUEL_VOLUME_UNITS):
             return v * FUEL_VOLUME_UNITS.get(u, 1.0)
         if u in MASS_UNITS:
-            return v * MASS_UNITS[u] * 60.0 / density_kg_l
+            return kg_s_to_lpm(v * MASS_UNITS[u], density_kg_l)
         raise ValueError(f"unknown fuel unit {unit!r} (L/min, L/h, kg/s, g/s, kg/h)")
     if what == "air":
         if u == "" or u in MASS_UNITS:

@@ -35,6 +35,7 @@ from typing import Any
 
 from ..configutil import ConfigError
 from ..daemon.logsetup import RecordingLog
+from ..units import lpm_to_kg_s
 from . import build, evaluate, outputs, plots
 from .scenario import RunSpec, Scenario, load_scenario
 
@@ -279,8 +280,8 @@ def _row(
     """One trend.csv row: time, setpoints, readings, actual flows, AFR errors, commands, then every
     other field of the daemon's tick record (controller internals ``c_*``, quality, state, timing)."""
     afr = float(rec["sp_afr"])
-    fuel_kg_s = act_f * density / 60.0
-    meas_fuel_kg_s = float(rec["fuel_lpm"]) * density / 60.0
+    fuel_kg_s = lpm_to_kg_s(act_f, density)
+    meas_fuel_kg_s = lpm_to_kg_s(float(rec["fuel_lpm"]), density)
 
     def ratio(air: float, fuel: float) -> float:
         return (air / fuel - afr) / afr if fuel > 0 and math.isfinite(air) else math.nan

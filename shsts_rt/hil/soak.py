@@ -102,6 +102,7 @@ from pathlib import Path
 from typing import Any
 
 from ..progress import ProgressBar
+from ..units import lpm_to_kg_s
 
 # ============================================================================ the fault proxy
 MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
@@ -719,9 +720,11 @@ class Soak:
 
     def _move_setpoint(self, loop: Any, ch: str, big: bool = False) -> None:
         """A valid operator setpoint change on the ratio line (AFR 14.7), so commands move."""
+        from ..daemon.config import envelope
+
         sp = loop.setpoints
         fuel = min(max(sp.fuel_lpm + self.rng.choice((-1, 1)) * (0.8 if big else 0.4), 4.0), 6.0)
-        air = fuel * 0.78 / 60.0 * 14.7
+        air = lpm_to_kg_s(fuel, envelope(loop.cfg)[1]) * 14.7
         loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air, source="soak")
 
     def _bad_operator(self, rig: Any) -> bool:
@@ -771,7 +774,7 @@ class Soak:
                             }
                         )
         fuel, air = rig.core.plant.actual()
-        fuel_kg_s = fuel * density / 60.0
+        fuel_kg_s = lpm_to_kg_s(fuel, density)
         if fuel_kg_s > 0.002:
             last = self.injections[-1] if self.injections else None
             near = last is not None and (last.end < 0 or self.k <= last.end + 30)

@@ -39,6 +39,7 @@ import numpy as np
 from .. import configutil
 from ..control.config import PAPER_FUEL_AR, ModelConfig
 from ..control.predictor import ArPredictor, ModelPredictor
+from ..units import lpm_to_kg_s
 from .fit import ChannelFit, Record, fit_ar, fit_channel, simulate
 
 FUEL_068 = 0.068 * 60 / 0.78
@@ -176,10 +177,13 @@ async def live_records(
 async def settle(rig: Any, max_ticks: int = 150, within: float = 0.01, run_ticks: int = 10) -> int:
     """Run the loop until the measured AFR has been within ``within`` of its target for ``run_ticks``
     ticks in a row (at most ``max_ticks``, at least 20); the ticks it took."""
+    from ..daemon.config import envelope
+
+    density = envelope(rig.loop.cfg)[1]
     inside = 0
     for n in range(1, max_ticks + 1):
         r = (await rig.run(1))[0]
-        fuel_kg_s = float(r["fuel_lpm"]) * 0.78 / 60.0
+        fuel_kg_s = lpm_to_kg_s(float(r["fuel_lpm"]), density)
         ok = (
             r["state"] == "normal"
             and fuel_kg_s > 0

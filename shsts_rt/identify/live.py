@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 from .fit import Record
 
 Progress = Callable[[int, int, dict[str, Any]], None]
@@ -290,7 +291,7 @@ class LiveTest:
         if air is None or not math.isfinite(air):
             return u0
         afr_min, density = float(self.model["afr_min"]), float(self.model["density_kg_l"])
-        f_allow = air / afr_min * 60.0 / density * (1.0 - AFR_MARGIN)  # L/min
+        f_allow = kg_s_to_lpm(air / afr_min, density) * (1.0 - AFR_MARGIN)  # L/min
         gains = [float(self.model["fuel"]["gain"])]
         if u0 > 1e-3 and y0 > 0:
             gains.append(y0 / u0)
@@ -329,9 +330,9 @@ class LiveTest:
     def _afr(self, tick: dict[str, Any]) -> float | None:
         fuel, air = tick.get("fuel_lpm"), tick.get("air_kg_s")
         density = float(self.model["density_kg_l"])
-        if fuel is None or air is None or not fuel * density / 60.0 > 1e-4:
+        if fuel is None or air is None or not lpm_to_kg_s(fuel, density) > 1e-4:
             return None
-        return float(air) / (float(fuel) * density / 60.0)
+        return float(air) / lpm_to_kg_s(float(fuel), density)
 
     async def run(self) -> LiveResult:
         ch = self.channel
