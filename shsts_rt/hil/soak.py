@@ -102,7 +102,7 @@ from pathlib import Path
 from typing import Any
 
 from ..progress import ProgressBar
-from ..units import lpm_to_kg_s
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 
 # ============================================================================ the fault proxy
 MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
@@ -372,7 +372,7 @@ FAULT_CLASSES = (
     "disk_full",
 )
 SOAK_TIMEOUT_S = 0.05
-FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
+FUEL_068 = kg_s_to_lpm(0.068, 0.78)  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
 
 BAD_OPERATOR_REQUESTS: tuple[bytes, ...] = (
     b"garbage\n",

@@ -39,10 +39,10 @@ import numpy as np
 from .. import configutil
 from ..control.config import PAPER_FUEL_AR, ModelConfig
 from ..control.predictor import ArPredictor, ModelPredictor
-from ..units import lpm_to_kg_s
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 from .fit import ChannelFit, Record, fit_ar, fit_channel, simulate
 
-FUEL_068 = 0.068 * 60 / 0.78
+FUEL_068 = kg_s_to_lpm(0.068, 0.78)  # 0.068 kg/s of kerosene at 780 kg/m3 (the paper's operating point)
 RANGES = {
     "fuel.gain_scale": (0.7, 1.5),
     "air.gain_scale": (0.7, 1.3),
