@@ -35,6 +35,8 @@ import yaml
 
 from .. import configutil
 from ..configutil import ConfigError, Problem
+from ..identify import daemon_side as _identify
+from ..units import kg_s_to_lpm
 from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, afr_of, resolve_state_dir
 
 if TYPE_CHECKING:
@@ -48,12 +50,8 @@ REQUEST_FIELDS: dict[str, frozenset[str]] = {
     "status": frozenset({"cmd"}),
     "set": frozenset({"cmd", "what", "value", "unit", "voltage"}),
 }
-try:  # `shsts-rt identify`'s requests: last-tick, model, load-model (shsts_rt/identify/daemon_side.py)
-    from ..identify import daemon_side as _identify
-
-    REQUEST_FIELDS.update(_identify.REQUESTS)
-except ImportError:  # pragma: no cover - a build without the identify package
-    _identify = None  # type: ignore[assignment]
+# `shsts-rt identify`'s requests: last-tick, model, load-model (shsts_rt/identify/daemon_side.py)
+REQUEST_FIELDS.update(_identify.REQUESTS)
 
 
 def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float) -> float:
@@ -75,7 +73,7 @@ def parse_quantity(what: str, value: str, unit: str | None, density_kg_l: float)
         if u in ("", *FUEL_VOLUME_UNITS):
             return v * FUEL_VOLUME_UNITS.get(u, 1.0)
         if u in MASS_UNITS:
-            return v * MASS_UNITS[u] * 60.0 / density_kg_l
+            return kg_s_to_lpm(v * MASS_UNITS[u], density_kg_l)
         raise ValueError(f"unknown fuel unit {unit!r} (L/min, L/h, kg/s, g/s, kg/h)")
     if what == "air":
         if u == "" or u in MASS_UNITS:
@@ -315,7 +313,7 @@ class OperatorServer:
                 }
         if cmd == "status":
             return {"ok": True, "message": "status", "status": operator_view(self.loop)}
-        if _identify is not None and cmd in _identify.REQUESTS:
+        if cmd in _identify.REQUESTS:
             return _identify.handle(self.loop, req)
         if cmd != "set":
             return {"ok": False, "message": f"refused: unknown command {cmd!r} (status, set)"}

@@ -73,8 +73,10 @@ Decisions:
   include that one scan). A fault counts as detected when a tick shows it: link down, a BAD quality flag,
   the loop not in ``normal``, or any alarm. Ticks to recover count from the tick the fault was removed to
   the first tick back in ``normal`` with GOOD inputs and the link up.
-* ``drift`` and ``offset`` within the flowmeter span are not detectable by the daemon's checks (no model
-  residual check exists yet); the soak reports their detection rate honestly instead of hiding them.
+* ``drift`` and ``offset`` within the flowmeter span are seen only by the residual monitor
+  (``quality.ResidualMonitor``), and only beyond its limits: the soak's fuel offsets (+-0.5 L/min) and fuel
+  ramps are caught, its air offsets (+-0.05 kg/s, below the 0.1 kg/s limit) and short air ramps are not.
+  The soak reports the detection rate per class honestly instead of hiding the misses.
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ from pathlib import Path
 from typing import Any
 
 from ..progress import ProgressBar
+from ..units import kg_s_to_lpm, lpm_to_kg_s
 
 # ============================================================================ the fault proxy
 MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
@@ -369,7 +372,7 @@ FAULT_CLASSES = (
     "disk_full",
 )
 SOAK_TIMEOUT_S = 0.05
-FUEL_068 = 0.068 * 60 / 0.78  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
+FUEL_068 = kg_s_to_lpm(0.068, 0.78)  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
 
 BAD_OPERATOR_REQUESTS: tuple[bytes, ...] = (
     b"garbage\n",
@@ -717,9 +720,11 @@ class Soak:
 
     def _move_setpoint(self, loop: Any, ch: str, big: bool = False) -> None:
         """A valid operator setpoint change on the ratio line (AFR 14.7), so commands move."""
+        from ..daemon.config import envelope
+
         sp = loop.setpoints
         fuel = min(max(sp.fuel_lpm + self.rng.choice((-1, 1)) * (0.8 if big else 0.4), 4.0), 6.0)
-        air = fuel * 0.78 / 60.0 * 14.7
+        air = lpm_to_kg_s(fuel, envelope(loop.cfg)[1]) * 14.7
         loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air, source="soak")
 
     def _bad_operator(self, rig: Any) -> bool:
@@ -769,7 +774,7 @@ class Soak:
                             }
                         )
         fuel, air = rig.core.plant.actual()
-        fuel_kg_s = fuel * density / 60.0
+        fuel_kg_s = lpm_to_kg_s(fuel, density)
         if fuel_kg_s > 0.002:
             last = self.injections[-1] if self.injections else None
             near = last is not None and (last.end < 0 or self.k <= last.end + 30)
