@@ -88,9 +88,9 @@ def test_fig8_fuel_upset_air_follows():
     unc = R.coordinated(CFG, "nsmpc", "fuel", coordinated=False)
     assert (
         np.sign(co["air_peak_dev_pct"]) == np.sign(co["fuel_peak_dev_pct"])
-        # the air follows the fuel upset beyond the fuel reading's noise band only (0.042 %; 0.103 % with
-        # no band, when the air also followed the fuel reading's noise: coupling.air_correction)
-        and abs(co["air_peak_dev_pct"]) > 0.02
+        # the air follows the fuel upset beyond the fuel reading's noise band only (0.012 % at 6 sigmas,
+        # 0.042 % at 4; 0.103 % with no band, when the air also followed the fuel reading's noise)
+        and abs(co["air_peak_dev_pct"]) > 0.005
     )
     assert unc["air_peak_dev_pct"] == pytest.approx(0.0, abs=0.01)
     assert co["ratio_iae"] < unc["ratio_iae"]
