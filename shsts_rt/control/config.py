@@ -92,13 +92,12 @@ class PredictorConfig:
     EWMA factor of that trend (0..1, larger is smoother).
     """
 
-    kind: Literal["model", "kalman", "levinson", "none"] = "model"
+    kind: Literal["model", "levinson", "none"] = "model"
     ar_coeffs: tuple[float, ...] = PAPER_FUEL_AR
     ar_horizon: int = field(default=5, metadata=rng(ge=1, le=50))
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.5, metadata=rng(ge=0, lt=1))
     resid_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))
-    dist_sigma: float = field(default=0.01, metadata=rng(gt=0, le=10))  # kalman: input disturbance, V/tick
 
     def check(self) -> list[tuple[str, str]]:
         if not 1 <= len(self.ar_coeffs) <= 32:

@@ -45,7 +45,6 @@ from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
 from .predictor import (
     ArPredictor,
     FlowBounds,
-    KalmanPredictor,
     ModelPredictor,
     NoPredictor,
     discrete_model,
@@ -64,7 +63,7 @@ class ChannelLaw(Protocol):
     """What RigLoop needs from a channel (NsmpcChannel, baselines.PiChannel)."""
 
     traj: ReferenceTrajectory
-    predictor: ArPredictor | ModelPredictor | NoPredictor | KalmanPredictor
+    predictor: ArPredictor | ModelPredictor | NoPredictor
 
     def reset(self, y: float, u: float, sp: float) -> None: ...
     def predict(self, y: float, u_prev: float) -> float: ...
@@ -120,7 +119,6 @@ class PredictedChannel:
             p.trend_gain,
             p.trend_filter,
             p.resid_tau_s,
-            p.dist_sigma,
         )
         self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0

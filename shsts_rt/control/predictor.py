@@ -299,100 +299,6 @@ class ModelPredictor:
         return {"resid": self._resid, "trend": self._trend}
 
 
-class KalmanPredictor:
-    """Steady-state Kalman filter on the delay-augmented channel model with an input-disturbance state:
-    the estimate of the undelayed flow now, from the late reading and the applied commands.
-
-    State X = [model states (ModelConfig's lag chain, then the integrator or the output), b, z_1 .. z_d]
-    with b an input disturbance (random walk, V) added to the command and z_i(k) = y_m(k - i) the delay
-    chain, so the reading is y(k) = z_d(k) + v. The process noise is ``dist_sigma`` (V per tick) on b and
-    the measurement noise the model's ``noise_sigma``; the gain comes from the discrete Riccati equation
-    (scipy.linalg.solve_discrete_are), computed once.
-
-    Why (decision, measured with the robustness scenarios): the residual-plus-trend predictor passed the
-    air reading's noise through the trend extrapolation (times d) into the coordinator and on into the
-    fuel; the filter weighs the reading against the model by the noise it actually has, and its bias
-    state rejects an input disturbance (Fig. 7's +0.1 V) without that amplification. ``d``: as the
-    model predictor (round(delay_s / dt)).
-    """
-
-    def __init__(self, model: ModelConfig, dt: float, dist_sigma: float) -> None:
-        from scipy.linalg import solve_discrete_are
-
-        self.model = model
-        self.d = d = int(round(model.delay_s / dt))
-        Ad, Bd, C = discrete_model(model, dt)
-        n = len(Bd)
-        N = n + 1 + d
-        A = np.zeros((N, N))
-        A[:n, :n] = Ad
-        A[:n, n] = Bd  # b enters with the command
-        A[n, n] = 1.0
-        B = np.zeros(N)
-        B[:n] = Bd
-        if d > 0:
-            A[n + 1, :n] = C  # z_1(k+1) = y_m(k)
-            for i in range(1, d):
-                A[n + 1 + i, n + i] = 1.0
-        Cm = np.zeros(N)
-        if d > 0:
-            Cm[N - 1] = 1.0
-        else:
-            Cm[:n] = C
-        self.A, self.B, self.Cm, self.Cy = A, B, Cm, np.concatenate([C, np.zeros(1 + d)])
-        self.n = n
-        q = np.zeros((N, N))
-        q[n, n] = max(dist_sigma, 1e-9) ** 2
-        # a little process noise on the model states keeps the filter from trusting the model for ever
-        for i in range(n):
-            q[i, i] = (1e-3 * max(dist_sigma, 1e-9)) ** 2
-        r = np.array([[max(model.noise_sigma, 1e-6) ** 2]])
-        P = solve_discrete_are(A.T, Cm.reshape(-1, 1), q, r)
-        S = float(Cm @ P @ Cm) + float(r[0, 0])
-        self.K = (P @ Cm) / S
-        self.X = np.zeros(N)
-        self._started = False
-        self._innov = 0.0
-
-    def reset(self, y: float, u: float = 0.0) -> None:
-        """At rest with reading y under command u: for the integrating channel u balances an input
-        disturbance (b = -u, the flow still); for a lag channel the reading's offset from the model is an
-        input bias (b = y / gain - u)."""
-        m = self.model
-        n = self.n
-        X = np.zeros(len(self.X))
-        if m.kind == "integrating":
-            X[:n] = 0.0
-            X[n - 1] = y
-            X[n] = -u
-        else:
-            b = y / m.gain - u
-            X[:n] = u + b
-            X[n] = b
-        X[n + 1 :] = y
-        self.X = X
-        self._started = True
-        self._innov = 0.0
-
-    def update(self, y: float, u_prev: float) -> float:
-        if not self._started:
-            self.reset(y, u_prev)
-        X = self.A @ self.X + self.B * u_prev
-        self._innov = y - float(self.Cm @ X)
-        self.X = X + self.K * self._innov
-        return float(self.Cy @ self.X)
-
-    def next_delta(self, u: float) -> float:
-        return float(self.Cy @ (self.A @ self.X + self.B * u)) - float(self.Cy @ self.X)
-
-    @property
-    def bias(self) -> float:
-        return float(self.X[self.n])
-
-    def components(self) -> dict[str, float]:
-        return {"resid": self._innov, "trend": self.bias}
-
-
 def make_predictor(
     kind: str,
     model: ModelConfig,
@@ -402,17 +308,14 @@ def make_predictor(
     trend_gain: float,
     trend_filter: float,
     resid_tau_s: float = 0.0,
-    dist_sigma: float = 0.01,
-) -> ArPredictor | ModelPredictor | NoPredictor | KalmanPredictor:
+) -> ArPredictor | ModelPredictor | NoPredictor:
     if kind == "model":
         return ModelPredictor(model, dt, trend_gain, trend_filter, resid_tau_s)
-    if kind == "kalman":
-        return KalmanPredictor(model, dt, dist_sigma)
     if kind == "levinson":
         return ArPredictor(ar_coeffs, horizon)
     if kind == "none":
         return NoPredictor()
-    raise ValueError(f"unknown predictor kind {kind!r} (choices: model, kalman, levinson, none)")
+    raise ValueError(f"unknown predictor kind {kind!r} (choices: model, levinson, none)")
 
 
 def dc_gain(a: tuple[float, ...] | np.ndarray) -> float:
