@@ -73,3 +73,22 @@ def require_finite(**values: float) -> None:
     for name, v in values.items():
         if not isinstance(v, int | float) or not math.isfinite(v):
             raise InputError(f"{name} must be a finite number, got {v!r}")
+
+
+def check_step_inputs(sp: Setpoints, meas: Measurements, dt: float) -> None:
+    """The input guard every RigController runs before a step (one copy: nsmpc.RigLoop, lmpc): every
+    value finite, setpoints >= 0, AFR > 0, dt > 0; InputError naming what is wrong otherwise."""
+    require_finite(
+        fuel_lpm_setpoint=sp.fuel_lpm,
+        air_kg_s_setpoint=sp.air_kg_s,
+        afr=sp.afr,
+        fuel_lpm_measured=meas.fuel_lpm,
+        air_kg_s_measured=meas.air_kg_s,
+        dt=dt,
+    )
+    if sp.fuel_lpm < 0 or sp.air_kg_s < 0:
+        raise InputError(f"setpoints must be >= 0, got fuel {sp.fuel_lpm} L/min, air {sp.air_kg_s} kg/s")
+    if sp.afr <= 0:
+        raise InputError(f"afr must be > 0, got {sp.afr}")
+    if dt <= 0:
+        raise InputError(f"dt must be > 0 s, got {dt}")

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from . import limits, predictor
-from .api import ControlOutput, InputError, Measurements, Setpoints, require_finite
+from .api import ControlOutput, InputError, Measurements, Setpoints, check_step_inputs, require_finite
 from .config import ChannelConfig, ControlConfig, LmpcConfig, ModelConfig
 from .limits import clamp, lpm_to_kg_s
 from .predictor import ModelPredictor, discrete_model
@@ -557,18 +557,4 @@ def _clip(y: float) -> float:
 
 
 def _check(sp: Setpoints, meas: Measurements, dt: float) -> None:
-    """The same input guard as nsmpc.RigLoop._check (same messages)."""
-    require_finite(
-        fuel_lpm_setpoint=sp.fuel_lpm,
-        air_kg_s_setpoint=sp.air_kg_s,
-        afr=sp.afr,
-        fuel_lpm_measured=meas.fuel_lpm,
-        air_kg_s_measured=meas.air_kg_s,
-        dt=dt,
-    )
-    if sp.fuel_lpm < 0 or sp.air_kg_s < 0:
-        raise InputError(f"setpoints must be >= 0, got fuel {sp.fuel_lpm} L/min, air {sp.air_kg_s} kg/s")
-    if sp.afr <= 0:
-        raise InputError(f"afr must be > 0, got {sp.afr}")
-    if dt <= 0:
-        raise InputError(f"dt must be > 0 s, got {dt}")
+    check_step_inputs(sp, meas, dt)  # the same input guard as nsmpc.RigLoop (same messages)

@@ -38,7 +38,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from .api import ControlOutput, InputError, Measurements, Setpoints, require_finite
+from .api import ControlOutput, InputError, Measurements, Setpoints, check_step_inputs, require_finite
 from .config import ChannelConfig, ControlConfig
 from .coupling import FuzzyPiCoordinator
 from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
@@ -321,20 +321,7 @@ class RigLoop:
 
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
-        require_finite(
-            fuel_lpm_setpoint=sp.fuel_lpm,
-            air_kg_s_setpoint=sp.air_kg_s,
-            afr=sp.afr,
-            fuel_lpm_measured=meas.fuel_lpm,
-            air_kg_s_measured=meas.air_kg_s,
-            dt=dt,
-        )
-        if sp.fuel_lpm < 0 or sp.air_kg_s < 0:
-            raise InputError(f"setpoints must be >= 0, got fuel {sp.fuel_lpm} L/min, air {sp.air_kg_s} kg/s")
-        if sp.afr <= 0:
-            raise InputError(f"afr must be > 0, got {sp.afr}")
-        if dt <= 0:
-            raise InputError(f"dt must be > 0 s, got {dt}")
+        check_step_inputs(sp, meas, dt)
 
     def _demands(self, sp: Setpoints) -> tuple[float, float]:
         if self.mode == "ratio":

@@ -26,7 +26,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +66,19 @@ def controller_names() -> tuple[str, ...]:
 
 def channels_of(sc: Scenario) -> tuple[str, ...]:
     return tuple(sc.plot.channels) if sc.plot.layout == "flows" else ("fuel", "air")
+
+
+def _pass_cells(by: Mapping[tuple[str, str], Any], scenario: str, controllers: Sequence[str]) -> list[str]:
+    """One pass/fail table row's cells: '**pass** n/N' or 'fail n/N' per controller, '–' where not run."""
+    cells = []
+    for c in controllers:
+        m = by.get((scenario, c))
+        if m is None:
+            cells.append("–")
+            continue
+        n_ok = sum(1 for ch in m["checks"] if ch["passed"])
+        cells.append(f"{'**pass**' if m['passed'] else 'fail'} {n_ok}/{len(m['checks'])}")
+    return cells
 
 
 def run_bench(
@@ -271,15 +284,7 @@ def robustness_markdown(
         "|---|" + "---|" * len(controllers),
     ]
     for sc in robustness:
-        cells = []
-        for c in controllers:
-            m = by.get((sc.name, c))
-            if m is None:
-                cells.append("–")
-                continue
-            n_ok = sum(1 for ch in m["checks"] if ch["passed"])
-            cells.append(f"{'**pass**' if m['passed'] else 'fail'} {n_ok}/{len(m['checks'])}")
-        lines.append(f"| {sc.name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {sc.name} | " + " | ".join(_pass_cells(by, sc.name, controllers)) + " |")
     for sc in robustness:
         lines += ["", f"## {sc.name}: {sc.title}", ""]
         lines.append("| controller | " + " | ".join(label for _, _, label in ROBUSTNESS_FIGURES) + " |")
@@ -453,15 +458,7 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
         "|---|" + "---|" * len(controllers),
     ]
     for sc in scenarios:
-        cells = []
-        for c in controllers:
-            m = by.get((sc.name, c))
-            if m is None:
-                cells.append("–")
-                continue
-            n_ok = sum(1 for ch in m["checks"] if ch["passed"])
-            cells.append(f"{'**pass**' if m['passed'] else 'fail'} {n_ok}/{len(m['checks'])}")
-        lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(cells) + " |")
+        lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(_pass_cells(by, sc.name, controllers)) + " |")
     wins: list[str] = []
     for sc in scenarios:
         lines += [
