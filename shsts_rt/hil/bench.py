@@ -458,7 +458,8 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
         "|---|" + "---|" * len(controllers),
     ]
     for sc in scenarios:
-        lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(_pass_cells(by, sc.name, controllers)) + " |")
+        cells = _pass_cells(by, sc.name, controllers)
+        lines.append(f"| {sc.name} ({sc.figure}) | " + " | ".join(cells) + " |")
     wins: list[str] = []
     for sc in scenarios:
         lines += [
