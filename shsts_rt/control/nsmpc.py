@@ -205,6 +205,7 @@ class RigLoop:
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
         self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
+        self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
         self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
         self._noise_var = {"fuel": 0.0, "air": 0.0}
         self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
@@ -318,6 +319,13 @@ class RigLoop:
                 self._gain_est[ch] = g
                 if isinstance(pred, ModelPredictor):
                     pred.set_gain(g)
+            # the coordination shift model's gain too (both channels): with the nominal gain on a 1.34 x
+            # pump it under-counted what the coordination had moved, so the fuel's "own" upset looked
+            # positive, the air followed it up, the fuel followed the air: both ran 15 % over their
+            # setpoints at start-up (measured, robustness campaign draw 35)
+            if g is not None and bounds.excited:
+                model_gain = getattr(self.cfg, ch).model.gain
+                self._shift_gain[ch] = min(max(g / model_gain, 0.5), 2.0)
 
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
@@ -484,7 +492,7 @@ class RigLoop:
             )
             Ad, Bd, C = self._shift_model[ch]
             self._shift_x[ch] = Ad @ self._shift_x[ch] + Bd * ff_coord
-            self._realised[ch] = float(C @ self._shift_x[ch])
+            self._realised[ch] = float(C @ self._shift_x[ch]) * self._shift_gain[ch]
         obj.track(u - self.ff[ch])
         self.u_prev[ch] = u
         self.last_out[ch] = u
