@@ -556,12 +556,6 @@ class RigLoop:
             co.set_noise(self._air_noise / ar, self._fuel_noise / fr)
             co.begin(f_hat / fr - 1.0, a_hat / ar - 1.0 + dev_a_lead - dev_a, dt, freeze=self._env_acted)
             corr_f = co.fuel_correction(dev_a_lead, (f_hat - self._realised["fuel"]) / fr - 1.0)
-            if self._env_acted:
-                # a select of the envelope acted last tick: the flows move because the envelope moves them
-                # (an air floor raising the air is not an air upset to follow), so the corrections may
-                # only shrink. Decision, measured: followed, an air floor on a strong pump at start-up and
-                # the fuel's following of it ran both flows 15 % over their setpoints (draw 22)
-                corr_f = corr_f if abs(corr_f) <= abs(self.corr[0]) else self.corr[0]
         elif co is not None:
             co.reset()
             self._dev_prev = None
@@ -583,8 +577,6 @@ class RigLoop:
             corr_a = co.air_correction(
                 f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
             )
-            if self._env_acted and abs(corr_a) > abs(self.corr[1]):
-                corr_a = self.corr[1]
         self.corr = (corr_f, corr_a)
         # air floor: from the larger of the measured fuel and the model's estimate of the actual fuel (the
         # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner). Not the upper
