@@ -338,9 +338,17 @@ class FlowBounds:
     * one hypothesis per candidate dead time d (whole ticks). Each keeps an exponentially weighted
       least-squares fit of the reading's increments on the model's increments d ticks earlier,
       dy(k) = g_d dm(k - d) (increments: an offset or an input bias drops out), with its residual energy;
+    * adjacent pairs (d, d + 1) fit a dead time between two ticks (the reading interpolates:
+      dy = a dm(k - d) + b dm(k - d - 1), a, b >= 0, gain a + b, fraction b / (a + b));
     * a hypothesis whose residual energy exceeds the best one's by more than ``reject_ratio`` (and more
-      than the noise floor) is dropped; with enough excitation the gain of a kept hypothesis is narrowed
-      to g_d x (1 +- ``estimate_margin``), clipped to the prior range, else the prior range holds.
+      than the noise floor) is dropped (never a member of the best pair); with enough excitation the
+      gain of a kept hypothesis is narrowed to g_d x (1 +- ``estimate_margin``), clipped to the prior
+      range; a lag channel at still commands (and at a bumpless start) learns its static gain y / m;
+    * the integrating channel adds, per hypothesis, the input-disturbance rate the reading shows beyond
+      any gain of its range (learnt fast while the model is still, held while its own moves make it
+      unidentifiable).
+
+    ``delay_estimate`` and ``gain_estimate()`` are what the rig loop hands to the law's predictor.
 
     Once the commands have been still for the longest dead time all hypotheses meet the reading, so the
     bounds cost nothing in steady state; at a start from rest (no record yet) they take the whole prior
@@ -353,8 +361,8 @@ class FlowBounds:
 
     LAMBDA = 0.97  # forgetting factor of the fits (~33 ticks of memory)
     REL_MARGIN = 0.005  # relative widening of both bounds: lag and noise-level errors of the model
-    BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     BIAS_FILTER = 0.6  # EWMA factor of the integrating channel's unexplained rate (as the predictor's trend)
+    BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
