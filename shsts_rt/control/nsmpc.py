@@ -145,6 +145,7 @@ class NsmpcChannel(PredictedChannel):
         super().__init__(name, cfg, dt, predictor or cfg.predictor.kind, cfg.ref_tau_s)
         self.law = RbfSlidingMode(cfg.rbf)
         self.y_hat_prev: float | None = None
+        self.gain_ratio = 1.0  # the record's plant gain / the model's (RigLoop._adapt_delays)
 
     def reset(self, y: float, u: float, sp: float) -> None:
         super().reset(y, u, sp)
@@ -154,8 +155,10 @@ class NsmpcChannel(PredictedChannel):
     def control(
         self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
     ) -> float:
-        """RBF-SMC on e = (ref - y_hat)/e_scale, de = (ref_rate - dy_hat/dt)/e_scale."""
-        sc = self.cfg.rbf.e_scale
+        """RBF-SMC on e = (ref - y_hat)/e_scale, de = (ref_rate - dy_hat/dt)/e_scale; the scale follows
+        the plant gain the record shows (``gain_ratio``, set by the rig loop), so the loop gain of the law
+        stays the one it was tuned for on a rig whose gain differs from the model's."""
+        sc = self.cfg.rbf.e_scale * self.gain_ratio
         dy = 0.0 if self.y_hat_prev is None else (self.y_hat - self.y_hat_prev) / dt
         self.y_hat_prev = self.y_hat
         e = (ref - self.y_hat) / sc
@@ -326,6 +329,10 @@ class RigLoop:
             if g is not None and bounds.excited:
                 model_gain = getattr(self.cfg, ch).model.gain
                 self._shift_gain[ch] = min(max(g / model_gain, 0.5), 2.0)
+                law = getattr(self, ch)
+                ratio = self._shift_gain[ch]
+                if hasattr(law, "gain_ratio") and abs(ratio / law.gain_ratio - 1.0) > GAIN_DEADBAND:
+                    law.gain_ratio = ratio
 
     # ------------------------------------------------------------------------------------------ step
     def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
