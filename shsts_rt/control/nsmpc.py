@@ -330,7 +330,9 @@ class RigLoop:
                 model_gain = getattr(self.cfg, ch).model.gain
                 self._shift_gain[ch] = min(max(g / model_gain, 0.5), 2.0)
                 law = getattr(self, ch)
-                ratio = self._shift_gain[ch]
+                # only ever de-tuned (a weaker plant keeps the tuned scale: normalised the other way, a
+                # 0.7 x pump's fuel oscillated 1.2 %, measured with hil/scenarios/robustness/fuel_gain_low)
+                ratio = max(1.0, self._shift_gain[ch])
                 if hasattr(law, "gain_ratio") and abs(ratio / law.gain_ratio - 1.0) > GAIN_DEADBAND:
                     law.gain_ratio = ratio
 
