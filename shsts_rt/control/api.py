@@ -75,9 +75,12 @@ def require_finite(**values: float) -> None:
             raise InputError(f"{name} must be a finite number, got {v!r}")
 
 
-def check_step_inputs(sp: Setpoints, meas: Measurements, dt: float) -> None:
+def check_step_inputs(
+    sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
+) -> dict[str, float]:
     """The input guard every RigController runs before a step (one copy: nsmpc.RigLoop, lmpc): every
-    value finite, setpoints >= 0, AFR > 0, dt > 0; InputError naming what is wrong otherwise."""
+    value finite, setpoints >= 0, AFR > 0, dt > 0, manual channels 'fuel' / 'air' with finite voltages;
+    InputError naming what is wrong otherwise. Returns the manual voltages as a new dict."""
     require_finite(
         fuel_lpm_setpoint=sp.fuel_lpm,
         air_kg_s_setpoint=sp.air_kg_s,
@@ -92,3 +95,9 @@ def check_step_inputs(sp: Setpoints, meas: Measurements, dt: float) -> None:
         raise InputError(f"afr must be > 0, got {sp.afr}")
     if dt <= 0:
         raise InputError(f"dt must be > 0 s, got {dt}")
+    manual = dict(manual or {})
+    for ch, v in manual.items():
+        if ch not in ("fuel", "air"):
+            raise InputError(f"manual channel must be 'fuel' or 'air', got {ch!r}")
+        require_finite(**{f"manual_{ch}_v": v})
+    return manual

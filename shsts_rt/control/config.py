@@ -16,6 +16,7 @@ channel's other defaults.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -410,8 +411,6 @@ def identified(cfg: ControlConfig, gain_margin: float = 0.05) -> ControlConfig:
     narrowed to +-``gain_margin`` on both gains and exact dead times (what ``shsts-rt identify --apply``
     writes, within its confidence intervals). The paper's figures are simulations of a controller that
     knows its plant, so they run with it; the default configuration stays unidentified."""
-    import dataclasses
-
     g = (1.0 - gain_margin, 1.0 + gain_margin)
     env = dataclasses.replace(
         cfg.envelope, fuel_gain_factors=g, air_gain_factors=g, fuel_delay_margin_s=0.0, air_delay_margin_s=0.0

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from . import limits, predictor
-from .api import ControlOutput, InputError, Measurements, Setpoints, check_step_inputs, require_finite
+from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, require_finite
 from .config import ChannelConfig, ControlConfig, LmpcConfig, ModelConfig
 from .limits import clamp, lpm_to_kg_s
 from .predictor import ModelPredictor, discrete_model
@@ -311,7 +311,7 @@ class LinearMpc:
 
     # ------------------------------------------------------------------------------------- lifecycle
     def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
-        _check(sp, meas, 1.0)
+        check_step_inputs(sp, meas, 1.0)
         require_finite(fuel_cmd_v=fuel_cmd_v, air_cmd_v=air_cmd_v)
         yf, ya = _clip(meas.fuel_lpm), _clip(meas.air_kg_s)
         self.x = {"fuel": self.m["fuel"].rest(yf, fuel_cmd_v), "air": self.m["air"].rest(ya, air_cmd_v)}
@@ -354,12 +354,7 @@ class LinearMpc:
     def step(
         self, sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
     ) -> ControlOutput:
-        _check(sp, meas, dt)
-        manual = dict(manual or {})
-        for ch, v in manual.items():
-            if ch not in ("fuel", "air"):
-                raise InputError(f"manual channel must be 'fuel' or 'air', got {ch!r}")
-            require_finite(**{f"manual_{ch}_v": v})
+        manual = check_step_inputs(sp, meas, dt, manual)
         if not self.initialised:
             self.initialise(sp, meas, self.u_prev["fuel"], self.u_prev["air"])
         cf: ChannelConfig = self.cfg.fuel
@@ -556,5 +551,3 @@ def _clip(y: float) -> float:
     return min(max(float(y), -MEAS_CLIP), MEAS_CLIP)
 
 
-def _check(sp: Setpoints, meas: Measurements, dt: float) -> None:
-    check_step_inputs(sp, meas, dt)  # the same input guard as nsmpc.RigLoop (same messages)

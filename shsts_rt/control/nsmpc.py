@@ -38,7 +38,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from .api import ControlOutput, InputError, Measurements, Setpoints, check_step_inputs, require_finite
+from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, require_finite
 from .config import ChannelConfig, ControlConfig
 from .coupling import FuzzyPiCoordinator
 from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
@@ -235,7 +235,7 @@ class RigLoop:
 
     # ------------------------------------------------------------------------------------- lifecycle
     def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
-        self._check(sp, meas, 1.0)
+        check_step_inputs(sp, meas, 1.0)
         require_finite(fuel_cmd_v=fuel_cmd_v, air_cmd_v=air_cmd_v)
         fd, ad = self._demands(sp)
         self.fuel.reset(meas.fuel_lpm, fuel_cmd_v, fd)
@@ -337,8 +337,6 @@ class RigLoop:
                     law.gain_ratio = ratio
 
     # ------------------------------------------------------------------------------------------ step
-    def _check(self, sp: Setpoints, meas: Measurements, dt: float) -> None:
-        check_step_inputs(sp, meas, dt)
 
     def _demands(self, sp: Setpoints) -> tuple[float, float]:
         if self.mode == "ratio":
@@ -511,12 +509,7 @@ class RigLoop:
     def step(
         self, sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
     ) -> ControlOutput:
-        self._check(sp, meas, dt)
-        manual = dict(manual or {})
-        for ch, v in manual.items():
-            if ch not in ("fuel", "air"):
-                raise InputError(f"manual channel must be 'fuel' or 'air', got {ch!r}")
-            require_finite(**{f"manual_{ch}_v": v})
+        manual = check_step_inputs(sp, meas, dt, manual)
         if not self.initialised:
             self.initialise(sp, meas, self.u_prev["fuel"], self.u_prev["air"])
         fuel, air = self.fuel, self.air

@@ -609,7 +609,6 @@ class FlowBounds:
             return -math.inf
         return ((room / self.g_hi if room <= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
 
-    STILL_TICKS = 2  # still commands this many ticks beyond the longest dead time: a static-gain sample
     MIN_LEVEL = 0.3  # model output (V-equivalent) below which a static-gain sample is too noisy
 
     def _static_gain(self, y: float, m: list[float]) -> float | None:
@@ -620,9 +619,8 @@ class FlowBounds:
         coordination move of the fuel (measured: Fig. 7's ratio error 41 % against its 4 % floor)."""
         if self.kind != "lag":
             return None
-        hist = list(self._m)[-(self.STILL_TICKS + 1) :] + [m[-1]]
-        level = m[-1]
-        if level >= self.MIN_LEVEL and max(m) - min(m) <= 0.01 * level + 1e-3 and len(hist) > 1:
+        level = m[-1]  # still over the whole history kept (the longest dead time + 2 ticks)
+        if level >= self.MIN_LEVEL and max(m) - min(m) <= 0.01 * level + 1e-3:
             g = y / level
             if 0.5 * self.prior_lo <= g <= 2.0 * self.prior_hi:
                 self._g_static = g if self._g_static is None else self._g_static + 0.3 * (g - self._g_static)

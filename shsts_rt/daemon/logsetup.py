@@ -61,6 +61,26 @@ def get_logger(name: str = "shsts-rt") -> structlog.typing.FilteringBoundLogger:
     return structlog.get_logger(name)
 
 
+class LevelMethods:
+    """debug / info / warning / error as ``self._emit(level, event, **fields)``: the one place the four
+    level methods are spelt out for the project's own loggers (Deduplicator, hil.soak.SoakLog)."""
+
+    def _emit(self, level: str, event: str, **kw: Any) -> None:
+        raise NotImplementedError
+
+    def debug(self, event: str, **kw: Any) -> None:
+        self._emit("debug", event, **kw)
+
+    def info(self, event: str, **kw: Any) -> None:
+        self._emit("info", event, **kw)
+
+    def warning(self, event: str, **kw: Any) -> None:
+        self._emit("warning", event, **kw)
+
+    def error(self, event: str, **kw: Any) -> None:
+        self._emit("error", event, **kw)
+
+
 class RecordingLog:
     """A stand-in for the daemon's structlog logger that keeps its state transitions in ``events``
     (dicts: tick, level, event, fields) instead of printing them: used by the HIL runner (events go into
@@ -94,7 +114,7 @@ class RecordingLog:
         return self
 
 
-class Deduplicator:
+class Deduplicator(LevelMethods):
     """Wraps the daemon's logger: a message that repeats (every tick, or flapping raised / cleared) is
     logged the first time and on every change, then held back; once ``window_s`` has passed since it was
     last written, the next occurrence (or :meth:`flush`, called every tick) writes one
@@ -172,18 +192,6 @@ class Deduplicator:
             if t - entry[0] >= self.window_s:
                 self._summary(entry, t)
                 del self._seen[key]
-
-    def debug(self, event: str, **kw: Any) -> None:
-        self._emit("debug", event, **kw)
-
-    def info(self, event: str, **kw: Any) -> None:
-        self._emit("info", event, **kw)
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self._emit("warning", event, **kw)
-
-    def error(self, event: str, **kw: Any) -> None:
-        self._emit("error", event, **kw)
 
     def __getattr__(self, name: str) -> Any:  # bind(), named(), events ... of the wrapped logger
         return getattr(self.inner, name)

@@ -616,11 +616,7 @@ def _f(v: Any) -> str:
     v = float(v)
     if v == 0:
         return "0"
-    if abs(v) >= 100:
-        return f"{v:.0f}"
-    if abs(v) >= 1:
-        return f"{v:.3g}"
-    return f"{v:.3g}"
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
 
 
 def _params_text(params: Mapping[str, Any]) -> str:

@@ -101,6 +101,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..daemon.logsetup import LevelMethods
 from ..progress import ProgressBar
 from ..units import kg_s_to_lpm, lpm_to_kg_s
 
@@ -407,7 +408,7 @@ class Injection:
     recover_tick: int | None = None
 
 
-class SoakLog:
+class SoakLog(LevelMethods):
     """A duck-typed logger for the ControlLoop (info/warning/error/debug(event, **kw)): JSON lines to a file,
     events counted by name."""
 
@@ -418,18 +419,6 @@ class SoakLog:
     def _emit(self, level: str, event: str, **kw: Any) -> None:
         self.counts[event] += 1
         self._f.write(json.dumps({"level": level, "event": event, **kw}, default=str) + "\n")
-
-    def debug(self, event: str, **kw: Any) -> None:
-        self._emit("debug", event, **kw)
-
-    def info(self, event: str, **kw: Any) -> None:
-        self._emit("info", event, **kw)
-
-    def warning(self, event: str, **kw: Any) -> None:
-        self._emit("warning", event, **kw)
-
-    def error(self, event: str, **kw: Any) -> None:
-        self._emit("error", event, **kw)
 
     def close(self) -> None:
         self._f.close()

@@ -30,7 +30,7 @@ MIN_GAIN_MARGIN = 0.05
 PRIOR_GAIN_FACTORS = {"fuel": (0.7, 1.5), "air": (0.7, 1.3)}
 
 
-def envelope_margins(ch: str, f: ChannelFit) -> dict[str, Any]:
+def envelope_margins(ch: str, f: ChannelFit, period_s: float = 1.0) -> dict[str, Any]:
     """What identification tells the guard (issue 11): the rig's gain within a few per cent, so the
     envelope's gain range narrows to it (the dominant conservatism of the unidentified guard). The dead
     time is fitted in whole ticks while the rig's may lie between two, so the dead-time margin stays one
@@ -40,7 +40,7 @@ def envelope_margins(ch: str, f: ChannelFit) -> dict[str, Any]:
     lo, hi = PRIOR_GAIN_FACTORS[ch]
     return {
         f"{ch}_gain_factors": [round(max(lo, 1.0 - m), 4), round(min(hi, 1.0 + m), 4)],
-        f"{ch}_delay_margin_s": float(f.period_s) if hasattr(f, "period_s") else 1.0,
+        f"{ch}_delay_margin_s": float(period_s),
     }
 
 
