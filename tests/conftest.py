@@ -2,12 +2,62 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import sysconfig
+import venv
 from collections.abc import AsyncIterator, Callable
+from pathlib import Path
 
 import pytest
 
 from shsts_rt.plant import Plant, PlantConfig, load_plant_config
 from shsts_rt.registers import RegisterMap
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+# -- the wheel (test_wheel, test_install) -------------------------------------------------------------
+@pytest.fixture(scope="session")
+def built_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The shsts_rt wheel, built once per session and offline (``--no-build-isolation``: the test venv's
+    setuptools, ``--no-deps``)."""
+    dist = tmp_path_factory.mktemp("dist")
+    build = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(dist),
+            str(REPO),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert build.returncode == 0, build.stderr
+    (whl,) = dist.glob("shsts_rt-*.whl")
+    return whl
+
+
+def offline_venv(env_dir: Path, *, with_pip: bool) -> Path:
+    """A fresh venv at ``env_dir`` that sees the test venv's dependencies through a ``.pth`` line (not a site
+    dir, so the test venv's editable finder for shsts_rt is not loaded there). Returns its python."""
+    venv.EnvBuilder(with_pip=with_pip, symlinks=True).create(env_dir)
+    py = env_dir / "bin" / "python"
+    purelib = subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    (Path(purelib) / "_test_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n", encoding="utf-8")
+    return py
 
 
 # -- emulator / plant (issue 2) ------------------------------------------------------------------------------

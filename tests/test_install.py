@@ -19,13 +19,11 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
-import sysconfig
 import time
-import venv
 from pathlib import Path
 
 import pytest
+from conftest import offline_venv
 
 REPO = Path(__file__).resolve().parent.parent
 INSTALL = REPO / "deploy" / "install.sh"
@@ -52,37 +50,11 @@ def _unit(root: Path) -> dict[str, list[str]]:
 
 
 @pytest.fixture(scope="module")
-def installed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def installed(tmp_path_factory: pytest.TempPathFactory, built_wheel: Path) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("install")
-    dist = tmp / "dist"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "-q",
-            "--no-deps",
-            "--no-build-isolation",
-            "-w",
-            str(dist),
-            str(REPO),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    (whl,) = dist.glob("shsts_rt-*.whl")
+    whl = built_wheel
     root = tmp / "root"
-    venv_dir = root / "opt/shsts-rt/.venv"
-    venv.EnvBuilder(with_pip=True, symlinks=True).create(venv_dir)
-    purelib = subprocess.run(
-        [str(venv_dir / "bin/python"), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout.strip()
-    (Path(purelib) / "_test_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    offline_venv(root / "opt/shsts-rt/.venv", with_pip=True)
     env = _clean_env() | {"PIP_NO_INDEX": "1", "PIP_NO_DEPS": "1"}
     cmd = ["bash", str(INSTALL), "--root", str(root), "--source", str(whl)]
     first = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)

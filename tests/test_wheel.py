@@ -13,14 +13,13 @@ import os
 import selectors
 import subprocess
 import sys
-import sysconfig
 import time
 import tomllib
-import venv
 import zipfile
 from pathlib import Path
 
 import pytest
+from conftest import offline_venv
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -39,40 +38,11 @@ def test_every_source_package_is_listed_in_pyproject():
 
 
 @pytest.fixture(scope="module")
-def wheel_env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def wheel_env(tmp_path_factory: pytest.TempPathFactory, built_wheel: Path) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("wheel")
-    dist = tmp / "dist"
-    build = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "wheel",
-            "-q",
-            "--no-deps",
-            "--no-build-isolation",
-            "-w",
-            str(dist),
-            str(REPO),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert build.returncode == 0, build.stderr
-    (whl,) = dist.glob("shsts_rt-*.whl")
+    whl = built_wheel
     env_dir = tmp / "venv"
-    venv.EnvBuilder(with_pip=False, symlinks=True).create(env_dir)
-    py = env_dir / "bin" / "python"
-    site = Path(
-        subprocess.run(
-            [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-    )
-    (site / "_test_deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n", encoding="utf-8")
+    py = offline_venv(env_dir, with_pip=False)
     inst = subprocess.run(
         [
             sys.executable,
