@@ -1,124 +1,133 @@
-"""Closed loop in-process against the plant model (no socket), no retuning: the paper's cases with the
-identified model (``control.config.identified``), the envelope's own cases with the default one.
+"""Closed loop, no retuning: the paper's cases as the HIL scenarios run them (hil/scenarios/, in-process
+through the runner: the daemon's loop, the lockstep PLC, hil/evaluate.py's figures; the controller knows
+its plant, the scenarios' identified envelope), and the envelope's own cases on the bare controller
+(control/sim.py) with the identified and the default model.
 
-The issue-3 acceptance numbers; see shsts_rt/control/report.py for the metric conventions."""
+The issue-3 acceptance numbers. Where a case's timing is the scenario's and not the former
+control/report.py's (which defined these cases a second time), the test says so.
+"""
 
 import numpy as np
 import pytest
+from hilcases import PAPER_AIR_KG_S, PAPER_FUEL_LPM, case, settled_sim
 
 from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
 from shsts_rt.control import metrics as M
-from shsts_rt.control import report as R
 from shsts_rt.control.config import identified
 
-# the paper's figures, in-process: a controller that knows its plant (as the paper scenarios run)
+# the envelope's own cases on the bare controller: identified (as the paper scenarios run) and default
 CFG = identified(ControlConfig())
 DEFAULT = ControlConfig()  # unidentified: the envelope's full model uncertainty
 
 
-@pytest.fixture(scope="module")
-def fuel_step():
-    return R.fuel_step(CFG, "nsmpc")
+def test_fuel_step():
+    # fig3_fuel_step: 0 -> 1 L/min from rest at t = 0 (report.py: at 5 s after 5 s at 0), air at 1 kg/s
+    r = case("fig3_fuel_step")
+    assert r.fig("fuel.overshoot_pct") <= 1.0
+    assert r.fig("fuel.settling_time_s") <= 20.0
+    assert abs(r.fig("fuel.steady_state_error")) <= 0.01
+    assert r.fig("fuel.iae_over_bound") <= 1.5  # the aim; the hard limit is 2x (the scenario's check)
 
 
-def test_fuel_step(fuel_step):
-    r = fuel_step
-    assert r["overshoot_pct"] <= 1.0
-    assert r["settling_s"] <= 20.0
-    assert abs(r["sse"]) <= 0.01
-    assert r["iae"] <= 1.5 * r["iae_bound"]  # the aim; the hard limit is 2x
+@pytest.mark.parametrize("run", ["a1_minus20", "a1_plus20"])
+def test_fuel_step_with_a1_drift(run):
+    r = case("fig4_a1_variation", run)
+    assert r.fig("fuel.overshoot_pct") <= 2.0 and r.fig("fuel.settling_time_s") <= 30.0
+    assert abs(r.fig("fuel.steady_state_error")) <= 0.01
 
 
-@pytest.mark.parametrize("a1_scale", [0.8, 1.2])
-def test_fuel_step_with_a1_drift(a1_scale):
-    r = R.fuel_step(CFG, "nsmpc", a1_scale)
-    assert r["overshoot_pct"] <= 2.0 and r["settling_s"] <= 30.0 and abs(r["sse"]) <= 0.01
-
-
-@pytest.mark.parametrize("offset_v", [0.1, -0.1])
-def test_fuel_input_disturbance(offset_v):
-    r = R.fuel_disturbance(CFG, "nsmpc", offset_v)
-    assert r["peak_dev"] > 0.1  # the upset is real (0.155 L/min at 1.553 L/min per V)
-    assert r["recovery_s"] <= 20.0 and abs(r["sse"]) <= 0.01
+@pytest.mark.parametrize("run", ["plus", "minus"])
+def test_fuel_input_disturbance(run):
+    # fig5_fuel_disturbance: +-0.1 V at 50 s after the start-up step (report.py: settled at 1 L/min)
+    r = case("fig5_fuel_disturbance", run)
+    assert r.fig("fuel.disturbance_peak_dev") > 0.1  # the upset is real (0.155 L/min at 1.553 L/min per V)
+    assert r.fig("fuel.disturbance_recovery_s") <= 20.0 and abs(r.fig("fuel.steady_state_error")) <= 0.01
 
 
 def test_air_step():
-    r = R.air_step(CFG, "nsmpc")
-    assert r["overshoot_pct"] <= 1.0 and r["settling_s"] <= 30.0
+    # control/fig11_air_step: 0.8 -> 1.0 kg/s at 10 s, the fuel held at 1 L/min (report.py: at 5 s, no fuel)
+    r = case("control/fig11_air_step")
+    assert r.fig("air.overshoot_pct") <= 1.0 and r.fig("air.settling_time_s") <= 30.0
 
 
 def test_air_step_with_sensor_noise():
-    r = R.air_step(CFG, "nsmpc", noise=True)
-    assert r["band_act_g_s"] <= 2.5  # actual air flow inside +-2.5 g/s once settled
-    assert r["settling_s"] <= 30.0
+    # fig11_air_step_experiment (the plant's sensor noise and quantisation, seed 11; step at 10 s)
+    r = case("fig11_air_step_experiment")
+    settled = r.t >= 45.0  # 35 s after the step, as report.py's "after 40 s" for its step at 5 s
+    band = np.max(np.abs(r.col("actual_air_kg_s")[settled] - 1.0))
+    assert band <= 0.0025  # actual air flow inside +-2.5 g/s once settled
+    assert r.fig("air.settling_time_s") <= 30.0
 
 
 def test_air_input_disturbance():
-    r = R.air_disturbance(CFG, "nsmpc", 0.1)
-    assert r["peak_dev"] > 0.02 and r["recovery_s"] <= 30.0
+    # control/fig11_air_step run plus: +0.1 V at 50 s, 40 s after the step (report.py: settled at 1 kg/s)
+    r = case("control/fig11_air_step", "plus")
+    assert r.fig("air.disturbance_peak_dev") > 0.02 and r.fig("air.disturbance_recovery_s") <= 30.0
 
 
-@pytest.fixture(scope="module")
-def fig7():
-    return (
-        R.coordinated(CFG, "nsmpc", "air"),
-        R.coordinated(CFG, "nsmpc", "air", coordinated=False),
-        R.coordinated(CFG, "pi", "air"),
-    )
+def _floor_pct(unc):
+    """The ratio error at t = 52 s: the air flow there is fixed before any controller can know of the
+    upset (readings are 1 s late, the upset starts at 50 s), a floor for every causal controller."""
+    return abs(unc.col("ratio_error_actual")[np.searchsorted(unc.t, 52.0)]) * 100.0
 
 
-def test_fig7_air_upset_fuel_follows(fig7):
-    co, unc, pi = fig7
-    assert co["fuel_peak_dev_pct"] > 3.0 and co["air_peak_dev_pct"] > 3.0  # the fuel follows the air up
-    assert co["ratio_iae"] < 0.5 * unc["ratio_iae"]
-    assert co["rich_time_s"] == 0.0
-    # Peak: halving our own uncoordinated NSMPC is physically impossible here. The air flow at t = 52 s
-    # is fixed before any controller can know of the upset (readings are 1 s late, the upset starts at
-    # 50 s), so its ratio error is a floor for every causal controller; the coordinated peak sits on it.
-    t = unc["record"]["t"]
-    err = M.ratio_error(unc["record"]["fuel_act"], unc["record"]["air_act"], 14.7) * 100
-    floor = abs(err[np.searchsorted(t, 52.0)])
-    assert floor > 0.5 * unc["ratio_peak_pct"]
-    assert co["ratio_peak_pct"] <= floor + 0.01
-    assert co["ratio_peak_pct"] <= 0.5 * pi["ratio_peak_pct"]  # and at most half of PI loops' peak
+def test_fig7_air_upset_fuel_follows():
+    co = case("fig7_air_disturbance", "coordinated")
+    unc = case("fig7_air_disturbance", "uncoordinated")
+    pi = case("fig7_air_disturbance", "coordinated", "pi")
+    # the fuel follows the air up
+    assert co.peak_dev_pct("fuel", PAPER_FUEL_LPM, 50.0) > 3.0 and co.peak_dev_pct("air", 1.0, 50.0) > 3.0
+    assert co.fig("coordination.ratio_error_iae") < 0.5 * unc.fig("coordination.ratio_error_iae")
+    assert co.fig("coordination.rich_time_s") == 0.0
+    # Peak: halving our own uncoordinated NSMPC is physically impossible here; the coordinated peak sits
+    # on the causality floor (the scenario's check takes it as limit_floor)
+    floor = _floor_pct(unc)
+    assert floor > 0.5 * unc.fig("coordination.ratio_error_peak_pct")
+    assert co.fig("coordination.ratio_error_peak_pct") <= floor + 0.01
+    # and at most half of PI loops' peak
+    assert co.fig("coordination.ratio_error_peak_pct") <= 0.5 * pi.fig("coordination.ratio_error_peak_pct")
 
 
 def test_fig8_fuel_upset_air_follows():
-    co = R.coordinated(CFG, "nsmpc", "fuel")
-    unc = R.coordinated(CFG, "nsmpc", "fuel", coordinated=False)
+    co = case("fig8_fuel_disturbance", "coordinated")
+    unc = case("fig8_fuel_disturbance", "uncoordinated")
+    air_dev, fuel_dev = co.peak_dev_pct("air", 1.0, 50.0), co.peak_dev_pct("fuel", PAPER_FUEL_LPM, 50.0)
     assert (
-        np.sign(co["air_peak_dev_pct"]) == np.sign(co["fuel_peak_dev_pct"])
+        np.sign(air_dev) == np.sign(fuel_dev)
         # the air follows the fuel upset beyond the fuel reading's noise band only (0.012 % at 6 sigmas,
         # 0.042 % at 4; 0.103 % with no band, when the air also followed the fuel reading's noise)
-        and abs(co["air_peak_dev_pct"]) > 0.005
+        and abs(air_dev) > 0.005
     )
-    assert unc["air_peak_dev_pct"] == pytest.approx(0.0, abs=0.01)
-    assert co["ratio_iae"] < unc["ratio_iae"]
-    assert co["rich_time_s"] == 0.0
+    assert unc.peak_dev_pct("air", 1.0, 50.0) == pytest.approx(0.0, abs=0.01)
+    assert co.fig("coordination.ratio_error_iae") < unc.fig("coordination.ratio_error_iae")
+    assert co.fig("coordination.rich_time_s") == 0.0
 
 
 def test_without_predictor_the_fuel_step_overshoots():
-    assert R.fuel_step(CFG, "nsmpc_nopred")["overshoot_pct"] > 5.0  # Fig. 3: the predictor matters
+    r = case("fig3_fuel_step", "nopred")  # Fig. 3's reference run: the predictor matters
+    assert r.controller == "nsmpc_nopred" and r.fig("fuel.overshoot_pct") > 5.0
 
 
 def test_baselines_run_and_settle_the_fuel_step():
     for name in ("pi", "smith_pi", "ratio"):
-        r = R.fuel_step(CFG, name)
-        assert abs(r["sse"]) <= 0.01 and r["settling_s"] < 40.0, name
-    assert R.fuel_step(CFG, "pi")["iae"] > R.fuel_step(CFG, "smith_pi")["iae"]  # dead-time compensation pays
+        r = case("fig3_fuel_step", controller=name)
+        assert abs(r.fig("fuel.steady_state_error")) <= 0.01 and r.fig("fuel.settling_time_s") < 40.0, name
+    # dead-time compensation pays
+    assert case("fig3_fuel_step", controller="pi").fig("fuel.iae") > case(
+        "fig3_fuel_step", controller="smith_pi"
+    ).fig("fuel.iae")
 
 
 def test_ratio_mode_slaves_the_air_to_the_fuel():
-    plant = R._plant()
-    sp = Setpoints(R.PAPER_FUEL_LPM, 0.3, 14.7)  # the operator's air setpoint is ignored in ratio mode
-    r = R._run(CFG, "ratio", plant, (R.PAPER_FUEL_LPM, 0.9), sp, 120.0)
-    assert r["air_act"][-1] == pytest.approx(R.PAPER_FUEL_LPM * 0.78 / 60 * 14.7, rel=0.005)
+    # the operator's air setpoint is ignored in ratio mode (0.3 kg/s: a pair the daemon would refuse)
+    sp = Setpoints(PAPER_FUEL_LPM, 0.3, 14.7)
+    r = settled_sim(CFG, "ratio", (PAPER_FUEL_LPM, 0.9), sp, 120.0)
+    assert r["air_act"][-1] == pytest.approx(PAPER_FUEL_LPM * 0.78 / 60 * 14.7, rel=0.005)
 
 
 @pytest.mark.parametrize("cfg", [CFG, DEFAULT], ids=["identified", "default"])
 def test_envelope_caps_a_rich_fuel_demand_and_flags_it(cfg):
-    plant = R._plant()
-    r = R._run(cfg, "nsmpc", plant, (5.0, 1.0), Setpoints(9.0, 1.0), 60.0)
+    r = settled_sim(cfg, "nsmpc", (5.0, 1.0), Setpoints(9.0, 1.0), 60.0)
     cap = 1.0 / 14.0 * 60 / 0.78
     assert np.all(r["components"]["env.fuel_sp"] <= r["air_meas"] / 14.0 * 60 / 0.78 + 1e-12)
     assert any("env.fuel_rich" in lim for lim in r["limited"])
@@ -129,39 +138,41 @@ def test_envelope_caps_a_rich_fuel_demand_and_flags_it(cfg):
 
 def test_air_leads_on_increase():
     """Ratio-consistent setpoint increase: the fuel waits for the measured air (never rich)."""
-    plant = R._plant()
     sched = [(0.0, Setpoints(4.0, 4.0 * 0.78 / 60 * 14.7)), (5.0, Setpoints(5.2308, 1.0))]
-    r = R._run(CFG, "nsmpc", plant, (4.0, 4.0 * 0.78 / 60 * 14.7), sched, 80.0)
+    r = settled_sim(CFG, "nsmpc", (4.0, 4.0 * 0.78 / 60 * 14.7), sched, 80.0)
     assert M.rich_time_s(r["fuel_act"], r["air_act"], 14.0) == 0.0
     assert r["fuel_act"][-1] == pytest.approx(5.2308, rel=0.01) and r["air_act"][-1] == pytest.approx(
         1.0, rel=0.01
     )
 
 
+FIG6_FUEL0 = 3.4  # hil/scenarios/fig6_matched_responses.yaml: 65 % load, AFR 14.7, step at 10 s
+
+
 def test_fig6_ratio_consistent_step_never_cuts_the_fuel():
     """Fig. 6: both setpoints 65 -> 100 % together. Air leads: the fuel waits for the measured air and
     then rises, it never drops below its pre-step flow (the old envelope feed-forward cut it to 57 % of
-    it: a 93 % lean excursion), and the lean excursion is smaller than the PI loops' (37 %)."""
-    r = R.matched_step(CFG, "nsmpc")
-    pi = R.matched_step(CFG, "pi")
-    rec = r["record"]
-    after = rec["t"] >= 10.0
-    assert r["fuel_min_ratio"] >= 1.0 - 1e-6
-    assert np.all(rec["fuel_cmd"][after] >= rec["fuel_cmd"][9] - 1e-6)  # the command never falls either
-    assert r["lean_peak_pct"] < pi["lean_peak_pct"]
-    assert r["rich_time_s"] == 0.0
-    assert r["fuel_overshoot_pct"] <= 1.0 and r["air_overshoot_pct"] <= 1.0
-    assert rec["fuel_act"][-1] == pytest.approx(R.PAPER_FUEL_LPM, rel=0.005)
-    assert rec["air_act"][-1] == pytest.approx(R.PAPER_AIR_KG_S, rel=0.005)
+    it: a 93 % lean excursion), and the lean excursion is smaller than the PI loops'."""
+    r = case("fig6_matched_responses")
+    pi = case("fig6_matched_responses", controller="pi")
+    after = r.t >= 10.0
+    fuel_act, fuel_cmd = r.col("actual_fuel_lpm"), r.col("fuel_cmd_v")
+    assert np.min(fuel_act[after]) / FIG6_FUEL0 >= 1.0 - 1e-6
+    assert np.all(fuel_cmd[after] >= fuel_cmd[9] - 1e-6)  # the command never falls either
+    assert r.lean_peak_pct(10.0) < pi.lean_peak_pct(10.0)
+    assert r.fig("coordination.rich_time_s") == 0.0
+    assert r.fig("fuel.overshoot_pct") <= 1.0 and r.fig("air.overshoot_pct") <= 1.0
+    assert fuel_act[-1] == pytest.approx(PAPER_FUEL_LPM, rel=0.005)
+    assert r.col("actual_air_kg_s")[-1] == pytest.approx(PAPER_AIR_KG_S, rel=0.005)
     # the envelope did hold the fuel back while the air rose (the case exercises the select), and during
     # the transient at the target ratio, not at afr_min: not richer than 14.7 (2.53 % rich without it)
-    assert any("env.fuel_rich" in lim for lim in rec["limited"][10:13])
-    tr = (rec["t"] >= 10.0) & (rec["t"] < 30.0)
-    cap_target = rec["air_meas"][tr] / 14.7 * 60 / 0.78
-    assert np.all(rec["components"]["env.fuel_sp"][tr] <= cap_target + 1e-9)
+    assert any("env.fuel_rich" in r.limited(k) for k in range(10, 13))
+    tr = (r.t >= 10.0) & (r.t < 30.0)
+    cap_target = r.col("air_kg_s")[tr] / 14.7 * 60 / 0.78
+    assert np.all(r.col("c_env.fuel_sp")[tr] <= cap_target + 1e-9)
     # within 1 % of the target ratio (afr_min allows 4.8 %): the selects relax from the target to afr_min
     # as a ramp once the transient is over, and the fuel's last approach may run that little ahead
-    assert r["rich_peak_pct"] < 1.0
+    assert r.rich_peak_pct(10.0) < 1.0
 
 
 def test_transient_select_is_only_ever_leaner():
@@ -169,19 +180,19 @@ def test_transient_select_is_only_ever_leaner():
     leaner, never richer than afr_min, never above the pair's own AFR (a lean target must not hold the
     fuel below a richer but allowed pair's setpoint)."""
     ctl = build_controller(CFG, "nsmpc")
-    m = Measurements(R.PAPER_FUEL_LPM, 1.0)
-    ctl.initialise(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 3.37, 0.0)
-    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
+    m = Measurements(PAPER_FUEL_LPM, 1.0)
+    ctl.initialise(Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), m, 3.37, 0.0)
+    ctl.step(Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
     assert ctl._r_min == pytest.approx(14.7)  # start-up is a transient: at the target
-    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 20.0), m, 1.0)
-    assert ctl._r_min == pytest.approx(1.0 / (R.PAPER_FUEL_LPM * 0.78 / 60))  # the pair's own 14.7
+    ctl.step(Setpoints(PAPER_FUEL_LPM, 1.0, 20.0), m, 1.0)
+    assert ctl._r_min == pytest.approx(1.0 / (PAPER_FUEL_LPM * 0.78 / 60))  # the pair's own 14.7
     r_prev = ctl._r_min
-    ctl.step(Setpoints(R.PAPER_FUEL_LPM, 0.9, 14.7), m, 1.0)
+    ctl.step(Setpoints(PAPER_FUEL_LPM, 0.9, 14.7), m, 1.0)
     # a pair richer than the target: afr_min, not richer (reached as a ramp: RMIN_RELAX_PER_S)
     assert ctl._r_min == pytest.approx(max(14.0, r_prev - 0.02))
     prev = ctl._r_min
     for _ in range(60):
-        ctl.step(Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
+        ctl.step(Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
         # relaxing towards afr_min is a ramp (nsmpc.RMIN_RELAX_PER_S), never a step
         assert prev - ctl._r_min <= 0.02 + 1e-9
         prev = ctl._r_min
@@ -191,7 +202,7 @@ def test_transient_select_is_only_ever_leaner():
 @pytest.mark.parametrize("name", ["nsmpc", "nsmpc_nopred", "pi", "smith_pi", "ratio"])
 def test_bumpless_start_and_stable_component_keys(name):
     ctl = build_controller(CFG, name)
-    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    sp, m = Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), Measurements(PAPER_FUEL_LPM, 1.0)
     ctl.initialise(sp, m, 3.368, 0.0)
     out = ctl.step(sp, m, 1.0)
     assert out.fuel_cmd_v == pytest.approx(3.368, abs=1e-3) and out.air_cmd_v == pytest.approx(0.0, abs=1e-3)
@@ -202,18 +213,18 @@ def test_bumpless_start_and_stable_component_keys(name):
 
 def test_manual_is_exact_and_leaving_it_is_bumpless():
     ctl = build_controller(CFG)
-    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    sp, m = Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), Measurements(PAPER_FUEL_LPM, 1.0)
     ctl.initialise(sp, m, 3.368, 0.0)
     for _ in range(5):
-        out = ctl.step(sp, Measurements(R.PAPER_FUEL_LPM * 0.9, 1.0), 1.0, manual={"fuel": 2.0})
+        out = ctl.step(sp, Measurements(PAPER_FUEL_LPM * 0.9, 1.0), 1.0, manual={"fuel": 2.0})
         assert out.fuel_cmd_v == 2.0 and "fuel.manual" in out.limited
-    back = ctl.step(sp, Measurements(R.PAPER_FUEL_LPM * 0.9, 1.0), 1.0)
+    back = ctl.step(sp, Measurements(PAPER_FUEL_LPM * 0.9, 1.0), 1.0)
     assert abs(back.fuel_cmd_v - 2.0) < 0.3  # continues from the manual value, no jump to the old 3.37 V
 
 
 def test_track_makes_the_loop_continue_from_the_applied_command():
     ctl = build_controller(CFG)
-    sp, m = Setpoints(R.PAPER_FUEL_LPM, 1.0, 14.7), Measurements(R.PAPER_FUEL_LPM, 1.0)
+    sp, m = Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), Measurements(PAPER_FUEL_LPM, 1.0)
     ctl.initialise(sp, m, 3.368, 0.0)
     ctl.step(sp, m, 1.0)
     ctl.track(1.0, 0.0)  # the loop's own fallback wrote 1.0 V instead
