@@ -45,8 +45,9 @@ def test_fuel_input_disturbance(run):
 
 
 def test_air_step():
-    # control/fig11_air_step: 0.8 -> 1.0 kg/s at 10 s, the fuel held at 1 L/min (report.py: at 5 s, no fuel)
-    r = case("control/fig11_air_step")
+    # control/fig11_air_step: 0.8 -> 1.0 kg/s at 10 s, the fuel held at 1 L/min (report.py: at 5 s, no
+    # fuel); its run plus is the run main until the +0.1 V at 50 s, and the step is measured until then
+    r = case("control/fig11_air_step", "plus")
     assert r.fig("air.overshoot_pct") <= 1.0 and r.fig("air.settling_time_s") <= 30.0
 
 
