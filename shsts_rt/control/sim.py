@@ -1,21 +1,27 @@
-"""Closed loop in-process: a controller against the plant model, no socket (pure, deterministic).
+"""Closed loop in-process, the bare controller against a plant (pure, deterministic, no daemon).
 
 Per tick k at t = t0 + k dt (the daemon's order): read the flowmeters -> float32 (as the register map
 carries them) -> ``controller.step`` -> commands -> float32 -> ``plant.step(commands, dt)``. The record
 holds, per tick, the values at the tick time: setpoints, readings, actual flows (the plant state at t,
-before the step), commands and the controller's components. The HIL runner reuses this in-process mode.
+before the step), commands and the controller's components.
+
+This is for the controller's own contract and envelope tests (bumpless start, manual, slew and range, a
+rich or out-of-range demand that the daemon's operator checks would refuse before the controller saw
+it). The paper's cases are scenario files (``hil/scenarios/``) run by the HIL runner (``shsts-rt hil
+run``, ``--inprocess`` for the daemon's loop without the socket) and measured by ``hil/evaluate.py``:
+one harness, one results table (``shsts-rt hil bench``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
 from .api import Measurements, RigController, Setpoints
 
-SpSchedule = Setpoints | Callable[[float], Setpoints] | Sequence[tuple[float, Setpoints]]
+SpSchedule = Setpoints | Sequence[tuple[float, Setpoints]]
 
 
 class PlantLike(Protocol):
@@ -32,11 +38,9 @@ def f32(x: float) -> float:
 
 
 def setpoint_at(schedule: SpSchedule, t: float) -> Setpoints:
-    """The setpoints in force at time t (a constant, a function of t, or (t_s, Setpoints) change points)."""
+    """The setpoints in force at time t (a constant, or (t_s, Setpoints) change points)."""
     if isinstance(schedule, Setpoints):
         return schedule
-    if callable(schedule):
-        return schedule(t)
     current = schedule[0][1]
     for t_s, sp in schedule:
         if t + 1e-9 >= t_s:
