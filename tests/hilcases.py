@@ -45,9 +45,13 @@ class Case:
     rows: tuple[Mapping[str, Any], ...]
 
     def fig(self, metric: str) -> float:
-        """A figure by its check name (``fuel.settling_time_s``); inf where it is undefined (never)."""
+        """A figure by its check name (``fuel.settling_time_s``). A time that never came (settling,
+        recovery) is inf; any other undefined figure fails the test instead of passing a comparison."""
         v = evaluate.metric_value(self.figures, metric)
-        return float("inf") if v is None else v
+        if v is None:
+            assert metric.endswith("_s"), f"{self.scenario.name} ({self.run}): {metric} is undefined"
+            return float("inf")
+        return v
 
     def col(self, name: str) -> np.ndarray:
         return np.asarray([r[name] for r in self.rows], dtype=float)
