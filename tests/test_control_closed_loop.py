@@ -256,3 +256,18 @@ def test_hil_metric_additions():
     y = np.ones(20)
     y[-3] = 1.002
     assert M.steady_state_band(t, np.ones(20), y, window_s=5.0) == pytest.approx(0.002)
+
+
+def test_control_scenarios_load_and_have_checks():
+    """hil/scenarios/control/ (the control-law cases and ablations, outside the paper scenario tests):
+    every file is a valid scenario with acceptance checks (the scenario schema checks their run names).
+    Override keys are validated when a run builds its configuration (the bench runs every file)."""
+    from hilcases import SCENARIOS
+
+    from shsts_rt.hil.scenario import load_scenario, scenario_paths
+
+    paths = scenario_paths(SCENARIOS / "control")
+    assert len(paths) >= 8
+    for p in paths:
+        sc = load_scenario(p, validate_overrides=False)
+        assert sc.checks, sc.name
