@@ -90,8 +90,9 @@ def test_wheel_carries_the_defaults_and_every_module(wheel_env):
     names = set(zipfile.ZipFile(wheel_env["whl"]).namelist())
     for f in ("shsts-rt.yaml", "plc.yaml", "plant.yaml", "setpoints.yaml"):
         assert f"shsts_rt/defaults/{f}" in names
-    for sc in (REPO / "hil" / "scenarios").glob("*.yaml"):
-        assert f"shsts_rt/scenarios/{sc.name}" in names
+    scenarios = REPO / "hil" / "scenarios"
+    for sc in scenarios.rglob("*.yaml"):  # subfolders too (robustness/, control/)
+        assert f"shsts_rt/scenarios/{sc.relative_to(scenarios).as_posix()}" in names
     for py in (REPO / "shsts_rt").rglob("*.py"):
         assert py.relative_to(REPO).as_posix() in names
 
