@@ -44,6 +44,7 @@ re-admissions executed), ``auto_recoveries``.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -93,6 +94,28 @@ class Decision:
     reason: str = ""
     ramp: bool = False  # fuel is re-admitted this tick: start the bounded fuel-reference ramp
     event: str | None = None  # "trip" | "lockout" | "resume" | "auto_recovery" | "recover" | None
+
+
+# which of a tick's alarms names the cause of a hold or a safe state (the first present wins)
+REASON_ORDER = (
+    "foreign_writer",
+    "plc_fuel_cut",
+    "link_down",
+    "plc_watchdog_tripped",
+    "plc_local",
+    "fuel_bad",
+    "air_bad",
+    "controller_error",
+)
+
+
+def first_reason(alarms: Mapping[str, str]) -> str:
+    """The sentence of the alarm that best names why the outputs are forced (:data:`REASON_ORDER`),
+    else the first alarm's, else ``"unknown"``."""
+    for key in REASON_ORDER:
+        if key in alarms:
+            return alarms[key]
+    return next(iter(alarms.values()), "unknown")
 
 
 OUTPUTS: dict[State, Outputs] = {
@@ -163,6 +186,19 @@ class Fallback:
     def foreign_latched(self) -> bool:
         """A foreign writer was seen since the last accepted resume."""
         return self._ticks_since_foreign is not None
+
+    def state_alarms(self, found: Mapping[str, str]) -> dict[str, str]:
+        """The alarms the present state itself raises, worded from the tick's other alarms ``found``:
+        ``lockout`` (with why a resume would be refused now), ``fallback_hold`` / ``fallback_safe`` (with
+        the first reason). A key already in ``found`` is not repeated."""
+        out: dict[str, str] = {}
+        if self.state == "lockout" and "lockout" not in found:
+            out["lockout"] = "fuel cut until `shsts-rt set resume`: " + (self.resume_refusal() or "ready")
+        key = {"hold": "fallback_hold", "safe": "fallback_safe"}.get(self.state)
+        if key is not None and key not in found:
+            what = "outputs held: " if self.state == "hold" else "safe state commanded: "
+            out[key] = what + first_reason({**found, **out})
+        return out
 
     # ------------------------------------------------------------------------------------------------
     def step(self, v: Verdict, t: float) -> Decision:

@@ -1,6 +1,25 @@
-"""The fixed-period control loop: one tick = read -> quality -> (fallback) -> controller.step -> limits ->
-write -> historian -> sd_notify WATCHDOG. The same tick code runs in production and in HIL; only the
-clock (:class:`~shsts_rt.clock.MonotonicClock` / :class:`~shsts_rt.clock.FakeClock`) and the port differ.
+"""The fixed-period control loop. One tick is a short sequence of named stages, each a method with its
+inputs and outputs visible (:meth:`ControlLoop.tick`; docs/daemon.md "The tick"):
+
+1. **read** (:meth:`ControlLoop._read` -> :class:`Reading`): at most one bounded connect, FC4 of the
+   inputs, FC3 of the holding block after a (re)connect (adopted) or for the read-back check;
+2. **assess** (:meth:`ControlLoop._assess` -> :class:`Assessment`): input quality per flowmeter
+   (:mod:`shsts_rt.daemon.quality`), PLC status bits, the heartbeat echo;
+3. **decide** (:meth:`ControlLoop._decide` -> :class:`~shsts_rt.daemon.fallback.Decision`): the tick
+   condensed into a ``Verdict`` for the pure fallback state machine (:mod:`shsts_rt.daemon.fallback`);
+4. **control** (:meth:`ControlLoop._control` -> ``ControlOutput`` or None): ``controller.step`` when the
+   decision says so;
+5. **last line** (:meth:`ControlLoop._last_line` -> commands, tags): the pure limits of
+   :mod:`shsts_rt.daemon.lastline` (slew, AFR guard, range; the hold and safe commands);
+6. **write** (:meth:`ControlLoop._write`): one FC16 of the image, ``controller.track`` of what the PLC holds;
+7. **publish** (:meth:`ControlLoop._publish`): alarm edges, the :class:`~shsts_rt.daemon.record.TickRecord`
+   to the historian and ``on_tick``, the systemd watchdog.
+
+Each stage returns the alarms it found; the tick assembles them in stage order (the order ``status``
+shows). The same tick code runs in production and in HIL; only the clock
+(:class:`~shsts_rt.clock.MonotonicClock` / :class:`~shsts_rt.clock.FakeClock`) and the port differ. The
+operator's commands (setpoints, modes, reset, resume, status) live in
+:class:`~shsts_rt.daemon.operator.OperatorCommands`, owned as ``loop.ops``.
 
 Timing: slot k starts at the absolute deadline ``t0 + k * T_wall`` on the injected clock (never an
 accumulated sleep). A tick that ends after the next deadline skips the missed slots (no burst catch-up),
@@ -20,10 +39,11 @@ write refused, a foreign writer, a fuel cut by the PLC); the ``Decision`` says w
 * ``safe``: the configured safe commands (default fuel 0 V, air 0 V, the same as the PLC's own forced
   fallback, so the two never disagree). A PLC watchdog trip, a foreign writer or a fuel cut by the PLC
   (a PLC restart that lost its registers) go here at once.
-* ``lockout``: the fault is gone but fuel stays cut until ``shsts-rt set resume`` (:meth:`request_resume`),
-  or, with ``fallback.auto_recover``, at most ``max_auto_recoveries`` per ``window_s``. Re-admission is
-  a ramp of the fuel reference from the measured flow (``fallback.resume_ramp_lpm_per_s``), capped by
-  what the measured air burns at afr_min; the controller is re-initialised from the applied commands.
+* ``lockout``: the fault is gone but fuel stays cut until ``shsts-rt set resume``
+  (:meth:`OperatorCommands.request_resume`), or, with ``fallback.auto_recover``, at most
+  ``max_auto_recoveries`` per ``window_s``. Re-admission is a ramp of the fuel reference from the measured
+  flow (``fallback.resume_ramp_lpm_per_s``), capped by what the measured air burns at afr_min; the
+  controller is re-initialised from the applied commands.
 
 Second master: each tick (when ``fallback.readback_check``) the holding registers are read back (FC3
 before the FC16) and compared with what this daemon wrote last tick; a difference, or a heartbeat echo
@@ -33,8 +53,6 @@ After every (re)connect the holding registers are read back and adopted as "what
 (a rebooted PLC may hold other values than the daemon last wrote), and the heartbeat continues from the
 larger of the PLC's and the daemon's value, so it always moves.
 
-The daemon's own last-line limits after the controller: register range clamp, a per-tick slew limit,
-and the measured-AFR guard (measured AFR below ``limits.afr_guard``: fuel may not rise, air may not fall).
 What was actually written is reported back with ``controller.track`` (anti-windup).
 """
 
@@ -44,15 +62,13 @@ import asyncio
 import math
 import random
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ..clock import Clock
 from ..control.api import ControlOutput, Measurements, RigController, Setpoints
-from ..control.limits import fuel_limit_lpm
 from ..io.port import PlcPort, PlcRefused, PortError
 from ..registers import (
     CMD_REMOTE_ENABLE,
@@ -63,26 +79,53 @@ from ..registers import (
     STATUS_WATCHDOG_TRIPPED,
     RegisterMap,
 )
-from ..units import kg_s_to_lpm, lpm_to_kg_s
-from .config import DaemonConfig, SetpointsFile, afr_of, envelope, validate_setpoints
-from .fallback import Decision, Fallback, Verdict
+from ..units import kg_s_to_lpm
+from .config import DaemonConfig, SetpointsFile, envelope
+from .fallback import Decision, Fallback, Verdict, first_reason
 from .historian import Historian
+from .lastline import HOLD, SAFE, LastLineConfig, last_line
 from .logsetup import Deduplicator, get_logger
 from .notify import Notifier
+from .operator import CHANNELS, OperatorCommands, Reply, SetpointStore
 from .quality import InputQuality
+from .record import TickRecord
 
-CHANNELS = ("fuel", "air")
+__all__ = ["CHANNELS", "Assessment", "ControlLoop", "Reading", "Reply"]  # Reply: re-exported (operator.py)
+
+Alarms = dict[str, str]
 
 
 @dataclass
-class Reply:
-    """Answer to an operator request: accepted or refused, with one sentence."""
+class Reading:
+    """What the read stage got from the PLC."""
 
-    ok: bool
-    message: str
+    inputs: dict[str, float] | None  # the input block; None when the link is down
+    link_down: str | None  # why the link is down this tick, None when it is up
+    resynced: bool  # the holding registers were read and adopted this tick (after a (re)connect)
+    foreign: str | None  # the read-back found another client's writes (one sentence), else None
 
-    def as_dict(self) -> dict[str, Any]:
-        return {"ok": self.ok, "message": self.message}
+    @property
+    def alarms(self) -> Alarms:
+        return {} if self.link_down is None else {"link_down": self.link_down}
+
+
+@dataclass
+class Assessment:
+    """What the assess stage made of the reading: per-channel BAD reasons, the PLC status word, the
+    measurements the controller may use (None unless both channels are GOOD), and the alarms found."""
+
+    reasons: dict[str, str | None]
+    status: int = 0
+    meas: Measurements | None = None
+    alarms: Alarms = field(default_factory=dict)
+
+    @property
+    def tripped(self) -> bool:
+        return bool(self.status & STATUS_WATCHDOG_TRIPPED)
+
+    @property
+    def local(self) -> bool:
+        return bool(self.status & STATUS_LOCAL_MANUAL)
 
 
 class ControlLoop:
@@ -109,19 +152,15 @@ class ControlLoop:
         self.clock = clock
         self.historian = historian
         self.on_tick = on_tick
-        self.persist = persist
         self.notifier = notifier or Notifier("")
         # repeated messages (every tick, or a flapping alarm) are summarised: logsetup.Deduplicator
         self.log = Deduplicator(log or get_logger(), now=lambda: self.k * self.period_s)
         self.regmap = regmap or RegisterMap.from_file(cfg.plc_map_path())
         self.period_s = cfg.loop.period_s
         self.wall_period_s = wall_period_s or cfg.loop.period_s
-        sp = setpoints or SetpointsFile(fuel_lpm=0.0, air_kg_s=0.0)
-        self.sp = Setpoints(fuel_lpm=sp.fuel_lpm, air_kg_s=sp.air_kg_s, afr=sp.afr)
-        self.modes = {"fuel": sp.fuel_mode, "air": sp.air_mode}
-        self.manual_v: dict[str, float] = {}
+        self.ops = OperatorCommands(self, setpoints, persist)  # the operator's commands and setpoints
         self.quality = InputQuality(cfg.quality, cfg.loop.period_s, cfg.control)
-        self._afr_min, self._density = envelope(cfg)
+        self.afr_min, self.density = envelope(cfg)
         # state
         self.k = 0  # completed ticks
         self.fb = Fallback(cfg.fallback)  # the fallback state machine (daemon/fallback.py)
@@ -138,21 +177,21 @@ class ControlLoop:
         self.cmd: tuple[float, float] | None = None  # last written (or adopted) commands, V
         self.heartbeat = 0
         self._need_resync = True
-        self._reset_pending = False
         self._expect_hr: dict[str, float] | None = None  # what this daemon last wrote (read-back check)
         self._plc_fuel_cut: str | None = None  # set by _adopt_holding: the PLC cut fuel we had not cut
         self._ramp_ref: float | None = None  # the fuel reference while re-admitting fuel (L/min)
+        self._last_ref = math.nan  # the fuel reference the controller got this tick (L/min)
         self._rng = random.Random()  # heartbeat strides after a foreign write (see _foreign_write)
-        self._sp_changes: deque[tuple[float, float, float]] = deque()  # (loop time, |d fuel|, |d air|)
         self._refused: str | None = None  # the reason while the PLC refuses our writes (cleared on accept)
         self._last_good: dict[str, float] = {}  # last GOOD reading per channel (the hold fuel cap)
-        self._alarms: dict[str, str] = {}
+        self._alarms: Alarms = {}
         self._stop = asyncio.Event()
         self._deadline: float | None = None
         self._link_was_up = False
         self._ever_connected = False
-        self.last_record: dict[str, Any] = {}
-        self._fuel_gain_learnt: float | None = None  # the controller's estimate of the pump gain
+        self.last_record: dict[str, Any] = {}  # the last tick's historian row (TickRecord.row())
+        self.last_tick: TickRecord | None = None
+        self.fuel_gain_learnt: float | None = None  # the controller's estimate of the pump gain
         self.last_inputs: dict[str, float] = {}
         # counters
         self.overruns = 0
@@ -165,19 +204,37 @@ class ControlLoop:
     def state(self) -> str:
         return self.fb.state
 
-    # ================================================================ operator interface (same loop)
+    @property
+    def alarms(self) -> Alarms:
+        """The alarms standing after the last tick (key -> one sentence)."""
+        return self._alarms
+
+    @property
+    def fuel_ref_lpm(self) -> float | None:
+        """The fuel reference while fuel is being re-admitted after a safe state, else None."""
+        return self._ramp_ref
+
+    # ================================================================ operator (loop.ops)
+    # The commands are OperatorCommands'; these delegates keep the callers outside the daemon package
+    # (app.py's SIGHUP, the HIL runner, the soak, bench, identify, the tests) working unchanged.
+    @property
+    def sp(self) -> Setpoints:
+        return self.ops.sp
+
     @property
     def setpoints(self) -> Setpoints:
-        return self.sp
+        return self.ops.sp
+
+    @property
+    def modes(self) -> dict[str, str]:
+        return self.ops.modes
+
+    @property
+    def manual_v(self) -> dict[str, float]:
+        return self.ops.manual_v
 
     def setpoints_file(self) -> SetpointsFile:
-        return SetpointsFile(
-            fuel_lpm=self.sp.fuel_lpm,
-            air_kg_s=self.sp.air_kg_s,
-            afr=self.sp.afr,
-            fuel_mode=self.modes["fuel"],  # type: ignore[arg-type]
-            air_mode=self.modes["air"],  # type: ignore[arg-type]
-        )
+        return self.ops.setpoints_file()
 
     def set_setpoints(
         self,
@@ -188,204 +245,19 @@ class ControlLoop:
         check_steps: bool = True,
         source: str = "operator",
     ) -> Reply:
-        """Validate (bounds, AFR limits, step limits) and apply at the next tick; persist if accepted.
-
-        Refused changes leave setpoints, modes and the file untouched."""
-        new = Setpoints(
-            fuel_lpm=self.sp.fuel_lpm if fuel_lpm is None else float(fuel_lpm),
-            air_kg_s=self.sp.air_kg_s if air_kg_s is None else float(air_kg_s),
-            afr=self.sp.afr if afr is None else float(afr),
-        )
-        problems = validate_setpoints(self.cfg, new.fuel_lpm, new.air_kg_s, new.afr)
-        op = self.cfg.operator
-        now = self.k * self.period_s  # loop time: what the plant sees, also in fast lockstep runs
-        d_fuel = new.fuel_lpm - self.sp.fuel_lpm
-        d_air = new.air_kg_s - self.sp.air_kg_s
-        if check_steps and not problems:
-            while self._sp_changes and now - self._sp_changes[0][0] >= 60.0:
-                self._sp_changes.popleft()
-            moved_fuel = sum(f for _, f, _ in self._sp_changes)
-            moved_air = sum(a for _, _, a in self._sp_changes)
-            if _exceeds(abs(d_fuel), op.max_fuel_step_lpm):
-                problems.append(
-                    f"fuel step {d_fuel:+g} L/min exceeds the allowed "
-                    f"{op.max_fuel_step_lpm:g} L/min per change"
-                )
-            elif _exceeds(moved_fuel + abs(d_fuel), op.max_fuel_rate_lpm_per_min):
-                problems.append(
-                    f"fuel step {d_fuel:+g} L/min after {moved_fuel:g} L/min of changes in the last 60 s "
-                    f"exceeds the allowed {op.max_fuel_rate_lpm_per_min:g} L/min per minute"
-                )
-            if _exceeds(abs(d_air), op.max_air_step_kg_s):
-                problems.append(
-                    f"air step {d_air:+g} kg/s exceeds the allowed {op.max_air_step_kg_s:g} kg/s per change"
-                )
-            elif _exceeds(moved_air + abs(d_air), op.max_air_rate_kg_s_per_min):
-                problems.append(
-                    f"air step {d_air:+g} kg/s after {moved_air:g} kg/s of changes in the last 60 s "
-                    f"exceeds the allowed {op.max_air_rate_kg_s_per_min:g} kg/s per minute"
-                )
-        if problems:
-            msg = "refused: " + "; ".join(problems)
-            self.log.warning("setpoint refused", source=source, reason=msg, requested=_sp_dict(new))
-            return Reply(False, msg)
-        old = self.sp
-        self.sp = new
-        if not self._persist(old_sp=old):
-            return Reply(False, "refused: the setpoints could not be saved, nothing changed")
-        if check_steps and (d_fuel or d_air):
-            self._sp_changes.append((now, abs(d_fuel), abs(d_air)))
-        msg = f"accepted: fuel {new.fuel_lpm:g} L/min, air {new.air_kg_s:g} kg/s, AFR target {new.afr:g}"
-        self.log.info("setpoint accepted", source=source, old=_sp_dict(old), new=_sp_dict(new))
-        return Reply(True, msg)
+        return self.ops.set_setpoints(fuel_lpm, air_kg_s, afr, check_steps=check_steps, source=source)
 
     def set_mode(self, channel: str, mode: str, voltage: float | None = None) -> Reply:
-        """Manual mode per channel (operator sets the voltage) or back to auto (bumpless both ways)."""
-        if channel not in CHANNELS:
-            return Reply(False, f"refused: unknown channel {channel!r} (fuel or air)")
-        if mode not in ("auto", "manual"):
-            return Reply(False, f"refused: unknown mode {mode!r} (auto or manual)")
-        name = f"{channel}_cmd"
-        lo, hi = self.regmap.limits(name)
-        current = None if self.cmd is None else self.cmd[CHANNELS.index(channel)]
-        if mode == "manual":
-            v = current if voltage is None else float(voltage)
-            if v is None:
-                return Reply(False, "refused: the actuator voltage is not known yet (no PLC link)")
-            if not math.isfinite(v) or not lo <= v <= hi:
-                return Reply(False, f"refused: {channel} voltage {v!r} outside {lo:g} .. {hi:g} V")
-            step = self.cfg.operator.max_manual_step_v
-            if current is not None and abs(v - current) > step:
-                return Reply(
-                    False,
-                    f"refused: {channel} voltage step {v - current:+.3g} V from the present {current:.3g} V "
-                    f"exceeds the allowed {step:g} V per change",
-                )
-            if channel == "fuel":
-                rich = self._manual_fuel_rich(v)
-                if rich:
-                    return Reply(False, f"refused: {rich}")
-            old_mode, old_v = self.modes[channel], self.manual_v.get(channel)
-            self.modes[channel] = "manual"
-            self.manual_v[channel] = v
-            if not self._persist():
-                self.modes[channel] = old_mode
-                if old_v is None:
-                    self.manual_v.pop(channel, None)
-                else:
-                    self.manual_v[channel] = old_v
-                return Reply(False, "refused: the mode could not be saved, nothing changed")
-            self.log.info("mode changed", channel=channel, mode="manual", voltage=v)
-            return Reply(True, f"accepted: {channel} in manual at {v:.3g} V")
-        if voltage is not None:
-            return Reply(False, "refused: --voltage applies to manual mode only")
-        old_mode = self.modes[channel]
-        self.modes[channel] = "auto"
-        if not self._persist():
-            self.modes[channel] = old_mode
-            return Reply(False, "refused: the mode could not be saved, nothing changed")
-        self.manual_v.pop(channel, None)
-        self.log.info("mode changed", channel=channel, mode="auto")
-        return Reply(True, f"accepted: {channel} back in auto (bumpless)")
-
-    def _manual_fuel_rich(self, fuel_v: float) -> str | None:
-        """A manual fuel voltage whose steady-state flow with the measured air would be richer than
-        control.envelope.afr_min: refuse it (never command rich). The flow per volt is the pump gain the
-        controller has learnt from the record when it has one (a pump weaker than the model had every
-        manual voltage refused, even the present one), else control.fuel.model.gain."""
-        gain = self._fuel_gain_learnt or getattr(
-            getattr(getattr(self.cfg.control, "fuel", None), "model", None), "gain", None
-        )
-        air = self.last_inputs.get("air_flow")
-        if gain is None or air is None or not math.isfinite(air):
-            return None
-        fuel_lpm = gain * fuel_v
-        ratio = afr_of(fuel_lpm, air, self._density)
-        if ratio < self._afr_min:
-            return (
-                f"fuel {fuel_v:.3g} V (~{fuel_lpm:.2f} L/min) with the measured air {air:.3f} kg/s would be "
-                f"a rich mixture (AFR {ratio:.1f} < minimum {self._afr_min:g})"
-            )
-        return None
+        return self.ops.set_mode(channel, mode, voltage)
 
     def request_reset(self) -> Reply:
-        """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1. It clears the
-        PLC's own latch only; fuel comes back after the daemon's safe state only with ``request_resume``."""
-        self._reset_pending = True
-        # the operator's reset also restarts the residual models (re-learnt from the readings): the way
-        # out of a residual alarm that is not a fault any more (see quality.py, relearn)
-        self.quality.restart_models()
-        self.log.info("plc watchdog reset requested")
-        return Reply(True, "accepted: PLC watchdog reset sent with the next tick")
+        return self.ops.request_reset()
 
     def request_resume(self) -> Reply:
-        """``shsts-rt set resume``: re-admit fuel after the safe state / lockout. Validated against the
-        last tick (link up, inputs good, PLC not tripped, no foreign writer); executed on the next good
-        tick as a bounded ramp of the fuel reference from the measured flow."""
-        why = self.fb.request_resume()
-        if why is not None:
-            self.log.warning("resume refused", tick=self.k, state=self.state, reason=why)
-            return Reply(False, f"refused: {why}")
-        self.log.warning("resume requested", tick=self.k, state=self.state)
-        return Reply(
-            True,
-            f"accepted: fuel re-admitted with the next tick, ramping at "
-            f"{self.cfg.fallback.resume_ramp_lpm_per_s:g} L/min per s from the measured flow",
-        )
-
-    def _persist(self, old_sp: Setpoints | None = None) -> bool:
-        if self.persist is None:
-            return True
-        try:
-            self.persist(self.setpoints_file())
-        except OSError as exc:
-            self.log.error("setpoints not saved", error=str(exc))
-            if old_sp is not None:
-                self.sp = old_sp
-            return False
-        return True
+        return self.ops.request_resume()
 
     def status(self) -> dict[str, Any]:
-        r = self.last_record
-        return {
-            "state": self.state,
-            "k": self.k,
-            "setpoints": _sp_dict(self.sp),
-            "modes": dict(self.modes),
-            "manual_v": dict(self.manual_v),
-            "measurements": {"fuel_lpm": r.get("fuel_lpm"), "air_kg_s": r.get("air_kg_s")},
-            "quality": {"fuel": r.get("q_fuel"), "air": r.get("q_air")},
-            "commands": {"fuel_cmd_v": r.get("fuel_cmd_v"), "air_cmd_v": r.get("air_cmd_v")},
-            "alarms": dict(self._alarms),
-            "link": r.get("link"),
-            "timing": {
-                "period_s": self.period_s,
-                "wall_period_s": self.wall_period_s,
-                "lateness_s": r.get("lateness_s"),
-                "duration_s": r.get("duration_s"),
-                "overruns": self.overruns,
-                "skipped": self.skipped,
-                "reconnects": self.reconnects,
-            },
-            "controller": getattr(self.controller, "name", type(self.controller).__name__),
-            "historian": None
-            if self.historian is None
-            else {
-                "fault": getattr(self.historian, "fault", None),
-                "pending": getattr(self.historian, "pending", 0),
-                "dropped": getattr(self.historian, "dropped", 0),
-                "pruned": getattr(self.historian, "pruned", 0),
-            },
-            "fallback": {
-                "trips": self.fb.trips,
-                "lockouts": self.fb.lockouts,
-                "resumes": self.fb.resumes,
-                "auto_recoveries": self.fb.auto_recoveries,
-                "auto_recoveries_left": self.fb.auto_budget(self.k * self.period_s),
-                "resume_refusal": self.fb.resume_refusal() if self.state in ("safe", "lockout") else None,
-                "fuel_ref_lpm": self._ramp_ref,
-            },
-        }
+        return self.ops.status()
 
     # ================================================================ running
     def stop(self) -> None:
@@ -462,19 +334,41 @@ class ControlLoop:
         return {"fuel_cmd": fuel_v, "air_cmd": air_v, "heartbeat": self.heartbeat, "command_word": word}
 
     async def tick(self) -> dict[str, Any]:
-        """One control period; returns the record written to the historian (flat dict)."""
+        """One control period, stage by stage; returns the historian row (``TickRecord.row()``)."""
         t_start = self.clock.now()
         wall_start = time.time()
         deadline = self._deadline if self._deadline is not None else t_start
         budget = self.cfg.loop.tick_budget * self.wall_period_s
-        alarms: dict[str, str] = {}
-        inputs: dict[str, float] | None = None
-        link_reason: str | None = None
-        resynced = False
-        foreign: str | None = None  # another client wrote the command registers (read-back check)
         self._last_ref = math.nan
 
-        # -- 1 read (with at most one bounded connect attempt: strategy A) --------------------------------
+        reading = await self._read(budget)
+        seen = self._assess(reading)
+        decision, decided = self._decide(reading, seen)
+        out, failed = self._control(decision, seen.meas)
+        cmd, limited = self._last_line(out, seen.meas)
+        # the alarms so far, in stage order; then what the fallback state itself says about them
+        alarms = {**reading.alarms, **seen.alarms, **decided, **failed}
+        alarms.update(self.fb.state_alarms(alarms))
+        if self.cmd is None and reading.link_down is None:
+            alarms.setdefault("waiting", "waiting for the PLC's holding registers")
+        reset = self._reset_edge(seen.tripped, reading.inputs is not None)
+        written, write_alarms = await self._write(cmd, reset, reading, budget, t_start)
+        alarms.update(write_alarms)
+        if out is not None and self.cmd is not None:
+            self.controller.track(*self.cmd)  # what the PLC really holds now (anti-windup)
+        return self._publish(
+            alarms, reading, seen, out, cmd, limited, written, t_start=t_start, wall_start=wall_start,
+            deadline=deadline,
+        )  # fmt: skip
+
+    # -- 1 read ------------------------------------------------------------------------------------------
+    async def _read(self, budget: float) -> Reading:
+        """At most one bounded connect attempt (strategy A), FC4 of the inputs, then FC3 of the holding
+        block: adopted after a (re)connect, else compared with what this daemon wrote (second master)."""
+        inputs: dict[str, float] | None = None
+        link_down: str | None = None
+        resynced = False
+        foreign: str | None = None
         try:
             async with asyncio.timeout(budget):
                 if not self.port.connected:
@@ -487,225 +381,256 @@ class ControlLoop:
                     self._ever_connected = True
                 inputs = await self.port.read_inputs()
                 if self._need_resync:
-                    hr = await self.port.read_holding()
-                    self._adopt_holding(hr)
+                    self._adopt_holding(await self.port.read_holding())
                     resynced = True
                 elif self.cfg.fallback.readback_check and self._expect_hr is not None:
-                    # second master: what the PLC holds must be what this daemon wrote last tick
                     foreign = self._foreign_write(await self.port.read_holding(), inputs)
         except PortError as exc:
-            link_reason = exc.reason
+            link_down = exc.reason
         except TimeoutError:
-            link_reason = f"PLC I/O exceeded the tick budget of {budget:g} s"
+            link_down = f"PLC I/O exceeded the tick budget of {budget:g} s"
             self.port.close()
-        if link_reason is not None:
-            self._expect_hr = None
-            if self._link_was_up:
-                self.link_losses += 1
-                self.log.warning("link lost", tick=self.k, reason=link_reason)
-            self._link_was_up = False
-            self._need_resync = True
-            alarms["link_down"] = link_reason
+        if link_down is not None:
+            self._link_lost(link_down)
             inputs = None
         else:
             self._link_was_up = True
+        return Reading(inputs, link_down, resynced, foreign)
 
-        # -- 2 quality -----------------------------------------------------------------------------------
-        reasons: dict[str, str | None] = {"fuel": "no data (link down)", "air": "no data (link down)"}
-        status = 0
-        meas: Measurements | None = None
-        if inputs is not None:
-            self.last_inputs = inputs
-            reasons = self.quality.assess(
-                inputs, self.cmd, self.period_s, safe=self.state == "safe", controlling=self.state == "normal"
-            )
-            status = int(inputs.get("plc_status", 0))
-            for ch in CHANNELS:
-                if reasons[ch]:
-                    alarms[f"{ch}_bad"] = str(reasons[ch])
-            alarms.update(self.quality.advisories())  # model error: advisory, never a BAD input
-            if status & STATUS_WATCHDOG_TRIPPED:
-                alarms["plc_watchdog_tripped"] = "PLC watchdog tripped: outputs forced safe by the PLC"
-            if status & STATUS_LOCAL_MANUAL:
-                alarms["plc_local"] = "PLC in local/manual: remote writes ignored"
-            if status & STATUS_FUEL_DRIVE_FAULT:
-                alarms["fuel_drive_fault"] = "PLC reports a fuel drive fault"
-            if status & STATUS_AIR_SERVO_FAULT:
-                alarms["air_servo_fault"] = "PLC reports an air servo fault"
-            lag = (self.heartbeat - int(inputs.get("heartbeat_echo", 0))) & 0xFFFF
-            if (
-                self.k > 0
-                and not resynced
-                and self.state != "start"
-                and foreign is None
-                and lag > self.cfg.quality.echo_lag_ticks
-            ):
-                alarms["heartbeat_lag"] = f"PLC echoes heartbeat {lag} behind: it is not accepting writes"
-            for ch, key in (("fuel", "fuel_flow"), ("air", "air_flow")):
-                if not reasons[ch]:
-                    self._last_good[ch] = float(inputs[key])
-            if not reasons["fuel"] and not reasons["air"]:
-                meas = Measurements(fuel_lpm=inputs["fuel_flow"], air_kg_s=inputs["air_flow"])
-            if status & STATUS_LOCAL_MANUAL:
-                self._need_resync = True  # re-read what the PLC has when it hands back control
+    def _link_lost(self, reason: str) -> None:
+        """The one place a lost link is booked (read or write): count and log it once per loss, forget
+        what was written, re-read the holding registers after the reconnect."""
+        self._expect_hr = None
+        self._need_resync = True
+        if self._link_was_up:
+            self.link_losses += 1
+            self.log.warning("link lost", tick=self.k, reason=reason)
+        self._link_was_up = False
 
-        # -- 3 fallback / 5 control ------------------------------------------------------------------------
-        out: ControlOutput | None = None
-        limited: list[str] = []
-        tripped = bool(status & STATUS_WATCHDOG_TRIPPED)
-        local = bool(status & STATUS_LOCAL_MANUAL)
-        fb = self.cfg.fallback
-        cmd: tuple[float, float] | None = None
+    # -- 2 assess ----------------------------------------------------------------------------------------
+    def _assess(self, reading: Reading) -> Assessment:
+        """Input quality per flowmeter, the model residual advisories, the PLC status bits and the
+        heartbeat echo lag. The measurements are only given to the controller when both are GOOD."""
+        inputs = reading.inputs
+        if inputs is None:
+            return Assessment({"fuel": "no data (link down)", "air": "no data (link down)"})
+        self.last_inputs = inputs
+        reasons = self.quality.assess(
+            inputs, self.cmd, self.period_s, safe=self.state == "safe", controlling=self.state == "normal"
+        )
+        status = int(inputs.get("plc_status", 0))
+        alarms: Alarms = {f"{ch}_bad": str(reasons[ch]) for ch in CHANNELS if reasons[ch]}
+        alarms.update(self.quality.advisories())  # model error: advisory, never a BAD input
+        if status & STATUS_WATCHDOG_TRIPPED:
+            alarms["plc_watchdog_tripped"] = "PLC watchdog tripped: outputs forced safe by the PLC"
+        if status & STATUS_LOCAL_MANUAL:
+            alarms["plc_local"] = "PLC in local/manual: remote writes ignored"
+        if status & STATUS_FUEL_DRIVE_FAULT:
+            alarms["fuel_drive_fault"] = "PLC reports a fuel drive fault"
+        if status & STATUS_AIR_SERVO_FAULT:
+            alarms["air_servo_fault"] = "PLC reports an air servo fault"
+        lag = (self.heartbeat - int(inputs.get("heartbeat_echo", 0))) & 0xFFFF
+        if (
+            self.k > 0
+            and not reading.resynced
+            and self.state != "start"
+            and reading.foreign is None
+            and lag > self.cfg.quality.echo_lag_ticks
+        ):
+            alarms["heartbeat_lag"] = f"PLC echoes heartbeat {lag} behind: it is not accepting writes"
+        for ch, key in (("fuel", "fuel_flow"), ("air", "air_flow")):
+            if not reasons[ch]:
+                self._last_good[ch] = float(inputs[key])
+        meas = None
+        if not reasons["fuel"] and not reasons["air"]:
+            meas = Measurements(fuel_lpm=inputs["fuel_flow"], air_kg_s=inputs["air_flow"])
+        if status & STATUS_LOCAL_MANUAL:
+            self._need_resync = True  # re-read what the PLC has when it hands back control
+        return Assessment(reasons, status, meas, alarms)
+
+    # -- 3 decide ----------------------------------------------------------------------------------------
+    def _decide(self, reading: Reading, seen: Assessment) -> tuple[Decision, Alarms]:
+        """The tick as a Verdict for the fallback state machine; applies its Decision (log, bumpless
+        re-initialisation, the re-admission ramp). Returns the decision and the alarms of this stage."""
+        alarms: Alarms = {}
         # a refused FC16 (Modbus exception) is an alarm for that tick; the controller is told what the PLC
-        # really holds (track, below). 7b: while the PLC refuses our writes the controller would step
-        # against commands that were never applied: the refusal is a reason to hold (not stepped), and it
-        # counts toward the safe state like any other bad tick.
-        if self._refused is not None and link_reason is None:
+        # really holds (track). 7b: while the PLC refuses our writes the controller would step against
+        # commands that were never applied: the refusal is a reason to hold (not stepped), and it counts
+        # toward the safe state like any other bad tick.
+        if self._refused is not None and reading.link_down is None:
             alarms["write_refused"] = self._refused
-        if foreign is not None:
-            alarms["foreign_writer"] = foreign
+        if reading.foreign is not None:
+            alarms["foreign_writer"] = reading.foreign
         if self._plc_fuel_cut is not None:
             alarms["plc_fuel_cut"] = self._plc_fuel_cut
+        found = {**reading.alarms, **seen.alarms, **alarms}
         verdict = Verdict(
             known=self.cmd is not None,  # the actuators are known: we may write
-            link_up=link_reason is None,
-            inputs_good=meas is not None,
-            plc_tripped=tripped,
-            plc_local=local,
+            link_up=reading.link_down is None,
+            inputs_good=seen.meas is not None,
+            plc_tripped=seen.tripped,
+            plc_local=seen.local,
             write_refused=self._refused is not None,
-            foreign_writer=foreign is not None,
+            foreign_writer=reading.foreign is not None,
             plc_fuel_cut=self._plc_fuel_cut is not None,
-            reason=self._first_reason(alarms) if alarms else "",
+            reason=first_reason(found) if found else "",
         )
         self._plc_fuel_cut = None
         decision = self.fb.step(verdict, self.k * self.period_s)
-        self._on_decision(decision, meas)
+        self._on_decision(decision, seen.meas)
         if self.fb.foreign_latched:
             alarms.setdefault("foreign_writer", "another Modbus client wrote the PLC's command registers")
-        if decision.outputs == "control" and meas is not None:
-            try:
-                out = self._step(meas)
-                cmd, limited = self._limit(out, meas)
-            except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
-                alarms["controller_error"] = f"controller failed: {exc}"
-                self.log.error("controller error", tick=self.k, error=repr(exc))
-                self._on_decision(self.fb.controller_failed("controller error"), meas)
-                out = None
-                cmd = None
-        if cmd is None and self.cmd is not None:
-            if self.state in ("safe", "lockout"):
-                cmd = (fb.safe_fuel_cmd_v, fb.safe_air_cmd_v)
-            else:
-                cmd = self._hold_commands(limited)
-        if self.state == "lockout":
-            alarms.setdefault(
-                "lockout", "fuel cut until `shsts-rt set resume`: " + (self.fb.resume_refusal() or "ready")
-            )
-        if self.state == "hold":
-            alarms.setdefault("fallback_hold", "outputs held: " + self._first_reason(alarms))
-        elif self.state == "safe":
-            alarms.setdefault("fallback_safe", "safe state commanded: " + self._first_reason(alarms))
-        if self.cmd is None and link_reason is None:
-            alarms.setdefault("waiting", "waiting for the PLC's holding registers")
+        return decision, alarms
 
-        # PLC watchdog reset: one rising edge, only on request (or automatically if configured)
+    # -- 4 control ---------------------------------------------------------------------------------------
+    def _control(self, decision: Decision, meas: Measurements | None) -> tuple[ControlOutput | None, Alarms]:
+        """``controller.step`` when the decision is to control; a controller that raises (or gives a
+        non-finite command) puts the fallback in hold. Returns the output (or None) and this stage's
+        alarms."""
+        if decision.outputs != "control" or meas is None:
+            return None, {}
+        try:
+            out = self._step(meas)
+        except Exception as exc:  # a controller fault must not kill the loop: hold, then safe
+            self.log.error("controller error", tick=self.k, error=repr(exc))
+            self._on_decision(self.fb.controller_failed("controller error"), meas)
+            return None, {"controller_error": f"controller failed: {exc}"}
+        learnt = out.components.get("env.fuel_gain")
+        if learnt is not None and math.isfinite(learnt) and learnt > 0:
+            self.fuel_gain_learnt = float(learnt)  # for the hold's cap (kept through the hold)
+        return out, {}
+
+    # -- 5 last line -------------------------------------------------------------------------------------
+    def _last_line(
+        self, out: ControlOutput | None, meas: Measurements | None
+    ) -> tuple[tuple[float, float] | None, list[str]]:
+        """The commands to write and the last line's tags (daemon/lastline.py): the controller's output
+        limited, else the hold or safe commands; None while the actuators are not known."""
+        if self.cmd is None:
+            return None, []
+        cfg = LastLineConfig.of(self.cfg, self.regmap, self.density)
+        if out is not None:
+            return last_line(out, self.cmd, cfg, meas=meas)
+        return last_line(
+            SAFE if self.state in ("safe", "lockout") else HOLD,
+            self.cmd,
+            cfg,
+            last_good_air_kg_s=self._last_good.get("air"),
+            fuel_gain_learnt=self.fuel_gain_learnt,
+        )
+
+    # -- 6 write -----------------------------------------------------------------------------------------
+    def _reset_edge(self, tripped: bool, have_inputs: bool) -> bool:
+        """The PLC watchdog reset bit of this write: one rising edge, only on request (or automatically
+        if configured) and only while tripped; a request made while not tripped is dropped."""
         reset = False
-        if tripped and (self._reset_pending or (fb.auto_reset_plc_watchdog and inputs is not None)):
+        auto = self.cfg.fallback.auto_reset_plc_watchdog and have_inputs
+        if tripped and (self.ops.reset_pending or auto):
             reset = True
-            self._reset_pending = False
+            self.ops.reset_pending = False
         elif not tripped:
-            self._reset_pending = False
+            self.ops.reset_pending = False
+        return reset
 
-        # -- 7 write ----------------------------------------------------------------------------------------
-        written = False
-        if cmd is not None and link_reason is None:
-            prev_hb = self.heartbeat
-            self.heartbeat = (self.heartbeat + 1) & 0xFFFF  # only once a valid command is computed
-            try:
-                remaining = max(budget - (self.clock.now() - t_start), self.cfg.plc.timeout_s)
-                async with asyncio.timeout(remaining + 0.05):
-                    await self.port.write_holding(self._image(cmd[0], cmd[1], reset))
-                written = True
-                self.cmd = cmd
-                self._refused = None
-                self._expect_hr = self._image(cmd[0], cmd[1], reset)
-            except PlcRefused as exc:
-                self.write_failures += 1
-                self._expect_hr = None
-                alarms["write_refused"] = exc.reason
-                self._refused = exc.reason
-                self.heartbeat = prev_hb
-            except (PortError, TimeoutError) as exc:
-                self.write_failures += 1
-                reason = getattr(exc, "reason", None) or f"write exceeded the tick budget of {budget:g} s"
-                alarms["link_down"] = reason
-                self.heartbeat = prev_hb
-                self._need_resync = True
-                self._expect_hr = None
-                if self._link_was_up:
-                    self.link_losses += 1
-                    self.log.warning("link lost", tick=self.k, reason=reason)
-                self._link_was_up = False
-                self.port.close()
+    async def _write(
+        self, cmd: tuple[float, float] | None, reset: bool, reading: Reading, budget: float, t_start: float
+    ) -> tuple[bool, Alarms]:
+        """One FC16 of fuel_cmd, air_cmd, heartbeat (+1, only now that a valid command exists) and the
+        command word, within what is left of the tick budget. Returns (written, this stage's alarms)."""
+        if cmd is None or reading.link_down is not None:
+            return False, {}
+        prev_hb = self.heartbeat
+        self.heartbeat = (self.heartbeat + 1) & 0xFFFF
+        try:
+            remaining = max(budget - (self.clock.now() - t_start), self.cfg.plc.timeout_s)
+            async with asyncio.timeout(remaining + 0.05):
+                await self.port.write_holding(self._image(cmd[0], cmd[1], reset))
+        except PlcRefused as exc:
+            self.write_failures += 1
+            self._expect_hr = None
+            self._refused = exc.reason
+            self.heartbeat = prev_hb
+            return False, {"write_refused": exc.reason}
+        except (PortError, TimeoutError) as exc:
+            self.write_failures += 1
+            reason = getattr(exc, "reason", None) or f"write exceeded the tick budget of {budget:g} s"
+            self.heartbeat = prev_hb
+            self._link_lost(reason)
+            self.port.close()
+            return False, {"link_down": reason}
+        self.cmd = cmd
+        self._refused = None
+        self._expect_hr = self._image(cmd[0], cmd[1], reset)
+        return True, {}
 
-        if out is not None and self.cmd is not None:
-            self.controller.track(*self.cmd)  # what the PLC really holds now (anti-windup)
-
-        # -- 8 record ------------------------------------------------------------------------------------
+    # -- 7 publish ---------------------------------------------------------------------------------------
+    def _publish(
+        self,
+        alarms: Alarms,
+        reading: Reading,
+        seen: Assessment,
+        out: ControlOutput | None,
+        cmd: tuple[float, float] | None,
+        limited: list[str],
+        written: bool,
+        *,
+        t_start: float,
+        wall_start: float,
+        deadline: float,
+    ) -> dict[str, Any]:
+        """Alarm edges (logged once), the tick's record to the historian and ``on_tick``, then
+        ``WATCHDOG=1``: the tick completed its whole sequence."""
         hist_fault = getattr(self.historian, "fault", None)
         if hist_fault:  # one alarm while the historian cannot write (it queues and retries by itself)
             alarms["historian"] = hist_fault
         self._update_alarms(alarms)
         t_end = self.clock.now()
-        rec: dict[str, Any] = {
-            "time": wall_start,
-            "t": t_start,
-            "k": self.k,
-            "state": self.state,
-            "mode_fuel": self.modes["fuel"],
-            "mode_air": self.modes["air"],
-            "sp_fuel_lpm": self.sp.fuel_lpm,
-            "sp_air_kg_s": self.sp.air_kg_s,
-            "sp_afr": self.sp.afr,
-            "fuel_lpm": math.nan if inputs is None else inputs["fuel_flow"],
-            "air_kg_s": math.nan if inputs is None else inputs["air_flow"],
-            "q_fuel": "BAD" if reasons["fuel"] else "GOOD",
-            "q_air": "BAD" if reasons["air"] else "GOOD",
-            "plc_status": status,
-            "plc_cycle": math.nan if inputs is None else inputs.get("plc_cycle", math.nan),
-            "heartbeat_echo": math.nan if inputs is None else inputs.get("heartbeat_echo", math.nan),
-            "heartbeat": self.heartbeat,
-            "link": link_reason is None,
-            "written": written,
-            "fuel_cmd_v": math.nan if cmd is None else cmd[0],
-            "air_cmd_v": math.nan if cmd is None else cmd[1],
-            "ctrl_fuel_cmd_v": math.nan if out is None else out.fuel_cmd_v,
-            "ctrl_air_cmd_v": math.nan if out is None else out.air_cmd_v,
-            "limited": ",".join(limited + list(out.limited if out else ())),
-            "alarms": ",".join(sorted(self._alarms)),
-            "lateness_s": t_start - deadline,
-            "duration_s": t_end - t_start,
-            "overruns": self.overruns,
-            "skipped": self.skipped,
-            "reconnects": self.reconnects,
-        }
-        rec.update(self.quality.residuals())
-        if out is not None:
-            for key, v in out.components.items():
-                rec[f"c_{key}"] = v
-            learnt = out.components.get("env.fuel_gain")
-            if learnt is not None and math.isfinite(learnt) and learnt > 0:
-                self._fuel_gain_learnt = float(learnt)  # for the hold's cap (kept through the hold)
-        # fallback counters and the fuel reference (appended: the columns before are unchanged)
-        rec["trips"] = self.fb.trips
-        rec["lockouts"] = self.fb.lockouts
-        rec["resumes"] = self.fb.resumes
-        rec["auto_recoveries"] = self.fb.auto_recoveries
-        rec["fuel_ref_lpm"] = self._last_ref
-        if rec["lateness_s"] > self.cfg.loop.overrun_fraction * self.wall_period_s:
+        lateness = t_start - deadline
+        if lateness > self.cfg.loop.overrun_fraction * self.wall_period_s:
             self.overruns += 1
-            rec["overruns"] = self.overruns
+        inputs = reading.inputs
+        tick = TickRecord(
+            time=wall_start,
+            t=t_start,
+            k=self.k,
+            state=self.state,
+            mode_fuel=self.ops.modes["fuel"],
+            mode_air=self.ops.modes["air"],
+            sp_fuel_lpm=self.ops.sp.fuel_lpm,
+            sp_air_kg_s=self.ops.sp.air_kg_s,
+            sp_afr=self.ops.sp.afr,
+            fuel_lpm=math.nan if inputs is None else inputs["fuel_flow"],
+            air_kg_s=math.nan if inputs is None else inputs["air_flow"],
+            q_fuel="BAD" if seen.reasons["fuel"] else "GOOD",
+            q_air="BAD" if seen.reasons["air"] else "GOOD",
+            plc_status=seen.status,
+            plc_cycle=math.nan if inputs is None else inputs.get("plc_cycle", math.nan),
+            heartbeat_echo=math.nan if inputs is None else inputs.get("heartbeat_echo", math.nan),
+            heartbeat=self.heartbeat,
+            link=reading.link_down is None,
+            written=written,
+            fuel_cmd_v=math.nan if cmd is None else cmd[0],
+            air_cmd_v=math.nan if cmd is None else cmd[1],
+            ctrl_fuel_cmd_v=math.nan if out is None else out.fuel_cmd_v,
+            ctrl_air_cmd_v=math.nan if out is None else out.air_cmd_v,
+            limited=",".join(limited + list(out.limited if out else ())),
+            alarms=",".join(sorted(self._alarms)),
+            lateness_s=lateness,
+            duration_s=t_end - t_start,
+            overruns=self.overruns,
+            skipped=self.skipped,
+            reconnects=self.reconnects,
+            trips=self.fb.trips,
+            lockouts=self.fb.lockouts,
+            resumes=self.fb.resumes,
+            auto_recoveries=self.fb.auto_recoveries,
+            fuel_ref_lpm=self._last_ref,
+            residuals=self.quality.residuals(),
+            components={} if out is None else dict(out.components),
+        )
+        rec = tick.row()
         self.k += 1
+        self.last_tick = tick
         self.last_record = rec
         if self.historian is not None:
             try:
@@ -755,8 +680,8 @@ class ControlLoop:
         if self.k == 0 or ((hb - self.heartbeat) & 0xFFFF) < 0x8000:
             self.heartbeat = hb  # continue after the larger one so the next write always moves it
         for ch in CHANNELS:
-            if self.modes[ch] == "manual" and ch not in self.manual_v:
-                self.manual_v[ch] = self.cmd[CHANNELS.index(ch)]
+            if self.ops.modes[ch] == "manual" and ch not in self.ops.manual_v:
+                self.ops.manual_v[ch] = self.cmd[CHANNELS.index(ch)]
         self._need_resync = False
         self.quality.reset_reference()
 
@@ -815,10 +740,10 @@ class ControlLoop:
         if d.changed and d.state == "normal" and meas is not None:
             if d.ramp:
                 self._ramp_ref = max(0.0, meas.fuel_lpm)
-                if self.modes["fuel"] == "manual" and self.cmd is not None:
+                if self.ops.modes["fuel"] == "manual" and self.cmd is not None:
                     # a manual fuel voltage set before (or during) the lockout is not re-applied as a
                     # step: manual restarts from what the pump has (0 V); the operator raises it again
-                    self.manual_v["fuel"] = self.cmd[0]
+                    self.ops.manual_v["fuel"] = self.cmd[0]
                     self.log.warning("manual fuel restarts from the safe command", voltage=self.cmd[0])
             assert self.cmd is not None
             self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
@@ -832,8 +757,6 @@ class ControlLoop:
             if reason is None:
                 self.lockout_path.unlink(missing_ok=True)
             else:
-                from .operator import SetpointStore
-
                 SetpointStore._write_text(self.lockout_path, f"safe state entered: {reason}\n")
         except OSError as exc:
             self.log.error("lockout marker not updated", marker=str(self.lockout_path), error=str(exc))
@@ -843,23 +766,22 @@ class ControlLoop:
         a safe state, when the fuel reference starts at the measured flow and rises at
         ``fallback.resume_ramp_lpm_per_s``, never above what the measured air burns at afr_min."""
         if self._ramp_ref is None:
-            return self.sp
-        air_allows = kg_s_to_lpm(max(0.0, meas.air_kg_s) / self._afr_min, self._density)  # L/min
-        target = min(self.sp.fuel_lpm, air_allows)
+            return self.ops.sp
+        air_allows = kg_s_to_lpm(max(0.0, meas.air_kg_s) / self.afr_min, self.density)  # L/min
+        target = min(self.ops.sp.fuel_lpm, air_allows)
         ref = self._ramp_ref = min(self._ramp_ref, target)  # a later rise of the air never steps it
-        if ref >= self.sp.fuel_lpm - 1e-9:
+        if ref >= self.ops.sp.fuel_lpm - 1e-9:
             self._ramp_ref = None  # the ramp has reached the operator's setpoint: done
-            return self.sp
-        return Setpoints(fuel_lpm=ref, air_kg_s=self.sp.air_kg_s, afr=self.sp.afr)
+            return self.ops.sp
+        return Setpoints(fuel_lpm=ref, air_kg_s=self.ops.sp.air_kg_s, afr=self.ops.sp.afr)
 
     def _step(self, meas: Measurements) -> ControlOutput:
         if self._reinit_pending:
             assert self.cmd is not None
             self.controller.initialise(self._control_sp(meas), meas, self.cmd[0], self.cmd[1])
             self._reinit_pending = False
-        manual = {
-            ch: self.manual_v[ch] for ch in CHANNELS if self.modes[ch] == "manual" and ch in self.manual_v
-        }
+        ops = self.ops
+        manual = {ch: ops.manual_v[ch] for ch in CHANNELS if ops.modes[ch] == "manual" and ch in ops.manual_v}
         if self._ramp_ref is not None:
             self._ramp_ref += self.cfg.fallback.resume_ramp_lpm_per_s * self.period_s
         sp = self._control_sp(meas)
@@ -869,92 +791,6 @@ class ControlLoop:
             raise ValueError(f"non-finite command ({out.fuel_cmd_v!r}, {out.air_cmd_v!r})")
         return out
 
-    def _limit(self, out: ControlOutput, meas: Measurements) -> tuple[tuple[float, float], list[str]]:
-        """Register clamp, per-tick slew limit and the measured-AFR guard; returns (commands, what acted)."""
-        assert self.cmd is not None
-        lim = self.cfg.limits
-        limited: list[str] = []
-        prev_f, prev_a = self.cmd
-        fuel, air = out.fuel_cmd_v, out.air_cmd_v
-        f_lo, f_hi = self.regmap.limits("fuel_cmd")
-        a_lo, a_hi = self.regmap.limits("air_cmd")
-        # slew (manual channels too: an operator typo cannot jump an actuator). Fuel only on increases:
-        # a fuel cut is the safe direction ("fuel leads on decrease") and is never slowed here.
-        if fuel - prev_f > lim.fuel_slew_v_per_tick:
-            fuel = prev_f + lim.fuel_slew_v_per_tick
-            limited.append("fuel_slew")
-        if abs(air - prev_a) > lim.air_slew_v_per_tick:
-            air = prev_a + math.copysign(lim.air_slew_v_per_tick, air - prev_a)
-            limited.append("air_slew")
-        # measured-AFR guard: while the measured mixture is rich, fuel may not rise and air may not fall
-        fuel_kg_s = lpm_to_kg_s(meas.fuel_lpm, self._density)
-        if (
-            fuel_kg_s > lim.guard_min_fuel_kg_s
-            and afr_of(meas.fuel_lpm, meas.air_kg_s, self._density) < lim.afr_guard
-        ):
-            if fuel > prev_f:
-                fuel = prev_f
-                limited.append("rich_guard_fuel")
-            if air < prev_a:
-                air = prev_a
-                limited.append("rich_guard_air")
-        # register range (the PLC would reject the whole FC16, heartbeat included)
-        if not f_lo <= fuel <= f_hi:
-            fuel = min(max(fuel, f_lo), f_hi)
-            limited.append("fuel_range")
-        if not a_lo <= air <= a_hi:
-            air = min(max(air, a_lo), a_hi)
-            limited.append("air_range")
-        return (fuel, air), limited
-
-    def _hold_commands(self, limited: list[str]) -> tuple[float, float]:
-        """The commands written in ``hold`` (gap 1 of docs/reliability.md).
-
-        Air: 0 V. The servo-valve cylinder integrates its input (eq 11), so a held non-zero *voltage* keeps
-        the valve opening or closing; 0 V is what holds the valve *position* (the PLC's own fallback).
-        Fuel: the last command, but never above what the last GOOD measured air can burn at the envelope's
-        afr_min, with the fuel flow of the held command estimated with the highest static gain the
-        envelope allows for (``control.fuel.model.gain`` x ``control.envelope.fuel_gain_factors[1]``),
-        i.e. cap = (air / afr_min) / gain_hi in flow terms. Clamped to the register range and never below
-        the safe fuel command."""
-        assert self.cmd is not None
-        fuel, _ = self.cmd
-        air = 0.0
-        env = getattr(self.cfg.control, "envelope", None)
-        air_good = self._last_good.get("air")
-        if env is not None and air_good is not None:
-            # the fuel flow the held command gives (static gain, its upper bound); not the fuel reading,
-            # which is often the suspect input in a hold
-            # the pump gain the controller has learnt from the record (a bumpless start already knows it
-            # from the running rig; the head-room between afr_min and the target covers its error), else
-            # the envelope's prior upper bound
-            g_hi = self.cfg.control.fuel.model.gain * env.fuel_gain_factors[1]
-            if self._fuel_gain_learnt is not None:
-                g_hi = self._fuel_gain_learnt
-            cap = fuel_limit_lpm(env, air_good) / g_hi
-            if fuel > cap:
-                fuel = max(cap, self.cfg.fallback.safe_fuel_cmd_v)
-                limited.append("hold_fuel_rich")
-        f_lo, f_hi = self.regmap.limits("fuel_cmd")
-        a_lo, a_hi = self.regmap.limits("air_cmd")
-        return min(max(fuel, f_lo), f_hi), min(max(air, a_lo), a_hi)
-
-    @staticmethod
-    def _first_reason(alarms: dict[str, str]) -> str:
-        for key in (
-            "foreign_writer",
-            "plc_fuel_cut",
-            "link_down",
-            "plc_watchdog_tripped",
-            "plc_local",
-            "fuel_bad",
-            "air_bad",
-            "controller_error",
-        ):
-            if key in alarms:
-                return alarms[key]
-        return next(iter(alarms.values()), "unknown")
-
     def _update_alarms(self, alarms: dict[str, str]) -> None:
         """Alarms as state transitions: log raised / cleared once, with the reason."""
         for key in alarms.keys() - self._alarms.keys():
@@ -962,12 +798,3 @@ class ControlLoop:
         for key in self._alarms.keys() - alarms.keys():
             self.log.info("alarm cleared", alarm=key, tick=self.k)
         self._alarms = dict(alarms)
-
-
-def _exceeds(value: float, limit: float) -> bool:
-    """value > limit, tolerating float rounding (5.2308 - 3.2308 = 2.0000000000000004 is at a 2.0 limit)."""
-    return value > limit + 1e-9 * max(1.0, abs(limit))
-
-
-def _sp_dict(sp: Setpoints) -> dict[str, float]:
-    return {"fuel_lpm": sp.fuel_lpm, "air_kg_s": sp.air_kg_s, "afr": sp.afr}

@@ -28,6 +28,9 @@ import os
 import secrets
 import socket
 import sys
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,9 +38,18 @@ import yaml
 
 from .. import configutil
 from ..configutil import ConfigError, Problem
+from ..control.api import Setpoints
 from ..identify import daemon_side as _identify
 from ..units import kg_s_to_lpm
-from .config import SETPOINTS_NAME, SOCKET_NAME, SetpointsFile, afr_of, resolve_state_dir
+from .config import (
+    SETPOINTS_NAME,
+    SOCKET_NAME,
+    SetpointsFile,
+    afr_of,
+    envelope,
+    resolve_state_dir,
+    validate_setpoints,
+)
 
 if TYPE_CHECKING:
     from .loop import ControlLoop
@@ -166,6 +178,278 @@ def _not_text(raw: bytes) -> str | None:
     if nul >= 0:
         return f"is binary data (a NUL byte at offset {nul}): not a setpoints file"
     return None
+
+
+# ==================================================================== commands (inside the daemon)
+CHANNELS = ("fuel", "air")
+
+
+@dataclass
+class Reply:
+    """Answer to an operator request: accepted or refused, with one sentence."""
+
+    ok: bool
+    message: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"ok": self.ok, "message": self.message}
+
+
+class OperatorCommands:
+    """The operator's side of the control loop: setpoints, modes and manual voltages, the reset and
+    resume requests, ``status``. Owned by the :class:`~shsts_rt.daemon.loop.ControlLoop` (``loop.ops``);
+    the tick reads ``sp``, ``modes``, ``manual_v`` and ``reset_pending`` and never calls back here.
+
+    It runs on the loop's event loop (the operator server and SIGHUP call it between ticks), so a
+    request and a tick never race. Every method answers with a :class:`Reply` of one sentence; a refused
+    change leaves setpoints, modes and the setpoints file untouched."""
+
+    def __init__(
+        self,
+        loop: ControlLoop,
+        setpoints: SetpointsFile | None = None,
+        persist: Callable[[SetpointsFile], None] | None = None,
+    ) -> None:
+        self.loop = loop
+        self.persist = persist
+        sp = setpoints or SetpointsFile(fuel_lpm=0.0, air_kg_s=0.0)
+        self.sp = Setpoints(fuel_lpm=sp.fuel_lpm, air_kg_s=sp.air_kg_s, afr=sp.afr)
+        self.modes: dict[str, str] = {"fuel": sp.fuel_mode, "air": sp.air_mode}
+        self.manual_v: dict[str, float] = {}
+        self.reset_pending = False  # a PLC watchdog reset edge is to be sent with the next write
+        self._sp_changes: deque[tuple[float, float, float]] = deque()  # (loop time, |d fuel|, |d air|)
+
+    def setpoints_file(self) -> SetpointsFile:
+        return SetpointsFile(
+            fuel_lpm=self.sp.fuel_lpm,
+            air_kg_s=self.sp.air_kg_s,
+            afr=self.sp.afr,
+            fuel_mode=self.modes["fuel"],  # type: ignore[arg-type]
+            air_mode=self.modes["air"],  # type: ignore[arg-type]
+        )
+
+    def set_setpoints(
+        self,
+        fuel_lpm: float | None = None,
+        air_kg_s: float | None = None,
+        afr: float | None = None,
+        *,
+        check_steps: bool = True,
+        source: str = "operator",
+    ) -> Reply:
+        """Validate (bounds, AFR limits, step limits) and apply at the next tick; persist if accepted.
+
+        Refused changes leave setpoints, modes and the file untouched."""
+        loop = self.loop
+        new = Setpoints(
+            fuel_lpm=self.sp.fuel_lpm if fuel_lpm is None else float(fuel_lpm),
+            air_kg_s=self.sp.air_kg_s if air_kg_s is None else float(air_kg_s),
+            afr=self.sp.afr if afr is None else float(afr),
+        )
+        problems = validate_setpoints(loop.cfg, new.fuel_lpm, new.air_kg_s, new.afr)
+        op = loop.cfg.operator
+        now = loop.k * loop.period_s  # loop time: what the plant sees, also in fast lockstep runs
+        d_fuel = new.fuel_lpm - self.sp.fuel_lpm
+        d_air = new.air_kg_s - self.sp.air_kg_s
+        if check_steps and not problems:
+            while self._sp_changes and now - self._sp_changes[0][0] >= 60.0:
+                self._sp_changes.popleft()
+            moved_fuel = sum(f for _, f, _ in self._sp_changes)
+            moved_air = sum(a for _, _, a in self._sp_changes)
+            if _exceeds(abs(d_fuel), op.max_fuel_step_lpm):
+                problems.append(
+                    f"fuel step {d_fuel:+g} L/min exceeds the allowed "
+                    f"{op.max_fuel_step_lpm:g} L/min per change"
+                )
+            elif _exceeds(moved_fuel + abs(d_fuel), op.max_fuel_rate_lpm_per_min):
+                problems.append(
+                    f"fuel step {d_fuel:+g} L/min after {moved_fuel:g} L/min of changes in the last 60 s "
+                    f"exceeds the allowed {op.max_fuel_rate_lpm_per_min:g} L/min per minute"
+                )
+            if _exceeds(abs(d_air), op.max_air_step_kg_s):
+                problems.append(
+                    f"air step {d_air:+g} kg/s exceeds the allowed {op.max_air_step_kg_s:g} kg/s per change"
+                )
+            elif _exceeds(moved_air + abs(d_air), op.max_air_rate_kg_s_per_min):
+                problems.append(
+                    f"air step {d_air:+g} kg/s after {moved_air:g} kg/s of changes in the last 60 s "
+                    f"exceeds the allowed {op.max_air_rate_kg_s_per_min:g} kg/s per minute"
+                )
+        if problems:
+            msg = "refused: " + "; ".join(problems)
+            loop.log.warning("setpoint refused", source=source, reason=msg, requested=sp_dict(new))
+            return Reply(False, msg)
+        old = self.sp
+        self.sp = new
+        if not self._persist(old_sp=old):
+            return Reply(False, "refused: the setpoints could not be saved, nothing changed")
+        if check_steps and (d_fuel or d_air):
+            self._sp_changes.append((now, abs(d_fuel), abs(d_air)))
+        msg = f"accepted: fuel {new.fuel_lpm:g} L/min, air {new.air_kg_s:g} kg/s, AFR target {new.afr:g}"
+        loop.log.info("setpoint accepted", source=source, old=sp_dict(old), new=sp_dict(new))
+        return Reply(True, msg)
+
+    def set_mode(self, channel: str, mode: str, voltage: float | None = None) -> Reply:
+        """Manual mode per channel (operator sets the voltage) or back to auto (bumpless both ways)."""
+        loop = self.loop
+        if channel not in CHANNELS:
+            return Reply(False, f"refused: unknown channel {channel!r} (fuel or air)")
+        if mode not in ("auto", "manual"):
+            return Reply(False, f"refused: unknown mode {mode!r} (auto or manual)")
+        name = f"{channel}_cmd"
+        lo, hi = loop.regmap.limits(name)
+        current = None if loop.cmd is None else loop.cmd[CHANNELS.index(channel)]
+        if mode == "manual":
+            v = current if voltage is None else float(voltage)
+            if v is None:
+                return Reply(False, "refused: the actuator voltage is not known yet (no PLC link)")
+            if not math.isfinite(v) or not lo <= v <= hi:
+                return Reply(False, f"refused: {channel} voltage {v!r} outside {lo:g} .. {hi:g} V")
+            step = loop.cfg.operator.max_manual_step_v
+            if current is not None and abs(v - current) > step:
+                return Reply(
+                    False,
+                    f"refused: {channel} voltage step {v - current:+.3g} V from the present {current:.3g} V "
+                    f"exceeds the allowed {step:g} V per change",
+                )
+            if channel == "fuel":
+                rich = self._manual_fuel_rich(v)
+                if rich:
+                    return Reply(False, f"refused: {rich}")
+            old_mode, old_v = self.modes[channel], self.manual_v.get(channel)
+            self.modes[channel] = "manual"
+            self.manual_v[channel] = v
+            if not self._persist():
+                self.modes[channel] = old_mode
+                if old_v is None:
+                    self.manual_v.pop(channel, None)
+                else:
+                    self.manual_v[channel] = old_v
+                return Reply(False, "refused: the mode could not be saved, nothing changed")
+            loop.log.info("mode changed", channel=channel, mode="manual", voltage=v)
+            return Reply(True, f"accepted: {channel} in manual at {v:.3g} V")
+        if voltage is not None:
+            return Reply(False, "refused: --voltage applies to manual mode only")
+        old_mode = self.modes[channel]
+        self.modes[channel] = "auto"
+        if not self._persist():
+            self.modes[channel] = old_mode
+            return Reply(False, "refused: the mode could not be saved, nothing changed")
+        self.manual_v.pop(channel, None)
+        loop.log.info("mode changed", channel=channel, mode="auto")
+        return Reply(True, f"accepted: {channel} back in auto (bumpless)")
+
+    def _manual_fuel_rich(self, fuel_v: float) -> str | None:
+        """A manual fuel voltage whose steady-state flow with the measured air would be richer than
+        control.envelope.afr_min: refuse it (never command rich). The flow per volt is the pump gain the
+        controller has learnt from the record when it has one (a pump weaker than the model had every
+        manual voltage refused, even the present one), else control.fuel.model.gain."""
+        loop = self.loop
+        gain = loop.fuel_gain_learnt or getattr(
+            getattr(getattr(loop.cfg.control, "fuel", None), "model", None), "gain", None
+        )
+        air = loop.last_inputs.get("air_flow")
+        if gain is None or air is None or not math.isfinite(air):
+            return None
+        afr_min, density = loop.afr_min, loop.density
+        fuel_lpm = gain * fuel_v
+        ratio = afr_of(fuel_lpm, air, density)
+        if ratio < afr_min:
+            return (
+                f"fuel {fuel_v:.3g} V (~{fuel_lpm:.2f} L/min) with the measured air {air:.3f} kg/s would be "
+                f"a rich mixture (AFR {ratio:.1f} < minimum {afr_min:g})"
+            )
+        return None
+
+    def request_reset(self) -> Reply:
+        """Operator reset of a PLC watchdog trip: one rising edge of command_word bit 1. It clears the
+        PLC's own latch only; fuel comes back after the daemon's safe state only with ``request_resume``."""
+        self.reset_pending = True
+        # the operator's reset also restarts the residual models (re-learnt from the readings): the way
+        # out of a residual alarm that is not a fault any more (see quality.py, relearn)
+        self.loop.quality.restart_models()
+        self.loop.log.info("plc watchdog reset requested")
+        return Reply(True, "accepted: PLC watchdog reset sent with the next tick")
+
+    def request_resume(self) -> Reply:
+        """``shsts-rt set resume``: re-admit fuel after the safe state / lockout. Validated against the
+        last tick (link up, inputs good, PLC not tripped, no foreign writer); executed on the next good
+        tick as a bounded ramp of the fuel reference from the measured flow."""
+        loop = self.loop
+        why = loop.fb.request_resume()
+        if why is not None:
+            loop.log.warning("resume refused", tick=loop.k, state=loop.state, reason=why)
+            return Reply(False, f"refused: {why}")
+        loop.log.warning("resume requested", tick=loop.k, state=loop.state)
+        return Reply(
+            True,
+            f"accepted: fuel re-admitted with the next tick, ramping at "
+            f"{loop.cfg.fallback.resume_ramp_lpm_per_s:g} L/min per s from the measured flow",
+        )
+
+    def _persist(self, old_sp: Setpoints | None = None) -> bool:
+        if self.persist is None:
+            return True
+        try:
+            self.persist(self.setpoints_file())
+        except OSError as exc:
+            self.loop.log.error("setpoints not saved", error=str(exc))
+            if old_sp is not None:
+                self.sp = old_sp
+            return False
+        return True
+
+    def status(self) -> dict[str, Any]:
+        loop = self.loop
+        r = loop.last_record
+        return {
+            "state": loop.state,
+            "k": loop.k,
+            "setpoints": sp_dict(self.sp),
+            "modes": dict(self.modes),
+            "manual_v": dict(self.manual_v),
+            "measurements": {"fuel_lpm": r.get("fuel_lpm"), "air_kg_s": r.get("air_kg_s")},
+            "quality": {"fuel": r.get("q_fuel"), "air": r.get("q_air")},
+            "commands": {"fuel_cmd_v": r.get("fuel_cmd_v"), "air_cmd_v": r.get("air_cmd_v")},
+            "alarms": dict(loop.alarms),
+            "link": r.get("link"),
+            "timing": {
+                "period_s": loop.period_s,
+                "wall_period_s": loop.wall_period_s,
+                "lateness_s": r.get("lateness_s"),
+                "duration_s": r.get("duration_s"),
+                "overruns": loop.overruns,
+                "skipped": loop.skipped,
+                "reconnects": loop.reconnects,
+            },
+            "controller": getattr(loop.controller, "name", type(loop.controller).__name__),
+            "historian": None
+            if loop.historian is None
+            else {
+                "fault": getattr(loop.historian, "fault", None),
+                "pending": getattr(loop.historian, "pending", 0),
+                "dropped": getattr(loop.historian, "dropped", 0),
+                "pruned": getattr(loop.historian, "pruned", 0),
+            },
+            "fallback": {
+                "trips": loop.fb.trips,
+                "lockouts": loop.fb.lockouts,
+                "resumes": loop.fb.resumes,
+                "auto_recoveries": loop.fb.auto_recoveries,
+                "auto_recoveries_left": loop.fb.auto_budget(loop.k * loop.period_s),
+                "resume_refusal": loop.fb.resume_refusal() if loop.state in ("safe", "lockout") else None,
+                "fuel_ref_lpm": loop.fuel_ref_lpm,
+            },
+        }
+
+
+def _exceeds(value: float, limit: float) -> bool:
+    """value > limit, tolerating float rounding (5.2308 - 3.2308 = 2.0000000000000004 is at a 2.0 limit)."""
+    return value > limit + 1e-9 * max(1.0, abs(limit))
+
+
+def sp_dict(sp: Setpoints) -> dict[str, float]:
+    return {"fuel_lpm": sp.fuel_lpm, "air_kg_s": sp.air_kg_s, "afr": sp.afr}
 
 
 # ==================================================================== server (inside the daemon)
@@ -326,13 +610,13 @@ class OperatorServer:
             voltage = req.get("voltage")
             if voltage is not None and not isinstance(voltage, int | float):
                 return {"ok": False, "message": f"refused: voltage {voltage!r} is not a number"}
-            reply = self.loop.set_mode(channel, str(value).lower(), voltage)
+            reply = self.loop.ops.set_mode(channel, str(value).lower(), voltage)
         elif what == "reset":
-            reply = self.loop.request_reset()
+            reply = self.loop.ops.request_reset()
         elif what == "resume":
             if value not in (None, ""):
                 return {"ok": False, "message": f"refused: `set resume` takes no value, got {value!r}"}
-            reply = self.loop.request_resume()
+            reply = self.loop.ops.request_resume()
         else:
             _, density = _density(self.loop)
             try:
@@ -341,11 +625,11 @@ class OperatorServer:
                 log.warning("setpoint refused", reason=str(exc))
                 return {"ok": False, "message": f"refused: {exc}"}
             if what == "fuel":
-                reply = self.loop.set_setpoints(fuel_lpm=v)
+                reply = self.loop.ops.set_setpoints(fuel_lpm=v)
             elif what == "air":
-                reply = self.loop.set_setpoints(air_kg_s=v)
+                reply = self.loop.ops.set_setpoints(air_kg_s=v)
             else:
-                reply = self.loop.set_setpoints(afr=v)
+                reply = self.loop.ops.set_setpoints(afr=v)
         if what in ("fuel", "air", "afr", "mode"):  # not the requests that clear the forcing
             return with_forced_note(reply.as_dict(), operator_view(self.loop))
         return reply.as_dict()
@@ -376,6 +660,8 @@ def install_exception_handler(aloop: asyncio.AbstractEventLoop, log: Any, quiet_
         loop.default_exception_handler(context)
 
     aloop.set_exception_handler(handler)
+
+
 # ==================================================================== what the operator sees
 # the coordinator holds the AFR target only while the setpoint pair is within this of it (control/nsmpc.py)
 COORDINATION_TOLERANCE = 0.10
@@ -408,7 +694,7 @@ def forced_outputs(st: dict[str, Any], auto_recover: bool = True) -> tuple[str, 
 def operator_view(loop: ControlLoop) -> dict[str, Any]:
     """``loop.status()`` plus what the operator needs to read it: measured AFR, the setpoint pair's own
     AFR, whether the AFR target is acted on, and what forces the outputs (``forced``)."""
-    st = dict(loop.status())
+    st = dict(loop.ops.status())
     afr_min, density = _density(loop)
     sp, m = st.get("setpoints") or {}, st.get("measurements") or {}
 
@@ -456,8 +742,6 @@ def with_forced_note(reply: dict[str, Any], st: dict[str, Any]) -> dict[str, Any
 
 
 def _density(loop: ControlLoop) -> tuple[float, float]:
-    from .config import envelope
-
     return envelope(loop.cfg)
 
 
