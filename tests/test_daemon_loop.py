@@ -355,8 +355,8 @@ async def test_last_line_slew_limits_fuel_rises_but_never_slows_a_fuel_cut(tmp_p
         slew = rig.loop.cfg.limits.fuel_slew_v_per_tick
         meas = Measurements(5.23, 1.0)
         rig.loop.cmd = (8.0, 0.0)
-        (fuel, _), limited = rig.loop._limit(ControlOutput(0.5, 0.0), meas)
+        (fuel, _), limited = rig.loop._last_line(ControlOutput(0.5, 0.0), meas)
         assert fuel == 0.5 and "fuel_slew" not in limited  # a 7.5 V cut in one tick
         rig.loop.cmd = (1.0, 0.0)
-        (fuel, _), limited = rig.loop._limit(ControlOutput(9.9, 0.0), meas)
+        (fuel, _), limited = rig.loop._last_line(ControlOutput(9.9, 0.0), meas)
         assert fuel == 1.0 + slew and "fuel_slew" in limited
