@@ -1,4 +1,10 @@
-"""Limits as a separate stage: clamp, slew, and the combustion cross-limiting safety envelope.
+"""The controller's limits: clamp and the combustion cross-limiting safety envelope.
+
+These act inside the controller (tags ``env.*`` in the historian's ``limited`` column). The daemon's own
+last line after the controller (register range, per-tick slew, the measured-AFR guard and the hold
+commands; undotted tags) is :mod:`shsts_rt.daemon.lastline`, which uses :func:`clamp` and
+:func:`fuel_limit_lpm` from here. The controllers' per-channel rate limits are their own
+(``control.<ch>.rate_v_per_s``, tag ``<ch>.rate``).
 
 Cross-limiting (reliability-and-safety.md sec. 4; "air leads on increase, fuel leads on decrease"):
 
@@ -30,11 +36,6 @@ __all__ = ["kg_s_to_lpm", "lpm_to_kg_s"]  # re-exported: the conversions live in
 
 def clamp(u: float, lo: float, hi: float) -> float:
     return lo if u < lo else hi if u > hi else u
-
-
-def slew(u: float, u_prev: float, rate: float, dt: float) -> float:
-    """Limit |u - u_prev| to rate * dt."""
-    return clamp(u, u_prev - rate * dt, u_prev + rate * dt)
 
 
 def cross_limit(
