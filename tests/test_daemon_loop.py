@@ -360,3 +360,53 @@ async def test_last_line_slew_limits_fuel_rises_but_never_slows_a_fuel_cut(tmp_p
         rig.loop.cmd = (1.0, 0.0)
         (fuel, _), limited = rig.loop._last_line(ControlOutput(9.9, 0.0), meas)
         assert fuel == 1.0 + slew and "fuel_slew" in limited
+
+
+async def test_the_tick_record_is_the_historian_row_with_its_columns_in_order(tmp_path):
+    """tick() returns TickRecord.row(): the historian's columns, names and order unchanged (identify and
+    export read them by name, old historian files by position of the first ALTERs)."""
+    async with _rig(tmp_path, settle=(5.2308, 1.0)) as rig:
+        await rig.run(3)
+        rec = rig.records[-1]
+        tick = rig.loop.last_tick
+    head = [
+        "time",
+        "t",
+        "k",
+        "state",
+        "mode_fuel",
+        "mode_air",
+        "sp_fuel_lpm",
+        "sp_air_kg_s",
+        "sp_afr",
+        "fuel_lpm",
+        "air_kg_s",
+        "q_fuel",
+        "q_air",
+        "plc_status",
+        "plc_cycle",
+        "heartbeat_echo",
+        "heartbeat",
+        "link",
+        "written",
+        "fuel_cmd_v",
+        "air_cmd_v",
+        "ctrl_fuel_cmd_v",
+        "ctrl_air_cmd_v",
+        "limited",
+        "alarms",
+        "lateness_s",
+        "duration_s",
+        "overruns",
+        "skipped",
+        "reconnects",
+    ]
+    tail = ["trips", "lockouts", "resumes", "auto_recoveries", "fuel_ref_lpm"]
+    keys = list(rec)
+    assert keys[: len(head)] == head and keys[-len(tail) :] == tail
+    middle = keys[len(head) : -len(tail)]
+    resid = [k for k in middle if k.startswith("resid_")]
+    assert resid and middle[: len(resid)] == resid  # the residual monitor's, then the controller's
+    assert middle[len(resid) :] and all(k.startswith("c_") for k in middle[len(resid) :])
+    assert tick is not None and tick.row() == rec and rec["k"] == tick.k == 2
+    assert (rec["state"], rec["q_fuel"], rec["link"], rec["written"]) == ("normal", "GOOD", True, True)

@@ -2,8 +2,8 @@
 
 The row's keys, their order and their values are the historian columns (daemon/historian.py), what
 ``run`` prints per tick (``on_tick``), ``ControlLoop.last_record`` and what ``status`` and ``identify``
-read from it; ``hil`` trend files and ``export`` follow the same order. The dynamic columns come where
-they always came: the residual monitor's (``resid_*``) after ``reconnects``, then the controller's
+read from it (``hil`` trend files and ``export --all`` take their columns from it). The dynamic columns
+come where they always came: the residual monitor's (``resid_*``) after ``reconnects``, then the controller's
 components (``c_<name>``, in the controller's order), then the fallback counters and the fuel reference
 (appended later in the project's history, so the columns before them never moved).
 """
