@@ -182,6 +182,15 @@ class Fallback:
             self.resume_pending = True
         return why
 
+    def counters(self) -> dict[str, int]:
+        """The four counters, in the order the record, the log and ``status`` show them."""
+        return {
+            "trips": self.trips,
+            "lockouts": self.lockouts,
+            "resumes": self.resumes,
+            "auto_recoveries": self.auto_recoveries,
+        }
+
     @property
     def foreign_latched(self) -> bool:
         """A foreign writer was seen since the last accepted resume."""

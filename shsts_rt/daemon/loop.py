@@ -620,10 +620,7 @@ class ControlLoop:
             overruns=self.overruns,
             skipped=self.skipped,
             reconnects=self.reconnects,
-            trips=self.fb.trips,
-            lockouts=self.fb.lockouts,
-            resumes=self.fb.resumes,
-            auto_recoveries=self.fb.auto_recoveries,
+            **self.fb.counters(),
             fuel_ref_lpm=self._last_ref,
             residuals=self.quality.residuals(),
             components={} if out is None else dict(out.components),
@@ -725,10 +722,7 @@ class ControlLoop:
                 new=d.state,
                 reason=d.reason,
                 cause=d.event,
-                trips=self.fb.trips,
-                lockouts=self.fb.lockouts,
-                resumes=self.fb.resumes,
-                auto_recoveries=self.fb.auto_recoveries,
+                **self.fb.counters(),
             )
             self.notifier.status(f"{d.state}: {d.reason}")
         if d.changed and d.state in ("safe", "lockout"):

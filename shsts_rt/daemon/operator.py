@@ -432,10 +432,7 @@ class OperatorCommands:
                 "pruned": getattr(loop.historian, "pruned", 0),
             },
             "fallback": {
-                "trips": loop.fb.trips,
-                "lockouts": loop.fb.lockouts,
-                "resumes": loop.fb.resumes,
-                "auto_recoveries": loop.fb.auto_recoveries,
+                **loop.fb.counters(),
                 "auto_recoveries_left": loop.fb.auto_budget(loop.k * loop.period_s),
                 "resume_refusal": loop.fb.resume_refusal() if loop.state in ("safe", "lockout") else None,
                 "fuel_ref_lpm": loop.fuel_ref_lpm,
