@@ -328,6 +328,8 @@ def _lenient_build(data: Any, problems: list[Problem]) -> DaemonConfig | None:
         except ConfigError as exc:
             problems = exc.problems
     return None
+
+
 def model_file_path(model_file: str, config_path: str | Path) -> Path:
     mp = Path(model_file)
     return mp if mp.is_absolute() else Path(config_path).resolve().parent / mp

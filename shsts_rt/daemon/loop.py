@@ -15,7 +15,7 @@ inputs and outputs visible (:meth:`ControlLoop.tick`; docs/daemon.md "The tick")
 7. **publish** (:meth:`ControlLoop._publish`): alarm edges, the :class:`~shsts_rt.daemon.record.TickRecord`
    to the historian and ``on_tick``, the systemd watchdog.
 
-Each stage returns the alarms it found; the tick assembles them in stage order (the order ``status``
+Each stage returns the alarms it found; publish assembles them in stage order (the order ``status``
 shows). The same tick code runs in production and in HIL; only the clock
 (:class:`~shsts_rt.clock.MonotonicClock` / :class:`~shsts_rt.clock.FakeClock`) and the port differ. The
 operator's commands (setpoints, modes, reset, resume, status) live in
@@ -346,19 +346,14 @@ class ControlLoop:
         decision, decided = self._decide(reading, seen)
         out, failed = self._control(decision, seen.meas)
         cmd, limited = self._last_line(out, seen.meas)
-        # the alarms so far, in stage order; then what the fallback state itself says about them
-        alarms = {**reading.alarms, **seen.alarms, **decided, **failed}
-        alarms.update(self.fb.state_alarms(alarms))
-        if self.cmd is None and reading.link_down is None:
-            alarms.setdefault("waiting", "waiting for the PLC's holding registers")
         reset = self._reset_edge(seen.tripped, reading.inputs is not None)
         written, write_alarms = await self._write(cmd, reset, reading, budget, t_start)
-        alarms.update(write_alarms)
         if out is not None and self.cmd is not None:
             self.controller.track(*self.cmd)  # what the PLC really holds now (anti-windup)
+        found = [reading.alarms, seen.alarms, decided, failed]  # what each stage found, in stage order
         return self._publish(
-            alarms, reading, seen, out, cmd, limited, written, t_start=t_start, wall_start=wall_start,
-            deadline=deadline,
+            found, write_alarms, reading, seen, out, cmd, limited, written, t_start=t_start,
+            wall_start=wall_start, deadline=deadline,
         )  # fmt: skip
 
     # -- 1 read ------------------------------------------------------------------------------------------
@@ -566,7 +561,8 @@ class ControlLoop:
     # -- 7 publish ---------------------------------------------------------------------------------------
     def _publish(
         self,
-        alarms: Alarms,
+        found: list[Alarms],
+        write_alarms: Alarms,
         reading: Reading,
         seen: Assessment,
         out: ControlOutput | None,
@@ -578,12 +574,9 @@ class ControlLoop:
         wall_start: float,
         deadline: float,
     ) -> dict[str, Any]:
-        """Alarm edges (logged once), the tick's record to the historian and ``on_tick``, then
-        ``WATCHDOG=1``: the tick completed its whole sequence."""
-        hist_fault = getattr(self.historian, "fault", None)
-        if hist_fault:  # one alarm while the historian cannot write (it queues and retries by itself)
-            alarms["historian"] = hist_fault
-        self._update_alarms(alarms)
+        """The tick's alarms assembled (:meth:`_assemble`) and their edges logged once, the tick's record
+        to the historian and ``on_tick``, then ``WATCHDOG=1``: the tick completed its whole sequence."""
+        self._update_alarms(self._assemble(found, write_alarms, reading))
         t_end = self.clock.now()
         lateness = t_start - deadline
         if lateness > self.cfg.loop.overrun_fraction * self.wall_period_s:
@@ -643,6 +636,21 @@ class ControlLoop:
         self.log.flush()  # summaries of repeated messages whose 60 s window has passed
         self.notifier.watchdog()  # the tick completed its whole sequence: the loop is alive
         return rec
+
+    def _assemble(self, found: list[Alarms], write_alarms: Alarms, reading: Reading) -> Alarms:
+        """One tick's alarms: what the stages before the write found (in stage order), the fallback
+        state's own alarms worded from them, ``waiting``, the write's, the historian's."""
+        alarms: Alarms = {}
+        for stage in found:
+            alarms.update(stage)
+        alarms.update(self.fb.state_alarms(alarms))
+        if self.cmd is None and reading.link_down is None:
+            alarms.setdefault("waiting", "waiting for the PLC's holding registers")
+        alarms.update(write_alarms)
+        hist_fault = getattr(self.historian, "fault", None)
+        if hist_fault:  # one alarm while the historian cannot write (it queues and retries by itself)
+            alarms["historian"] = hist_fault
+        return alarms
 
     # ---------------------------------------------------------------------------------------------------
     def _plc_name(self) -> str:
