@@ -1,9 +1,9 @@
 # SHSTS plant model (Cai, Guo, Liu 2020, eqs 1-12, Tables 2 and 3): the emulator's physics.
 # Physical parameters only: the transfer-function coefficients are computed from them
-# (shsts_rt/plant/fuel.py, air.py). SI units unless the key says otherwise.
+# (shsts_rt/sim/plant/fuel.py, air.py). SI units unless the key says otherwise.
 # NB (PyYAML): write floats with a dot and a signed exponent (2.0e-5, 1.0e+6); "20e-6" is read as a string.
 #
-# Validate with:  .venv/bin/python -c "from shsts_rt.plant import load_plant_config as l; print(l('config/plant.yaml'))"
+# Validate with:  .venv/bin/python -c "from shsts_rt.sim.plant import load_plant_config as l; print(l('config/plant.yaml'))"
 
 fuel:                       # eq 1: G_f1 = b0 / (a2 s^2 + a1 s + a0); eq 2: 3 s gear-flowmeter delay
   # ---- Table 2 ----

@@ -327,9 +327,9 @@ class _TimedHistorian:
 
 def _lockstep_core(cfg: Any, settle: tuple[float, float]) -> tuple[Any, Any]:
     """The emulator's PLC program in lockstep, plant settled at ``settle`` (a running rig)."""
-    from .emulator.plc import PlcCore
-    from .plant import Plant, load_plant_config
     from .registers import RegisterMap
+    from .sim.emulator.plc import PlcCore
+    from .sim.plant import Plant, load_plant_config
 
     regmap = RegisterMap.from_file(cfg.plc_map_path())
     plant = Plant(load_plant_config(), seed=0)

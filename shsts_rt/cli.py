@@ -170,7 +170,7 @@ def build_parser(full_help: bool = True) -> argparse.ArgumentParser:
         "--plc-map", default=None, metavar="FILE", help="register map (default: packaged plc.yaml)"
     )
     emu.add_argument("--seed", type=int, default=0, help="random seed of the flowmeter noise")
-    emu.set_defaults(handler="shsts_rt.emulator.server:run_cli")
+    emu.set_defaults(handler="shsts_rt.sim.emulator.server:run_cli")
 
     st = cmd(
         "set",

@@ -75,8 +75,7 @@ def resolve_scenario(text: str) -> Path:
         if packaged.is_file():
             return packaged
     raise FileNotFoundError(
-        f"scenario {text!r} is neither a file nor a packaged scenario "
-        f"(known: {', '.join(scenario_names())})"
+        f"scenario {text!r} is neither a file nor a packaged scenario (known: {', '.join(scenario_names())})"
     )
 
 

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from shsts_rt.plant import Plant, PlantConfig, load_plant_config
 from shsts_rt.registers import RegisterMap
+from shsts_rt.sim.plant import Plant, PlantConfig, load_plant_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -76,7 +76,7 @@ def emu_plant_cfg_quiet() -> PlantConfig:
 @pytest.fixture
 def emu_make_core(emu_regmap, emu_plant_cfg_quiet) -> Callable[..., object]:
     """Factory: ``emu_make_core(mode="lockstep", cfg=None, seed=0, **plc_kwargs) -> PlcCore``."""
-    from shsts_rt.emulator.plc import PlcCore
+    from shsts_rt.sim.emulator.plc import PlcCore
 
     def make(mode: str = "lockstep", cfg: PlantConfig | None = None, seed: int = 0, **kw: object) -> PlcCore:
         return PlcCore(Plant(cfg or emu_plant_cfg_quiet, seed=seed), emu_regmap, mode=mode, **kw)  # type: ignore[arg-type]
@@ -87,7 +87,7 @@ def emu_make_core(emu_regmap, emu_plant_cfg_quiet) -> Callable[..., object]:
 @pytest.fixture
 async def emu_lockstep(emu_make_core) -> AsyncIterator[object]:
     """A started lockstep Emulator on 127.0.0.1 (ephemeral port), quiet plant at rest."""
-    from shsts_rt.emulator.server import Emulator
+    from shsts_rt.sim.emulator.server import Emulator
 
     emu = Emulator(emu_make_core("lockstep"), host="127.0.0.1", port=0)
     await emu.start()

@@ -18,10 +18,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shsts_rt.emulator.plc import PlcCore
-from shsts_rt.emulator.server import Emulator
-from shsts_rt.plant import Plant, load_plant_config
 from shsts_rt.registers import RegisterMap
+from shsts_rt.sim.emulator.plc import PlcCore
+from shsts_rt.sim.emulator.server import Emulator
+from shsts_rt.sim.plant import Plant, load_plant_config
 
 IO_TIMEOUT_S = 2.0
 FUEL = 0.068 * 60 / 0.78

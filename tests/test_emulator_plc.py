@@ -266,7 +266,7 @@ def test_constructor_rejects_bad_arguments(emu_make_core):
 
 
 def test_core_with_noise_is_seeded(emu_make_core):
-    from shsts_rt.plant import load_plant_config
+    from shsts_rt.sim.plant import load_plant_config
 
     def run(seed):
         core = emu_make_core("lockstep", cfg=load_plant_config(), seed=seed)
@@ -288,8 +288,8 @@ def test_core_with_noise_is_seeded(emu_make_core):
 def test_range_check_property(emu_regmap, emu_plant_cfg_quiet, fuel, air):
     """Any float32 command pair is accepted iff it lies inside the map's limits; a rejected write leaves
     both images and the plant untouched."""
-    from shsts_rt.emulator.plc import PlcCore
-    from shsts_rt.plant import Plant
+    from shsts_rt.sim.emulator.plc import PlcCore
+    from shsts_rt.sim.plant import Plant
 
     core = PlcCore(Plant(emu_plant_cfg_quiet), emu_regmap, "lockstep")
     before = (core.read_holding(), core.read_inputs(), core.plant.t)

@@ -14,9 +14,9 @@ from pymodbus.exceptions import ModbusIOException
 from pymodbus.pdu.register_message import ReadHoldingRegistersResponse, ReadInputRegistersResponse
 
 from shsts_rt.clock import FakeClock
-from shsts_rt.emulator.server import Emulator
-from shsts_rt.plant import Plant
 from shsts_rt.registers import CMD_REMOTE_ENABLE, CMD_WATCHDOG_RESET, STATUS_WATCHDOG_TRIPPED
+from shsts_rt.sim.emulator.server import Emulator
+from shsts_rt.sim.plant import Plant
 
 EN = CMD_REMOTE_ENABLE
 

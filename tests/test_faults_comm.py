@@ -31,12 +31,12 @@ from shsts_rt.clock import FakeClock
 from shsts_rt.control import build_controller
 from shsts_rt.daemon.app import run_daemon
 from shsts_rt.daemon.config import load_daemon_config
-from shsts_rt.emulator.plc import PlcCore
-from shsts_rt.emulator.server import Emulator
 from shsts_rt.io.modbus import ModbusPort
 from shsts_rt.io.port import LinkDown
-from shsts_rt.plant import Plant, load_plant_config
 from shsts_rt.registers import CMD_REMOTE_ENABLE, CMD_WATCHDOG_RESET, STATUS_WATCHDOG_TRIPPED, RegisterMap
+from shsts_rt.sim.emulator.plc import PlcCore
+from shsts_rt.sim.emulator.server import Emulator
+from shsts_rt.sim.plant import Plant, load_plant_config
 
 BUMP_FUEL_V = 0.2  # largest allowed jump of the fuel command across a recovered fault (bumpless)
 BUMP_AIR_V = 0.05

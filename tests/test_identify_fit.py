@@ -1,5 +1,5 @@
 """identify: the pure fit (dead-time search, least squares, CIs, noise, NRMSE, Levinson AR) on records
-simulated by the model itself and by the emulator's plant physics (shsts_rt.plant), no I/O."""
+simulated by the model itself and by the emulator's plant physics (shsts_rt.sim.plant), no I/O."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from shsts_rt import configutil
 from shsts_rt.control.config import PAPER_FUEL_AR, ModelConfig
 from shsts_rt.identify.fit import FitError, Record, detect_quantum, fit_ar, fit_channel, model_rms, simulate
 from shsts_rt.identify.live import air_pattern, fuel_pattern
-from shsts_rt.plant import Plant, load_plant_config
+from shsts_rt.sim.plant import Plant, load_plant_config
 
 FUEL_068 = 0.068 * 60 / 0.78
 

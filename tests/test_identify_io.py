@@ -23,7 +23,7 @@ from shsts_rt.identify.fit import Record, fit_channel, simulate
 from shsts_rt.identify.live import air_pattern, fuel_pattern
 from shsts_rt.identify.outputs import write_model_yaml
 from shsts_rt.identify.records import load_historian, records_from_rows
-from shsts_rt.plant import load_plant_config
+from shsts_rt.sim.plant import load_plant_config
 
 REPO = Path(__file__).resolve().parent.parent
 FUEL_068 = 0.068 * 60 / 0.78

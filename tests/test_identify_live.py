@@ -21,7 +21,7 @@ from shsts_rt.daemon.testing import lockstep_rig
 from shsts_rt.identify.cli import add_parser, identify_async
 from shsts_rt.identify.fit import fit_channel
 from shsts_rt.identify.live import LiveError, LiveTest, SocketSession
-from shsts_rt.plant import load_plant_config
+from shsts_rt.sim.plant import load_plant_config
 
 FUEL_068 = 0.068 * 60 / 0.78
 DENSITY = 0.78

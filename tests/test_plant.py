@@ -1,4 +1,4 @@
-"""Plant model (shsts_rt.plant): coefficients from Table 2/3, exact discretisation against scipy.signal,
+"""Plant model (shsts_rt.sim.plant): coefficients from Table 2/3, exact discretisation against scipy.signal,
 dead times, valve flow (eq 9/10), stroke limits, disturbances, noise, snapshots."""
 
 import math
@@ -9,7 +9,7 @@ from scipy import signal
 
 from shsts_rt import configutil
 from shsts_rt.configutil import ConfigError
-from shsts_rt.plant import (
+from shsts_rt.sim.plant import (
     Disturbance,
     Plant,
     PlantConfig,
@@ -21,7 +21,7 @@ from shsts_rt.plant import (
     k_s3,
     load_plant_config,
 )
-from shsts_rt.plant import air as airmod
+from shsts_rt.sim.plant import air as airmod
 
 
 @pytest.fixture(scope="module")
@@ -372,7 +372,7 @@ def test_plant_time_does_not_drift_with_small_steps(quiet):
 
 
 def test_summary_numbers_agree_with_the_model(cfg):
-    from shsts_rt.plant import plant_summary
+    from shsts_rt.sim.plant import plant_summary
 
     s = plant_summary(cfg)
     v = ValveFlow(cfg.air)

@@ -26,10 +26,10 @@ from shsts_rt.clock import FakeClock
 from shsts_rt.control.api import ControlOutput
 from shsts_rt.daemon.app import run_daemon
 from shsts_rt.daemon.config import load_daemon_config
-from shsts_rt.emulator.plc import PlcCore
-from shsts_rt.emulator.server import Emulator
-from shsts_rt.plant import Plant, load_plant_config
 from shsts_rt.registers import RegisterMap
+from shsts_rt.sim.emulator.plc import PlcCore
+from shsts_rt.sim.emulator.server import Emulator
+from shsts_rt.sim.plant import Plant, load_plant_config
 
 REPO = Path(__file__).resolve().parent.parent
 PKG = REPO / "shsts_rt"

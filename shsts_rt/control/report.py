@@ -36,7 +36,10 @@ PAPER_AIR_KG_S = 1.0
 
 
 def _plant(noise: bool = False, **replace: Any) -> Any:
-    from ..plant import Plant, load_plant_config  # plant/ is pure too; imported lazily to keep control light
+    from ..sim.plant import (  # plant/ is pure too; imported lazily to keep control light
+        Plant,
+        load_plant_config,
+    )
 
     cfg = load_plant_config()
     if not noise:

@@ -131,9 +131,9 @@ async def run_daemon(
             stack.callback(historian.close)
         host, tcp_port = plc or (cfg.plc.host, cfg.plc.port)
         if emulator and port is None:
-            from ..emulator.plc import PlcCore
-            from ..emulator.server import Emulator
-            from ..plant import Plant, load_plant_config
+            from ..sim.emulator.plc import PlcCore
+            from ..sim.emulator.server import Emulator
+            from ..sim.plant import Plant, load_plant_config
 
             mode: Literal["lockstep", "realtime"] = "lockstep" if wall_period_s is not None else "realtime"
             try:

@@ -328,6 +328,8 @@ def _lenient_build(data: Any, problems: list[Problem]) -> DaemonConfig | None:
         except ConfigError as exc:
             problems = exc.problems
     return None
+
+
 def model_file_path(model_file: str, config_path: str | Path) -> Path:
     mp = Path(model_file)
     return mp if mp.is_absolute() else Path(config_path).resolve().parent / mp
@@ -454,7 +456,7 @@ def check_file(path: str | Path) -> tuple[str, list[str]]:
             if problems:
                 return kind, [f"{p}: {m}" for m in problems]
         elif kind == "plant":
-            from ..plant.config import PlantConfig
+            from ..sim.plant.config import PlantConfig
 
             configutil.build(PlantConfig, data, source=str(p))
         else:

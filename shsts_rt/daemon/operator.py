@@ -376,6 +376,8 @@ def install_exception_handler(aloop: asyncio.AbstractEventLoop, log: Any, quiet_
         loop.default_exception_handler(context)
 
     aloop.set_exception_handler(handler)
+
+
 # ==================================================================== what the operator sees
 # the coordinator holds the AFR target only while the setpoint pair is within this of it (control/nsmpc.py)
 COORDINATION_TOLERANCE = 0.10

@@ -4,7 +4,7 @@ the HIL, soak and fault-injection suites too::
 
     async with lockstep_rig(tmp_path, settle=(5.2308, 1.0)) as rig:
         await rig.loop.run(ticks=30)
-        rig.core.faults.fuel = "nan"          # PLC-side fault injection (shsts_rt.emulator.plc.Faults)
+        rig.core.faults.fuel = "nan"          # PLC-side fault injection (shsts_rt.sim.emulator.plc.Faults)
         await rig.run(10)
         rig.records                           # every tick record, in order
 
@@ -33,8 +33,8 @@ from .operator import SetpointStore
 @dataclass
 class Rig:
     cfg: DaemonConfig
-    core: Any  # shsts_rt.emulator.plc.PlcCore
-    emu: Any  # shsts_rt.emulator.server.Emulator | None (in-process)
+    core: Any  # shsts_rt.sim.emulator.plc.PlcCore
+    emu: Any  # shsts_rt.sim.emulator.server.Emulator | None (in-process)
     port: Any
     loop: ControlLoop
     clock: FakeClock
@@ -71,8 +71,8 @@ async def lockstep_rig(
     """Build the rig; ``settle=(fuel_lpm, air_kg_s)`` starts the plant at that operating point with the PLC's
     holding registers preset to the commands that hold it (a running plant). ``plant_cfg``: a PlantConfig
     (default ``config/plant.yaml``, with flowmeter noise)."""
-    from ..emulator.plc import PlcCore
-    from ..plant import Plant, load_plant_config
+    from ..sim.emulator.plc import PlcCore
+    from ..sim.plant import Plant, load_plant_config
 
     cfg = cfg or load_daemon_config()
     state = Path(state_dir)
@@ -97,8 +97,8 @@ async def lockstep_rig(
     async with contextlib.AsyncExitStack() as stack:
         emu = None
         if transport == "tcp":
-            from ..emulator.server import Emulator
             from ..io.modbus import ModbusPort
+            from ..sim.emulator.server import Emulator
 
             emu = await stack.enter_async_context(Emulator(core, host="127.0.0.1", port=0))
             port: Any = ModbusPort(regmap, "127.0.0.1", emu.port, timeout_s=cfg.plc.timeout_s)

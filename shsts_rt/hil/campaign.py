@@ -160,7 +160,7 @@ def _cross_problems(raw: dict[str, Any], spec_dir: Path) -> tuple[list[Scenario]
     """What the dataclass cannot see: controller names, the scenario files, the plant parameters the
     ranges name (checked on the raw mapping, so they are listed together with the field problems)."""
     from ..control.config import CONTROLLER_NAMES
-    from ..plant.config import load_plant_config
+    from ..sim.plant.config import load_plant_config
 
     problems: list[Problem] = []
     for i, c in _str_list(raw.get("controllers")):

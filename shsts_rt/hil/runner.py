@@ -2,9 +2,9 @@
 
 For every run of the scenario (its variants: with/without predictor, a1 ±20 %, ...):
 
-1. the plant (:class:`shsts_rt.plant.Plant`) is built from ``config/plant.yaml`` with the scenario's
+1. the plant (:class:`shsts_rt.sim.plant.Plant`) is built from ``config/plant.yaml`` with the scenario's
    overrides and disturbances, seeded, and settled at the initial flows; the PLC program
-   (:class:`shsts_rt.emulator.plc.PlcCore`, lockstep mode) holds the voltages that keep it there, so the
+   (:class:`shsts_rt.sim.emulator.plc.PlcCore`, lockstep mode) holds the voltages that keep it there, so the
    daemon's bumpless start reads them exactly as it would on the rig;
 2. the emulator serves that PLC over Modbus/TCP on 127.0.0.1 (an ephemeral port), or, with
    ``--inprocess``, :class:`shsts_rt.io.inprocess.InProcessPort` calls the same PLC program directly
@@ -141,9 +141,9 @@ async def run_once(
     from ..control import build_controller
     from ..daemon.config import SetpointsFile, validate_setpoints
     from ..daemon.loop import ControlLoop
-    from ..emulator.plc import PlcCore
-    from ..plant import Plant
     from ..registers import RegisterMap
+    from ..sim.emulator.plc import PlcCore
+    from ..sim.plant import Plant
 
     plant_cfg = build.plant_config_for(sc, run)
     dcfg = build.daemon_config_for(sc, run)
@@ -212,8 +212,8 @@ async def run_once(
 
         await drive(InProcessPort(core, regmap), None)
     else:
-        from ..emulator.server import Emulator
         from ..io.modbus import ModbusPort
+        from ..sim.emulator.server import Emulator
 
         async with Emulator(core, host="127.0.0.1", port=0) as emu:
             # Lockstep has no real-time constraint: a generous request timeout keeps a scheduling hiccup

@@ -53,7 +53,7 @@ from typing import Any, Literal
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
 from ..paths import scenario_dir
-from ..plant.config import Disturbance
+from ..sim.plant.config import Disturbance
 
 DEFAULT_SCENARIO_DIR = scenario_dir()  # the packaged hil/scenarios
 
@@ -385,9 +385,7 @@ def load_scenario(
     except ConfigError as exc:
         raise ConfigError(exc.problems + problems, str(p)) from None
     if validate_overrides and not problems:
-        from . import build as hilbuild  # late: pulls in plant and control
-
-        problems.extend(hilbuild.override_problems(sc))
+        problems.extend(override_problems(sc))
     if problems:
         raise ConfigError(problems, str(p))
     sc = dataclasses.replace(sc, name=sc.name or p.stem)
@@ -414,3 +412,55 @@ def _controller_names() -> tuple[str, ...]:
     from ..control.config import CONTROLLER_NAMES
 
     return tuple(CONTROLLER_NAMES)
+
+
+# -- plant / control overrides, tried against the default configurations ------------------------------
+def apply_overrides(cfg: Any, overrides: dict[str, Any], where: str) -> tuple[Any, list[Problem]]:
+    """Apply ``{dotted.path: value}`` one by one; collect a problem (with the scenario key) per failure."""
+    problems: list[Problem] = []
+    for dotted, value in overrides.items():
+        key = f"{where}.{dotted}"
+        try:
+            cfg = configutil.replace_path(cfg, dotted, value)
+        except ConfigError as exc:
+            for p in exc.problems:
+                problems.append(Problem(key, p.message if p.path == dotted else f"{p.path}: {p.message}"))
+        except (KeyError, TypeError):
+            problems.append(Problem(key, f"no such parameter {dotted!r} in the {where} configuration"))
+    return cfg, problems
+
+
+def prefixed_control(overrides: dict[str, Any]) -> dict[str, Any]:
+    return {f"control.{k}": v for k, v in overrides.items()}
+
+
+def unprefixed(p: Problem, run: RunSpec) -> Problem:
+    return Problem(p.path.replace("daemon.control.", "control."), p.message)
+
+
+def default_daemon_config() -> Any:
+    """The configuration the shipping daemon starts with (``config/shsts-rt.yaml`` when present)."""
+    from ..daemon.config import DEFAULT_CONFIG, DaemonConfig, load_daemon_config
+
+    return load_daemon_config() if DEFAULT_CONFIG.exists() else DaemonConfig()
+
+
+def override_problems(sc: Scenario) -> list[Problem]:
+    """Every plant/control override of every run, tried against the default configurations."""
+    problems: list[Problem] = []
+    from ..sim.plant.config import load_plant_config
+
+    plant_base: Any = load_plant_config()
+    control_base: Any = default_daemon_config()
+    for i, run in enumerate(sc.runs):
+        cfg, p = apply_overrides(plant_base, dict(sc.plant), "plant")
+        problems += p if i == 0 else []
+        _, p = apply_overrides(cfg, dict(run.plant), f"runs[{i}].plant")
+        problems += p
+        cfg, p = apply_overrides(control_base, prefixed_control(dict(sc.control)), "daemon")
+        problems += (
+            [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p] if i == 0 else []
+        )
+        _, p = apply_overrides(cfg, prefixed_control(dict(run.control)), "daemon")
+        problems += [Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p]
+    return problems

@@ -3,7 +3,7 @@ against the emulator over loopback Modbus/TCP, with a random fault schedule draw
 
 What runs (the same code as on the rig, only time is driven):
 
-* the lockstep emulator (:class:`~shsts_rt.emulator.server.Emulator` + ``PlcCore`` + the plant) on
+* the lockstep emulator (:class:`~shsts_rt.sim.emulator.server.Emulator` + ``PlcCore`` + the plant) on
   127.0.0.1, an ephemeral port;
 * in front of it a :class:`FaultProxy` (a small asyncio TCP proxy, loopback only) that injects the network
   faults the emulator cannot: RST in the middle of a request, truncated frames, wrong reply types and

@@ -63,7 +63,7 @@ def draw(rng: np.random.Generator) -> dict[str, float]:
 
 
 def plant_for(d: dict[str, float]) -> Any:
-    from ..plant import load_plant_config
+    from ..sim.plant import load_plant_config
 
     cfg = load_plant_config()
     for k, v in d.items():
@@ -75,7 +75,7 @@ def plant_for(d: dict[str, float]) -> Any:
 
 
 def truth(plant_cfg: Any) -> dict[str, dict[str, float]]:
-    from ..plant import Plant
+    from ..sim.plant import Plant
 
     p = Plant(plant_cfg, seed=0)
     c = p.fuel_coefficients

@@ -14,7 +14,7 @@ from .port import LinkDown, PlcRefused, PortError
 
 
 class PlcCoreLike(Protocol):
-    """What :class:`shsts_rt.emulator.plc.PlcCore` offers (duck-typed so io/ does not import emulator/)."""
+    """What :class:`shsts_rt.sim.emulator.plc.PlcCore` offers (duck-typed: io/ does not import sim/)."""
 
     def read_inputs(self) -> list[int]: ...
 

@@ -38,8 +38,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from ..plant import Plant
-from ..registers import (
+from ...registers import (
     CMD_REMOTE_ENABLE,
     CMD_WATCHDOG_RESET,
     STATUS_AIR_SERVO_FAULT,
@@ -48,6 +47,7 @@ from ..registers import (
     STATUS_WATCHDOG_TRIPPED,
     RegisterMap,
 )
+from ..plant import Plant
 
 ILLEGAL_ADDRESS = 2
 ILLEGAL_VALUE = 3

@@ -1,5 +1,5 @@
 """The plant emulator as a Modbus/TCP server: pymodbus 3.16.1 ``ModbusTcpServer`` + a ``SimDevice`` whose
-async action hook hands every request to :class:`~shsts_rt.emulator.plc.PlcCore` (pymodbus-3.16.md §4).
+async action hook hands every request to :class:`~shsts_rt.sim.emulator.plc.PlcCore` (pymodbus-3.16.md §4).
 
 * The device is the 4-tuple form (coils, discrete inputs, holding, input) so HR and IR are separate
   (P10), with 0-based ``SimData`` blocks sized from ``config/plc.yaml`` (P9).
@@ -31,8 +31,8 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from ..clock import Clock, MonotonicClock
-from ..configutil import ConfigError
+from ...clock import Clock, MonotonicClock
+from ...configutil import ConfigError
 from .plc import PlcCore
 
 log = logging.getLogger("shsts_rt.emulator")
@@ -271,8 +271,8 @@ class Emulator:
 # -- command line ------------------------------------------------------------------------------------------
 def build_core(ns: argparse.Namespace) -> PlcCore:
     """Plant + register map + PLC from the CLI arguments (raises ConfigError / ValueError)."""
+    from ...registers import DEFAULT_PLC_MAP, RegisterMap
     from ..plant import Plant, load_plant_config
-    from ..registers import DEFAULT_PLC_MAP, RegisterMap
 
     cfg = load_plant_config(getattr(ns, "config", None))
     regmap = RegisterMap.from_file(getattr(ns, "plc_map", None) or DEFAULT_PLC_MAP)

@@ -3,7 +3,7 @@
 Everything here is a frozen dataclass built by :mod:`shsts_rt.configutil` from ``config/plant.yaml``, so a
 scenario can vary one parameter with ``configutil.replace_path(cfg, "fuel.a1_scale", 1.2)`` and get the
 same key-path errors as the file. The transfer-function coefficients are *computed* from these physical
-values (``shsts_rt.plant.fuel`` / ``shsts_rt.plant.air``), never typed in.
+values (``shsts_rt.sim.plant.fuel`` / ``shsts_rt.sim.plant.air``), never typed in.
 
 Symbols follow the paper (nomenclature and Tables 2-3); units are SI unless the field name says otherwise.
 """
@@ -14,9 +14,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from .. import configutil
-from ..configutil import rng
-from ..registers import DEFAULT_PLC_MAP
+from ... import configutil
+from ...configutil import rng
+from ...registers import DEFAULT_PLC_MAP
 
 # config/plant.yaml sits beside config/plc.yaml (taken from registers so that plant/ needs no pathlib:
 # tests/test_architecture.py keeps plant/ to numpy, scipy and a few stdlib modules)

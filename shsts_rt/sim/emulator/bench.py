@@ -1,7 +1,7 @@
 """Emulator speed benchmark: plant steps per second in-process and lockstep steps per second over loopback.
 
-    .venv/bin/python -m shsts_rt.emulator.bench            # full run, JSON on stdout
-    .venv/bin/python -m shsts_rt.emulator.bench --quick    # fewer repetitions
+    .venv/bin/python -m shsts_rt.sim.emulator.bench            # full run, JSON on stdout
+    .venv/bin/python -m shsts_rt.sim.emulator.bench --quick    # fewer repetitions
 
 What is timed (``time.perf_counter``), each with the default ``config/plant.yaml`` (noise on):
 
@@ -63,8 +63,8 @@ def bench_plant(repeats: int) -> dict[str, Any]:
 
 
 def bench_core(steps: int) -> dict[str, Any]:
+    from ...registers import RegisterMap
     from ..plant import Plant, load_plant_config
-    from ..registers import RegisterMap
     from .plc import PlcCore
 
     rm = RegisterMap.from_file()
@@ -113,8 +113,8 @@ async def _tcp_steps(port: int, steps: int, rm: Any) -> dict[str, Any]:
 
 
 async def bench_tcp_same_process(steps: int) -> dict[str, Any]:
+    from ...registers import RegisterMap
     from ..plant import Plant, load_plant_config
-    from ..registers import RegisterMap
     from .plc import PlcCore
     from .server import Emulator
 
@@ -127,7 +127,7 @@ async def bench_tcp_same_process(steps: int) -> dict[str, Any]:
 
 
 async def bench_tcp_subprocess(steps: int) -> dict[str, Any]:
-    from ..registers import RegisterMap
+    from ...registers import RegisterMap
 
     rm = RegisterMap.from_file()
     proc = await asyncio.create_subprocess_exec(
@@ -164,7 +164,7 @@ def run_bench(quick: bool = False, subprocess: bool = True) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     doc = (__doc__ or "").splitlines()[0]
-    ap = argparse.ArgumentParser(prog="python -m shsts_rt.emulator.bench", description=doc)
+    ap = argparse.ArgumentParser(prog="python -m shsts_rt.sim.emulator.bench", description=doc)
     ap.add_argument("--quick", action="store_true", help="fewer steps and repetitions")
     ap.add_argument("--no-subprocess", action="store_true", help="skip the separate-process emulator")
     ap.add_argument("--summary", action="store_true", help="print the plant's derived numbers instead")

@@ -283,7 +283,7 @@ class Plant:
 
 def plant_summary(cfg: PlantConfig) -> dict[str, Any]:
     """The derived numbers the README quotes (coefficients, poles, gains, operating points), computed
-    from ``cfg``; printed by ``python -m shsts_rt.emulator.bench --summary``."""
+    from ``cfg``; printed by ``python -m shsts_rt.sim.emulator.bench --summary``."""
     import dataclasses
 
     co = fuelmod.fuel_coefficients(cfg.fuel)
