@@ -152,7 +152,7 @@ def build_parser(full_help: bool = True) -> argparse.ArgumentParser:
         help="one readable line per tick on stdout (default: on a terminal only, never under systemd)",
     )
     run.add_argument("--quiet", action="store_true", help="no per-tick line (same as --no-tick-lines)")
-    run.set_defaults(handler="shsts_rt.daemon.app:run_cli")
+    run.set_defaults(handler="shsts_rt.cli:run_cli")
 
     emu = cmd("emulator", "serve the plant emulator over Modbus/TCP (a stand-in for the rig PLC)")
     emu.add_argument("--host", default="127.0.0.1", help="address to listen on")
@@ -226,7 +226,7 @@ def build_parser(full_help: bool = True) -> argparse.ArgumentParser:
         metavar="FILE",
         help="the file (default: the daemon configuration `run` would use)",
     )
-    chk.set_defaults(handler="shsts_rt.daemon.config:check_config_cli")
+    chk.set_defaults(handler="shsts_rt.cli:check_config_cli")
 
     ini = cmd(
         "init-config",
@@ -370,6 +370,26 @@ def _stdout_gone() -> None:
 def _say(command: str, text: str) -> None:
     with contextlib.suppress(OSError, ValueError, AttributeError):
         print(f"shsts-rt {command}: {text}", file=sys.stderr, flush=True)
+
+
+# -- the wiring between the daemon and the simulator (the daemon never imports shsts_rt.sim) ----------------
+def run_cli(ns: argparse.Namespace) -> int:
+    """``shsts-rt run``: the daemon; with ``--emulator`` it starts the simulator's PLC server first."""
+    from .daemon.app import run_cli as run_daemon_cli
+
+    if not ns.emulator:
+        return int(run_daemon_cli(ns))
+    from .sim.rig import emulator_server
+
+    return int(run_daemon_cli(ns, emulator_server))
+
+
+def check_config_cli(ns: argparse.Namespace) -> int:
+    """``shsts-rt check-config``: the daemon's check, with the simulator's plant schema for plant files."""
+    from .daemon.config import check_config_cli as check
+    from .sim.plant.config import PlantConfig
+
+    return int(check(ns, {"plant": PlantConfig}))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -153,15 +153,14 @@ def rel_historian_rows(rig: object) -> list[dict[str, object]]:
 def rel_rig(tmp_path):
     """Factory: ``async with rel_rig(proxy=False, timeout_s=0.25, settle=..., cfg=None, **kw) as (rig, proxy,
     log)``: the daemon's lockstep rig (real NSMPC, real ModbusPort over loopback, FakeClock, historian) with a
-    RecordingLog, and optionally a :class:`shsts_rt.hil.soak.FaultProxy` between the port and the emulator."""
+    RecordingLog, and optionally (``build_rig(transport="proxy")``) a :class:`shsts_rt.sim.faults.FaultProxy`
+    between the port and the emulator."""
     import contextlib
     import dataclasses
 
     from shsts_rt.control import build_controller
     from shsts_rt.daemon.config import load_daemon_config
-    from shsts_rt.daemon.testing import lockstep_rig
-    from shsts_rt.hil.soak import FaultProxy
-    from shsts_rt.io.modbus import ModbusPort
+    from shsts_rt.sim.rig import build_rig
 
     counter = iter(range(1000))
 
@@ -180,19 +179,10 @@ def rel_rig(tmp_path):
         log = RecordingLog()
         ctrl = controller if controller is not None else build_controller(cfg.control, "nsmpc")
         sub = tmp_path / f"rig{next(counter)}"
-        async with lockstep_rig(sub, settle=settle, cfg=cfg, log=log, controller=ctrl, **kw) as rig:
-            px = None
-            if proxy:
-                px = FaultProxy(rig.emu.port)
-                await px.start()
-                rig.port.close()
-                port = ModbusPort(rig.core.regmap, "127.0.0.1", px.port, timeout_s=timeout_s)
-                rig.port = rig.loop.port = port
-            try:
-                yield rig, px, log
-            finally:
-                rig.loop.port.close()
-                if px is not None:
-                    await px.stop()
+        transport = "proxy" if proxy else kw.pop("transport", "tcp")
+        async with build_rig(
+            sub, transport=transport, settle=settle, cfg=cfg, log=log, controller=ctrl, **kw
+        ) as rig:
+            yield rig, rig.proxy, log
 
     return make

@@ -7,8 +7,6 @@ import ast
 import sys
 from pathlib import Path
 
-import pytest
-
 PKG = Path(__file__).resolve().parent.parent / "shsts_rt"
 # control/ and plant/: numpy, scipy, shsts_rt and the standard library, minus anything that does I/O
 # or concurrency (the loop owns those).
@@ -115,7 +113,6 @@ def test_control_and_units_do_not_import_the_rig_side():
 KNOWN_HIL_CYCLE_EDGES = {("shsts_rt.hil.plots", "shsts_rt.hil.runner")}
 
 
-@pytest.mark.xfail(strict=True, reason="the daemon still builds the emulator; moved out in the next commit")
 def test_daemon_and_io_never_import_the_simulator():
     files = [*(PKG / "daemon").rglob("*.py"), *(PKG / "io").rglob("*.py")]
     assert len(files) > 5

@@ -13,7 +13,7 @@ import pytest
 
 from shsts_rt.control import build_controller
 from shsts_rt.daemon.config import SetpointsFile, load_daemon_config
-from shsts_rt.daemon.testing import lockstep_rig as _rig
+from shsts_rt.sim.rig import build_rig as _rig
 
 CONTROLLER = "nsmpc"  # the shipped default: every integration test runs the real NSMPC
 
@@ -262,11 +262,11 @@ async def test_inprocess_port_gives_the_same_trajectory_as_tcp(tmp_path):
 async def test_modbus_exception_on_write_is_an_alarm_not_a_crash(tmp_path):
     async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0)) as rig:
         await rig.run(3)
-        rig.emu.set_exception(16, 4)  # server device failure on FC16
+        rig.emu.set_exception(4, fc=16)  # server device failure on FC16
         recs = await rig.run(2)
         assert all(not r["written"] for r in recs)
         assert "write_refused" in recs[-1]["alarms"]
-        rig.emu.set_exception(16, None)
+        rig.emu.set_exception(None, fc=16)
         recs = await rig.run(3)
         assert recs[-1]["written"] and "write_refused" not in recs[-1]["alarms"]
 
@@ -339,7 +339,7 @@ async def test_a_refused_write_is_not_reported_to_the_controller_as_applied(tmp_
         assert rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 1.0).ok  # the command moves away
         await rig.run(1)
         accepted = rig.core.holding_values
-        rig.emu.set_exception(16, 6)  # server busy
+        rig.emu.set_exception(6, fc=16)  # server busy
         (rec,) = await rig.run(1)
         assert not rec["written"] and rec["ctrl_fuel_cmd_v"] != accepted["fuel_cmd"]
         # anti-windup: the controller hears what the PLC really holds, not what was refused

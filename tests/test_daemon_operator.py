@@ -13,7 +13,7 @@ from shsts_rt.control import build_controller
 from shsts_rt.daemon.app import reload_setpoints
 from shsts_rt.daemon.config import SetpointsFile, load_daemon_config
 from shsts_rt.daemon.operator import OperatorServer, parse_quantity
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 FUEL_068 = 0.068 * 60 / 0.78
 

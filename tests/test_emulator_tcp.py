@@ -204,11 +204,11 @@ async def test_delayed_answers_time_the_client_out(emu_lockstep, emu_regmap):
 
 
 async def test_injected_exception_codes(emu_lockstep, emu_client, emu_regmap):
-    emu_lockstep.set_exception(4, 4)
+    emu_lockstep.set_exception(4, fc=4)
     rr = await emu_client.read_input_registers(0, count=7, device_id=1)
     assert rr.isError() and rr.exception_code == 4
     assert not (await emu_client.read_holding_registers(0, count=6, device_id=1)).isError()
-    emu_lockstep.set_exception(4, None)
+    emu_lockstep.set_exception(None, fc=4)
     await read_ir(emu_client, emu_regmap)
     emu_lockstep.set_exception(6)  # one argument: every function code answers "server busy"
     assert (await write_hr(emu_client, emu_regmap, hb=1)).exception_code == 6
@@ -216,7 +216,7 @@ async def test_injected_exception_codes(emu_lockstep, emu_client, emu_regmap):
     emu_lockstep.set_exception(None)
     assert not (await write_hr(emu_client, emu_regmap, hb=1)).isError()
     with pytest.raises(ValueError):
-        emu_lockstep.set_exception(3, 99)
+        emu_lockstep.set_exception(99, fc=3)
 
 
 @pytest.mark.parametrize("keep_state", [True, False])

@@ -402,12 +402,12 @@ async def test_late_answers_in_the_loop_are_never_taken_as_current(rel_rig, fc):
 async def test_exception_on_read(rel_rig, code):
     async with rel_rig() as (rig, _, log):
         recs, _ = await _ticks(rig, 5)
-        rig.emu.set_exception(4, code)
+        rig.emu.set_exception(code, fc=4)
         bad, _ = await _ticks(rig, 2)
         assert all(f"exception {code}" in str(rig.loop.status()["alarms"]) or not r["link"] for r in bad)
         assert [r["state"] for r in bad] == ["hold", "hold"]
         assert all(not r["written"] for r in bad)
-        rig.emu.set_exception(4, None)
+        rig.emu.set_exception(None, fc=4)
         rec2, _ = await _ticks(rig, 5)
         _assert_recovered_bumpless(recs[-1], rec2, rig, within=rig.cfg.fallback.recover_ticks + 1)
         rows = rel_historian_rows(rig)
@@ -424,13 +424,13 @@ async def test_exception_on_write_short_keeps_plc_outputs_and_is_bumpless(rel_ri
         assert rig.loop.set_setpoints(fuel_lpm=REL_FUEL_068 + 0.5, air_kg_s=1.1).ok  # a non-zero error
         await _ticks(rig, 3)
         hr = rig.core.holding_values
-        rig.emu.set_exception(16, code)
+        rig.emu.set_exception(code, fc=16)
         (bad,), _ = await _ticks(rig, 1)
         assert "write_refused" in bad["alarms"] and not bad["written"] and bad["link"]
         assert f"exception {code}" in rig.loop.status()["alarms"]["write_refused"]
         assert rig.core.holding_values == hr  # the PLC kept the last accepted image, heartbeat included
         assert bad["heartbeat"] == hr["heartbeat"]
-        rig.emu.set_exception(16, None)
+        rig.emu.set_exception(None, fc=16)
         rec2, _ = await _ticks(rig, 5)
         assert all(r["written"] for r in rec2)
         # a refused write is a reason to hold (gap 7b: the controller must not step against commands the
@@ -455,7 +455,7 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
     from there (never jumping back to the pre-fault command)."""
     async with rel_rig() as (rig, _, log):
         recs, _ = await _ticks(rig, 8)
-        rig.emu.set_exception(16, 4)
+        rig.emu.set_exception(4, fc=16)
         hold = rig.cfg.fallback.hold_ticks
         stale = rig.cfg.quality.stale_ticks
         bad, _ = await _ticks(rig, stale + hold + 2)
@@ -465,7 +465,7 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
         assert states == ["normal"] + ["hold"] * hold + ["safe"] * (stale + 1), states
         assert all(not r["written"] for r in bad)
         assert "stale" in rig.loop.status()["alarms"]["fuel_bad"]
-        rig.emu.set_exception(16, None)
+        rig.emu.set_exception(None, fc=16)
         rec2, _ = await _ticks(rig, 8)
         fb = rig.cfg.fallback
         assert rec2[0]["written"] and rec2[0]["fuel_cmd_v"] == fb.safe_fuel_cmd_v

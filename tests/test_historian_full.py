@@ -15,7 +15,7 @@ import pytest
 from conftest import REL_FUEL_068, RecordingLog, rel_historian_rows
 
 from shsts_rt.daemon.historian import Historian
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 
 def _alarm_events(log, name="historian"):

@@ -18,12 +18,13 @@ from shsts_rt.clock import FakeClock
 from shsts_rt.configutil import ConfigError
 from shsts_rt.daemon.config import check_file, load_daemon_config
 from shsts_rt.daemon.logsetup import RecordingLog
-from shsts_rt.daemon.testing import lockstep_rig
 from shsts_rt.identify.fit import Record, fit_channel, simulate
 from shsts_rt.identify.live import air_pattern, fuel_pattern
 from shsts_rt.identify.outputs import write_model_yaml
 from shsts_rt.identify.records import load_historian, records_from_rows
 from shsts_rt.sim.plant import load_plant_config
+from shsts_rt.sim.rig import build_rig as lockstep_rig
+from shsts_rt.sim.rig import emulator_server
 
 REPO = Path(__file__).resolve().parent.parent
 FUEL_068 = 0.068 * 60 / 0.78
@@ -139,7 +140,7 @@ async def test_model_file_is_merged_and_the_daemon_runs_with_it(tmp_path):
     rc = await run_daemon(
         cfg,
         state_dir=tmp_path / "state",
-        emulator=True,
+        emulator=emulator_server,
         ticks=3,
         wall_period_s=1.0,
         clock=FakeClock(),

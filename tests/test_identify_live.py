@@ -17,11 +17,11 @@ from shsts_rt import configutil
 from shsts_rt.daemon.config import load_daemon_config
 from shsts_rt.daemon.logsetup import RecordingLog
 from shsts_rt.daemon.operator import OperatorServer
-from shsts_rt.daemon.testing import lockstep_rig
 from shsts_rt.identify.cli import add_parser, identify_async
 from shsts_rt.identify.fit import fit_channel
 from shsts_rt.identify.live import LiveError, LiveTest, SocketSession
 from shsts_rt.sim.plant import load_plant_config
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 FUEL_068 = 0.068 * 60 / 0.78
 DENSITY = 0.78

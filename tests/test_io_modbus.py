@@ -51,12 +51,12 @@ async def test_modbus_exception_reply_is_plc_refused_with_its_code(emu_lockstep,
     port = ModbusPort(regmap, "127.0.0.1", emu_lockstep.port, timeout_s=0.2)
     assert await port.connect()
     try:
-        emu_lockstep.set_exception(4, 2)
+        emu_lockstep.set_exception(2, fc=4)
         with pytest.raises(PlcRefused) as info:
             await port.read_inputs()
         assert info.value.code == 2 and "illegal data address" in info.value.reason
         assert port.connected  # an exception reply is an answer: the link stays
-        emu_lockstep.set_exception(4, None)
+        emu_lockstep.set_exception(None, fc=4)
         assert "fuel_flow" in await port.read_inputs()
     finally:
         port.close()

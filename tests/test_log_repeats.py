@@ -7,7 +7,7 @@ from conftest import REL_FUEL_068, RecordingLog
 
 from shsts_rt.daemon.logsetup import Deduplicator
 from shsts_rt.daemon.operator import OperatorServer
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 
 def test_a_repeated_message_is_summarised_per_window():

@@ -17,7 +17,7 @@ import pytest
 from conftest import REL_FUEL_068, RecordingLog
 
 from shsts_rt.daemon.operator import OperatorServer, install_exception_handler
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 STATUS = b'{"cmd": "status"}\n'
 

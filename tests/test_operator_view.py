@@ -13,7 +13,7 @@ from shsts_rt import cli
 from shsts_rt.control import build_controller
 from shsts_rt.daemon.config import load_daemon_config
 from shsts_rt.daemon.operator import OperatorServer, forced_outputs, format_status, sparkline
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 FUEL_068 = 0.068 * 60 / 0.78
 

@@ -12,7 +12,7 @@ from conftest import REL_FUEL_068, RecordingLog
 from shsts_rt.daemon.app import reload_config
 from shsts_rt.daemon.config import load_daemon_config
 from shsts_rt.daemon.operator import OperatorServer
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -30,6 +30,7 @@ from shsts_rt.registers import RegisterMap
 from shsts_rt.sim.emulator.plc import PlcCore
 from shsts_rt.sim.emulator.server import Emulator
 from shsts_rt.sim.plant import Plant, load_plant_config
+from shsts_rt.sim.rig import emulator_server
 
 REPO = Path(__file__).resolve().parent.parent
 PKG = REPO / "shsts_rt"
@@ -117,7 +118,7 @@ async def test_daemon_with_emulator_listens_only_on_loopback_and_socket_is_0660(
             run_daemon(
                 cfg,
                 state_dir=state,
-                emulator=True,
+                emulator=emulator_server,
                 ticks=5,
                 wall_period_s=1.0,
                 quiet=True,

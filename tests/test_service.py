@@ -28,6 +28,7 @@ from shsts_rt.registers import RegisterMap
 from shsts_rt.sim.emulator.plc import PlcCore
 from shsts_rt.sim.emulator.server import Emulator
 from shsts_rt.sim.plant import Plant, load_plant_config
+from shsts_rt.sim.rig import emulator_server
 
 REPO = Path(__file__).resolve().parent.parent
 UNIT = REPO / "deploy" / "shsts-rt.service"
@@ -139,7 +140,7 @@ async def test_daemon_notifies_ready_watchdog_per_tick_and_stopping(tmp_path, mo
     rc = await run_daemon(
         cfg,
         state_dir=tmp_path / "state",
-        emulator=True,
+        emulator=emulator_server,
         ticks=4,
         wall_period_s=1.0,
         quiet=True,

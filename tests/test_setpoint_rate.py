@@ -7,7 +7,7 @@ import dataclasses
 
 from shsts_rt.daemon.config import SetpointsFile, load_daemon_config
 from shsts_rt.daemon.operator import OperatorServer
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
 
 
 async def test_a_step_of_exactly_the_limit_is_accepted(tmp_path):

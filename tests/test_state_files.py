@@ -19,7 +19,8 @@ from shsts_rt.clock import FakeClock
 from shsts_rt.daemon.app import reload_setpoints, run_daemon
 from shsts_rt.daemon.config import load_daemon_config
 from shsts_rt.daemon.operator import SetpointStore
-from shsts_rt.daemon.testing import lockstep_rig
+from shsts_rt.sim.rig import build_rig as lockstep_rig
+from shsts_rt.sim.rig import emulator_server
 
 
 def _mode(p: Path) -> int:
@@ -55,7 +56,7 @@ async def _run(state: Path, ticks: int = 3, on_ready=None) -> int:
         run_daemon(
             cfg,
             state_dir=state,
-            emulator=True,
+            emulator=emulator_server,
             ticks=ticks,
             wall_period_s=1.0,
             quiet=True,

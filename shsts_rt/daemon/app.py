@@ -23,6 +23,7 @@ import signal
 import sqlite3
 import stat
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -48,6 +49,8 @@ from .notify import Notifier
 from .operator import OperatorServer, SetpointStore, install_exception_handler
 
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_UNREACHABLE = 0, 1, 2, 3
+# run --emulator: (cfg, regmap, "lockstep" | "realtime") -> an async context manager whose value has .port
+PlcServerFactory = Callable[[DaemonConfig, RegisterMap, Literal["lockstep", "realtime"]], Any]
 
 
 def tick_line(rec: dict[str, Any], density_kg_per_l: float) -> str:
@@ -83,7 +86,7 @@ async def run_daemon(
     *,
     state_dir: Path,
     plc: tuple[str, int] | None = None,
-    emulator: bool = False,
+    emulator: PlcServerFactory | None = None,
     ticks: int | None = None,
     wall_period_s: float | None = None,
     quiet: bool = False,
@@ -93,7 +96,11 @@ async def run_daemon(
     ready: asyncio.Event | None = None,
     loop_out: list[ControlLoop] | None = None,
 ) -> int:
-    """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port)."""
+    """The whole daemon; the keyword arguments after ``quiet`` are for tests (a FakeClock, a port).
+
+    ``emulator``: a factory ``(cfg, regmap, mode) -> async context manager with .port`` serving a PLC on
+    127.0.0.1 for ``run --emulator`` (the CLI passes :func:`shsts_rt.sim.rig.emulator_server`: the daemon
+    does not import the simulator)."""
     log = logsetup.get_logger()
     regmap = RegisterMap.from_file(cfg.plc_map_path())
     bad_dir = prepare_state_dir(state_dir)
@@ -130,18 +137,17 @@ async def run_daemon(
                 return EXIT_CONFIG
             stack.callback(historian.close)
         host, tcp_port = plc or (cfg.plc.host, cfg.plc.port)
-        if emulator and port is None:
-            from ..sim.emulator.plc import PlcCore
-            from ..sim.emulator.server import Emulator
-            from ..sim.plant import Plant, load_plant_config
-
+        if emulator is not None and port is None:
+            if not callable(emulator):
+                raise TypeError(
+                    "run_daemon(emulator=...) takes a PLC server factory (shsts_rt.sim.rig.emulator_server)"
+                )
             mode: Literal["lockstep", "realtime"] = "lockstep" if wall_period_s is not None else "realtime"
             try:
-                plant_cfg = load_plant_config(cfg.plant_path())
+                server_cm = emulator(cfg, regmap, mode)
             except ConfigError as exc:
                 return exc.report()
-            core = PlcCore(Plant(plant_cfg, seed=0), regmap, mode=mode, period_s=cfg.loop.period_s)
-            emu = await stack.enter_async_context(Emulator(core, host="127.0.0.1", port=0))
+            emu = await stack.enter_async_context(server_cm)
             host, tcp_port = "127.0.0.1", emu.port
             log.info("emulator started", mode=mode, host=host, port=tcp_port)
         if port is None:
@@ -387,8 +393,15 @@ def tick_lines_wanted(ns: argparse.Namespace) -> bool:
     return tty and not logsetup.under_systemd()
 
 
-def run_cli(ns: argparse.Namespace) -> int:
+def run_cli(ns: argparse.Namespace, emulator: PlcServerFactory | None = None) -> int:
+    """``shsts-rt run``; ``emulator``: the PLC server factory for ``--emulator`` (the CLI's, see cli.py)."""
     from ..paths import find_config
+
+    if ns.emulator and emulator is None:
+        print(
+            "shsts-rt run: --emulator given but no emulator to start (use the shsts-rt CLI)", file=sys.stderr
+        )
+        return EXIT_ERROR
 
     config_path, _how = find_config(ns.config)
     try:
@@ -407,7 +420,7 @@ def run_cli(ns: argparse.Namespace) -> int:
                 cfg,
                 state_dir=state_dir,
                 plc=ns.plc,
-                emulator=ns.emulator,
+                emulator=emulator if ns.emulator else None,
                 ticks=ns.ticks,
                 wall_period_s=ns.wall_period,
                 quiet=not tick_lines_wanted(ns),

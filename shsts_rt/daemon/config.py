@@ -16,6 +16,7 @@ import dataclasses
 import math
 import os
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Literal
@@ -437,8 +438,11 @@ def _kind(data: Any) -> str:
     return "daemon"
 
 
-def check_file(path: str | Path) -> tuple[str, list[str]]:
-    """Validate one configuration file of any kind; (kind, problem lines). Empty lines: valid."""
+def check_file(path: str | Path, schemas: Mapping[str, type] | None = None) -> tuple[str, list[str]]:
+    """Validate one configuration file of any kind; (kind, problem lines). Empty lines: valid.
+
+    ``schemas``: the dataclasses of the kinds the daemon does not read itself (``{"plant": PlantConfig}``,
+    the emulator's file, given by the CLI: the daemon does not import the simulator)."""
     p = Path(path)
     try:
         data = configutil.load_yaml(p)
@@ -455,10 +459,12 @@ def check_file(path: str | Path) -> tuple[str, list[str]]:
             problems = validate_setpoints(DaemonConfig(), sp.fuel_lpm, sp.air_kg_s, sp.afr)
             if problems:
                 return kind, [f"{p}: {m}" for m in problems]
+        elif kind in (schemas or {}):
+            configutil.build((schemas or {})[kind], data, source=str(p))
         elif kind == "plant":
-            from ..sim.plant.config import PlantConfig
-
-            configutil.build(PlantConfig, data, source=str(p))
+            return kind, [
+                f"{p}: a plant file; check it with `shsts-rt check-config` (the simulator's schema)"
+            ]
         else:
             load_daemon_config(p)
     except ConfigError as exc:
@@ -466,7 +472,7 @@ def check_file(path: str | Path) -> tuple[str, list[str]]:
     return kind, []
 
 
-def check_config_cli(ns: argparse.Namespace) -> int:
+def check_config_cli(ns: argparse.Namespace, schemas: Mapping[str, type] | None = None) -> int:
     """``shsts-rt check-config [FILE]``: 0 valid, 2 with every problem listed on stderr. Without FILE: the
     daemon configuration ``run`` would use (paths.find_config)."""
     name = ns.file
@@ -474,7 +480,7 @@ def check_config_cli(ns: argparse.Namespace) -> int:
         path, how = paths.find_config(None)
         name = str(path)
         print(f"checking {name} ({how})")
-    kind, lines = check_file(name)
+    kind, lines = check_file(name, schemas)
     if lines:
         for line in lines:
             print(line, file=sys.stderr)

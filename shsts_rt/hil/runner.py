@@ -140,18 +140,11 @@ async def run_once(
     from ..clock import FakeClock
     from ..control import build_controller
     from ..daemon.config import SetpointsFile, validate_setpoints
-    from ..daemon.loop import ControlLoop
-    from ..registers import RegisterMap
-    from ..sim.emulator.plc import PlcCore
-    from ..sim.plant import Plant
+    from ..sim.faults import LINK_FAULTS, clear_fault, start_fault
+    from ..sim.rig import build_rig
 
     plant_cfg = build.plant_config_for(sc, run)
     dcfg = build.daemon_config_for(sc, run)
-    regmap = RegisterMap.from_file(dcfg.plc_map_path())
-    plant = Plant(plant_cfg, seed=sc.seed)
-    fuel_v, air_v = plant.settle(sc.initial.fuel_lpm, sc.initial.air_kg_s)
-    core = PlcCore(plant, regmap, mode="lockstep", period_s=sc.period_s)
-    core.preset(fuel_v, air_v)
     controller = build_controller(dcfg.control, controller_name)
     sp0 = sc.setpoints[0]
     assert sp0.fuel_lpm is not None and sp0.air_kg_s is not None  # Scenario.check
@@ -163,7 +156,6 @@ async def run_once(
         )
     if inprocess and sc.faults:
         raise ScenarioRunError(f"{sc.name}: faults need the Modbus path (run without --inprocess)")
-    clock = FakeClock()
     period = sc.period_s
     schedule = {int(round(c.t_s / period)): c for c in sc.setpoints[1:]}
     faults: dict[int, list[Any]] = {}
@@ -178,17 +170,39 @@ async def run_once(
     ticks = sc.ticks
     loop_ref: list[Any] = []
     log = RecordingLog(lambda: loop_ref[0].k if loop_ref else 0)
+    if inprocess:
+        transport = "inprocess"
+    else:
+        transport = "proxy" if any(LINK_FAULTS[f.kind].where == "proxy" for f in sc.faults) else "tcp"
 
-    async def drive(port: Any, emu: Any | None) -> None:
-        loop = ControlLoop(
-            dcfg, port, controller, clock, historian=None, setpoints=first, regmap=regmap, log=log
-        )
+    t0 = time.perf_counter()
+    # Lockstep has no real-time constraint: a generous request timeout keeps a scheduling hiccup on a loaded
+    # CI machine from becoming a lost link and a different trajectory. Any tick that still loses the link
+    # without a scheduled fault fails the run ("unscheduled link faults").
+    async with build_rig(
+        None,
+        transport=transport,  # type: ignore[arg-type]
+        cfg=dcfg,
+        plant_cfg=plant_cfg,
+        plant_seed=sc.seed,
+        period_s=period,
+        settle=(sc.initial.fuel_lpm, sc.initial.air_kg_s),
+        boot_settled=True,  # the PLC boots over the settled plant (its boot scan reads the initial flows)
+        setpoints=first,
+        controller=controller,
+        historian=False,
+        timeout_s=max(dcfg.plc.timeout_s, HIL_TIMEOUT_S),
+        clock=FakeClock(),
+        log=log,
+    ) as rig:
+        loop, clock, plant = rig.loop, rig.clock, rig.plant
+        loop.on_tick = None  # the rows below are the record
         loop_ref.append(loop)
         for k in range(ticks):
             for f in ends.get(k, []):
-                await _end_fault(emu, f)
+                await clear_fault(rig, f.kind, fc=f.fc)
             for f in faults.get(k, []):
-                await _start_fault(emu, f)
+                await start_fault(rig, f.kind, value=f.value, fc=f.fc)
             change = schedule.get(k)
             if change is not None:
                 # through the operator API, with the operator's bounds, AFR and step limits
@@ -205,26 +219,6 @@ async def run_once(
             rows.append(_row(k * period, t_plant, act_f, act_a, density, rec))
             if progress is not None and ((k + 1) % 10 == 0 or k + 1 == ticks):
                 progress(run.name, k + 1, ticks)
-
-    t0 = time.perf_counter()
-    if inprocess:
-        from ..io.inprocess import InProcessPort
-
-        await drive(InProcessPort(core, regmap), None)
-    else:
-        from ..io.modbus import ModbusPort
-        from ..sim.emulator.server import Emulator
-
-        async with Emulator(core, host="127.0.0.1", port=0) as emu:
-            # Lockstep has no real-time constraint: a generous request timeout keeps a scheduling hiccup
-            # on a loaded CI machine from becoming a lost link and a different trajectory. Any tick that
-            # still loses the link without a scheduled fault fails the run ("unscheduled link faults").
-            timeout = max(dcfg.plc.timeout_s, HIL_TIMEOUT_S)
-            port = ModbusPort(regmap, "127.0.0.1", emu.port, timeout_s=timeout)
-            try:
-                await drive(port, emu)
-            finally:
-                port.close()
     wall = time.perf_counter() - t0
     figures = evaluate.run_metrics(
         sc,
@@ -243,35 +237,6 @@ def _afr_min(dcfg: Any) -> float:
     from ..daemon.config import envelope
 
     return envelope(dcfg)[0]
-
-
-async def _start_fault(emu: Any, f: Any) -> None:
-    if emu is None:
-        raise ScenarioRunError("faults need the Modbus path")
-    if f.kind == "drop_connections":
-        await _maybe_await(emu.drop_connections())
-    elif f.kind == "silent":
-        await _maybe_await(emu.set_silent(True))
-    elif f.kind == "delay":
-        await _maybe_await(emu.set_delay(f.value if f.value is not None else 0.5))
-    elif f.kind == "exception":
-        await _maybe_await(emu.set_exception(int(f.value) if f.value is not None else 4))
-    elif f.kind == "restart":
-        await _maybe_await(emu.restart())
-
-
-async def _end_fault(emu: Any, f: Any) -> None:
-    if f.kind == "silent":
-        await _maybe_await(emu.set_silent(False))
-    elif f.kind == "delay":
-        await _maybe_await(emu.set_delay(0.0))
-    elif f.kind == "exception":
-        await _maybe_await(emu.set_exception(None))
-
-
-async def _maybe_await(x: Any) -> None:
-    if asyncio.iscoroutine(x) or isinstance(x, asyncio.Future):
-        await x
 
 
 def _row(

@@ -23,8 +23,8 @@ Schema (units in the key names; every key except ``duration_s`` and ``setpoints`
       - {t_s: 0, fuel_lpm: 5.23, air_kg_s: 1.0, afr: 14.7}
     disturbances:                     # input-voltage offsets (plant Disturbance)
       - {channel: air, t_s: 50, offset_v: 0.1}          # until_s: null = stays on
-    faults:                           # emulator fault injection (Modbus path only)
-      - {t_s: 80, kind: drop_connections}
+    faults:                           # link/PLC faults (shsts_rt.sim.faults; Modbus path only)
+      - {t_s: 80, kind: drop_connections}     # also: duration_s, value, fc
     runs:                             # variants drawn in the same figure (default: one run "main")
       - {name: coordinated, label: "with coordinator"}
       - {name: uncoordinated, label: "without", control: {"coordinator.enabled": false}}
@@ -53,6 +53,7 @@ from typing import Any, Literal
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
 from ..paths import scenario_dir
+from ..sim.faults import FAULT_NAMES, fault_problem
 from ..sim.plant.config import Disturbance
 
 DEFAULT_SCENARIO_DIR = scenario_dir()  # the packaged hil/scenarios
@@ -104,7 +105,7 @@ METRIC_KEYS = (
     + tuple(f"robustness.{k}" for k in ROBUSTNESS_METRIC_KEYS)
 )
 
-FAULT_KINDS = ("drop_connections", "silent", "delay", "exception", "restart")
+FAULT_KINDS = FAULT_NAMES  # the one fault vocabulary (shsts_rt.sim.faults), shared with the soak
 
 
 @dataclass(frozen=True)
@@ -139,12 +140,19 @@ DisturbanceSpec = Disturbance
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """Emulator fault injection at ``t_s`` (only over Modbus; the in-process path refuses it)."""
+    """Link/PLC fault ``kind`` (a name of :data:`shsts_rt.sim.faults.LINK_FAULTS`) at ``t_s``, for
+    ``duration_s`` (None: until the end); only over Modbus (the in-process path refuses it); the proxy
+    faults put a :class:`~shsts_rt.sim.faults.FaultProxy` in front of the emulator."""
 
     t_s: float = field(metadata=rng(ge=0))
-    kind: Literal["drop_connections", "silent", "delay", "exception", "restart"]
+    kind: str
     duration_s: float | None = field(default=None, metadata=rng(gt=0))
     value: float | None = None  # delay seconds, or the Modbus exception code
+    fc: int | None = field(default=None, metadata=rng(ge=1, le=127))  # only this function code
+
+    def check(self) -> list[tuple[str, str]]:
+        problem = fault_problem(self.kind)
+        return [("kind", problem)] if problem else []
 
 
 @dataclass(frozen=True)

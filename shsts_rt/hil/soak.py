@@ -3,9 +3,9 @@ against the emulator over loopback Modbus/TCP, with a random fault schedule draw
 
 What runs (the same code as on the rig, only time is driven):
 
-* the lockstep emulator (:class:`~shsts_rt.sim.emulator.server.Emulator` + ``PlcCore`` + the plant) on
-  127.0.0.1, an ephemeral port;
-* in front of it a :class:`FaultProxy` (a small asyncio TCP proxy, loopback only) that injects the network
+* the rig of :func:`shsts_rt.sim.rig.build_rig` with ``transport="proxy"``: the lockstep emulator
+  (:class:`~shsts_rt.sim.emulator.server.Emulator` + ``PlcCore`` + the plant) on 127.0.0.1, an ephemeral
+  port; in front of it a :class:`~shsts_rt.sim.faults.FaultProxy` (loopback only) that injects the network
   faults the emulator cannot: RST in the middle of a request, truncated frames, wrong reply types and
   lengths, and *late answers re-stamped with the next request's transaction id* (pymodbus-3.16.md P8,
   the worst case: a stale reply that the client's TID check cannot tell from the real one);
@@ -14,9 +14,10 @@ What runs (the same code as on the rig, only time is driven):
   the real SQLite historian. Ticks are driven one by one with ``ControlLoop.tick()`` so the fault schedule
   is applied between ticks.
 
-Fault classes (``FAULT_CLASSES``; each injection picks its duration and parameters from the seeded RNG;
-classes are drawn as shuffled rounds, so every class occurs once every ``len(FAULT_CLASSES)``
-injections):
+Fault classes (``FAULT_CLASSES``; the link and PLC classes are faults of the one vocabulary of
+:mod:`shsts_rt.sim.faults` (``LINK_CLASSES``), which the HIL scenarios use too; each injection picks its
+duration and parameters from the seeded RNG; classes are drawn as shuffled rounds, so every class occurs
+once every ``len(FAULT_CLASSES)`` injections):
 
 ========================  =====================================================================
 class                     injection
@@ -90,9 +91,7 @@ import gc
 import json
 import math
 import random
-import socket
 import sqlite3
-import struct
 import sys
 import time
 import traceback
@@ -103,246 +102,8 @@ from typing import Any
 
 from ..daemon.logsetup import LevelMethods
 from ..progress import ProgressBar
+from ..sim.faults import LINK_FAULTS, clear_fault, start_fault
 from ..units import kg_s_to_lpm, lpm_to_kg_s
-
-# ============================================================================ the fault proxy
-MBAP_LEN = 6  # transaction id (2), protocol id (2), length (2); then unit id (1) + PDU
-
-PROXY_MODES = (
-    "pass",
-    "reset",
-    "hold",
-    "delay_request",
-    "delay_reply",
-    "truncate",
-    "stale",
-    "wrong_fc",
-    "short_reply",
-)
-
-
-def frame_fc(frame: bytes) -> int:
-    """Function code of a Modbus/TCP frame (exception bit cleared); -1 if the frame is too short."""
-    return frame[7] & 0x7F if len(frame) > 7 else -1
-
-
-def restamp(frame: bytes, tid: int) -> bytes:
-    """The frame with its transaction id replaced by ``tid``."""
-    return struct.pack(">H", tid & 0xFFFF) + frame[2:]
-
-
-def rewrite_fc(frame: bytes) -> bytes:
-    """A reply with a *wrong* function code but a body that still parses: FC3 <-> FC4 (same layout),
-    FC16 -> FC6 (address + value, the same 4 bytes). Exception replies are left alone."""
-    fc = frame[7]
-    new = {3: 4, 4: 3, 16: 6}.get(fc)
-    if new is None:
-        return frame
-    return frame[:7] + bytes([new]) + frame[8:]
-
-
-def drop_register(frame: bytes) -> bytes:
-    """A read reply (FC3/FC4) with its last register removed (byte count and MBAP length fixed up)."""
-    if frame[7] not in (3, 4) or len(frame) < 11 or frame[8] < 2:
-        return frame
-    body = frame[9:-2]
-    length = 3 + len(body)
-    return frame[:4] + struct.pack(">H", length) + frame[6:8] + bytes([frame[8] - 2]) + body
-
-
-@dataclass(eq=False)  # hashed by identity: kept in a set of live connections
-class _Conn:
-    client_w: asyncio.StreamWriter
-    upstream_w: asyncio.StreamWriter | None = None
-    held: bytes | None = None  # stale mode: a reply held back, delivered on the next request
-    last_tid: int = 0
-    tasks: list[asyncio.Task[None]] = field(default_factory=list)
-
-
-class FaultProxy:
-    """Loopback TCP proxy (Modbus/TCP framing) between a client and a server, injecting network faults
-    frame by frame. Only ever binds ``127.0.0.1``.
-
-    ``arm(mode, fcs=None, count=None, delay_s=0.0)``: apply ``mode`` to frames whose function code is in
-    ``fcs`` (None: every one), for the next ``count`` matching frames (None: until ``arm("pass")``).
-    Request-side modes: ``reset`` (TCP RST instead of forwarding), ``hold`` (swallow), ``delay_request``
-    (forward after ``delay_s``: the server executes it after the client gave up). Reply-side modes:
-    ``delay_reply``, ``truncate`` (half the frame, then close), ``stale`` (hold the reply; deliver it,
-    re-stamped with the next request's transaction id, before that request's real reply), ``wrong_fc``,
-    ``short_reply``. ``set_listening(False)`` closes the listener (clients get ECONNREFUSED).
-    """
-
-    def __init__(self, upstream_port: int, upstream_host: str = "127.0.0.1", port: int = 0) -> None:
-        self.upstream = (upstream_host, upstream_port)
-        self.host = "127.0.0.1"
-        self.port = port
-        self.mode = "pass"
-        self.fcs: set[int] | None = None
-        self.count: int | None = None
-        self.delay_s = 0.0
-        self._server: asyncio.AbstractServer | None = None
-        self._conns: set[_Conn] = set()
-        self._timers: set[asyncio.TimerHandle] = set()
-        self.function_codes: Counter[int] = Counter()  # every request's function code
-        self.requests: deque[bytes] = deque(maxlen=256)  # the last requests, raw
-        self.injected = 0  # frames a fault was applied to
-        self.accepted = 0  # client connections accepted
-
-    # -- lifecycle ---------------------------------------------------------------------------------------
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(self._handle, self.host, self.port)
-        self.port = self._server.sockets[0].getsockname()[1]
-
-    async def stop(self) -> None:
-        await self.set_listening(False)
-
-    async def set_listening(self, on: bool) -> None:
-        if on and self._server is None:
-            await self.start()
-        elif not on and self._server is not None:
-            self._server.close()
-            self._server = None
-            self.drop_all()
-            with contextlib.suppress(Exception):
-                await asyncio.sleep(0)
-
-    def drop_all(self) -> None:
-        for c in list(self._conns):
-            self._close(c)
-        for h in self._timers:
-            h.cancel()
-        self._timers.clear()
-
-    async def __aenter__(self) -> FaultProxy:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc: object) -> None:
-        await self.stop()
-
-    # -- configuration -------------------------------------------------------------------------------------
-    def arm(
-        self, mode: str, fcs: set[int] | None = None, count: int | None = None, delay_s: float = 0.0
-    ) -> None:
-        if mode not in PROXY_MODES:
-            raise ValueError(f"unknown proxy mode {mode!r} (one of {', '.join(PROXY_MODES)})")
-        self.mode, self.fcs, self.count, self.delay_s = mode, fcs, count, delay_s
-
-    def _applies(self, fc: int, modes: tuple[str, ...]) -> bool:
-        if self.mode not in modes or (self.fcs is not None and fc not in self.fcs):
-            return False
-        if self.count is not None:
-            if self.count <= 0:
-                return False
-            self.count -= 1
-            if self.count == 0:
-                self.mode = "pass"
-        self.injected += 1
-        return True
-
-    # -- plumbing ------------------------------------------------------------------------------------------
-    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        conn = _Conn(writer)
-        self._conns.add(conn)
-        self.accepted += 1
-        try:
-            up_r, up_w = await asyncio.open_connection(*self.upstream)
-        except OSError:
-            self._close(conn)
-            return
-        conn.upstream_w = up_w
-        loop = asyncio.get_running_loop()
-        conn.tasks = [loop.create_task(self._c2s(conn, reader)), loop.create_task(self._s2c(conn, up_r))]
-        with contextlib.suppress(asyncio.CancelledError):
-            await asyncio.wait(conn.tasks, return_when=asyncio.FIRST_COMPLETED)
-        self._close(conn)
-
-    @staticmethod
-    async def _frame(reader: asyncio.StreamReader) -> bytes | None:
-        try:
-            head = await reader.readexactly(MBAP_LEN)
-            (length,) = struct.unpack(">H", head[4:6])
-            return head + await reader.readexactly(length)
-        except (asyncio.IncompleteReadError, ConnectionError, OSError):
-            return None
-
-    def _close(self, conn: _Conn, rst: bool = False) -> None:
-        self._conns.discard(conn)
-        if rst:
-            sock = conn.client_w.get_extra_info("socket")
-            if sock is not None:
-                with contextlib.suppress(OSError):
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-            conn.client_w.transport.abort()
-        else:
-            conn.client_w.close()
-        if conn.upstream_w is not None:
-            conn.upstream_w.close()
-        for t in conn.tasks:
-            if t is not asyncio.current_task():
-                t.cancel()
-
-    def _later(self, delay: float, fn: Any, *args: Any) -> None:
-        loop = asyncio.get_running_loop()
-        handle: asyncio.TimerHandle
-
-        def run() -> None:
-            self._timers.discard(handle)
-            fn(*args)
-
-        handle = loop.call_later(delay, run)
-        self._timers.add(handle)
-
-    @staticmethod
-    def _send(w: asyncio.StreamWriter | None, data: bytes) -> None:
-        if w is not None and not w.is_closing():
-            w.write(data)
-
-    async def _c2s(self, conn: _Conn, reader: asyncio.StreamReader) -> None:
-        while True:
-            frame = await self._frame(reader)
-            if frame is None:
-                return
-            fc = frame_fc(frame)
-            self.function_codes[fc] += 1
-            self.requests.append(frame)
-            (conn.last_tid,) = struct.unpack(">H", frame[:2])
-            if conn.held is not None:  # stale: the held reply answers this request first
-                self._send(conn.client_w, restamp(conn.held, conn.last_tid))
-                conn.held = None
-            if self._applies(fc, ("reset",)):
-                self._close(conn, rst=True)
-                return
-            if self._applies(fc, ("hold",)):
-                continue
-            if self._applies(fc, ("delay_request",)):
-                self._later(self.delay_s, self._send, conn.upstream_w, frame)
-                continue
-            self._send(conn.upstream_w, frame)
-
-    async def _s2c(self, conn: _Conn, reader: asyncio.StreamReader) -> None:
-        while True:
-            frame = await self._frame(reader)
-            if frame is None:
-                return
-            fc = frame_fc(frame)
-            if self._applies(fc, ("delay_reply",)):
-                self._later(self.delay_s, self._send, conn.client_w, frame)
-            elif self._applies(fc, ("truncate",)):
-                self._send(conn.client_w, frame[: max(1, len(frame) // 2)])
-                with contextlib.suppress(ConnectionError, OSError):
-                    await conn.client_w.drain()
-                self._close(conn)
-                return
-            elif self._applies(fc, ("stale",)):
-                conn.held = frame
-            elif self._applies(fc, ("wrong_fc",)):
-                self._send(conn.client_w, rewrite_fc(frame))
-            elif self._applies(fc, ("short_reply",)):
-                self._send(conn.client_w, drop_register(frame))
-            else:
-                self._send(conn.client_w, frame)
-
 
 # ============================================================================ the soak
 FAULT_CLASSES = (
@@ -373,6 +134,22 @@ FAULT_CLASSES = (
     "disk_full",
 )
 SOAK_TIMEOUT_S = 0.05
+# the soak's link and PLC classes in the one fault vocabulary (shsts_rt.sim.faults): class -> (fault, value,
+# fc); the fc, the exception code and the reply mode are drawn per injection (Soak._inject)
+LINK_CLASSES: dict[str, tuple[str, float | None, int | None]] = {
+    "conn_refused": ("refuse", None, None),
+    "conn_reset": ("reset", None, None),
+    "silent_peer": ("silent", None, None),
+    "delay_timeout": ("delay", 2 * SOAK_TIMEOUT_S, None),
+    "late_answer": ("stale", None, None),
+    "truncated_frame": ("truncate", None, None),
+    "wrong_reply": ("wrong_fc", None, 4),
+    "exception_read": ("exception", None, 4),
+    "exception_write": ("exception", None, 16),
+    "plc_reboot": ("reboot", None, None),
+    "plc_restart_warm": ("restart", None, None),
+    "plc_outage_cold": ("outage", None, None),
+}
 FUEL_068 = kg_s_to_lpm(0.068, 0.78)  # 0.068 kg/s of kerosene at 780 kg/m3 = 5.2308 L/min (paper Fig. 6)
 
 BAD_OPERATOR_REQUESTS: tuple[bytes, ...] = (
@@ -406,6 +183,7 @@ class Injection:
     params: dict[str, Any] = field(default_factory=dict)
     detect_tick: int | None = None
     recover_tick: int | None = None
+    link: tuple[str, int | None] | None = None  # (fault name, function code) of a link class
 
 
 class SoakLog(LevelMethods):
@@ -542,40 +320,31 @@ class Soak:
         return self._round.pop()
 
     # -- injection -------------------------------------------------------------------------------------------
-    async def _inject(self, cls: str, rig: Any, proxy: FaultProxy) -> Injection:
+    async def _inject(self, cls: str, rig: Any) -> Injection:
         r = self.rng
-        core, emu, loop = rig.core, rig.emu, rig.loop
+        core, loop = rig.core, rig.loop
         inj = Injection(cls, self.k)
         ch = r.choice(("fuel", "air"))
         p = inj.params
         dur = r.randint(1, 6)
-        if cls == "conn_refused":
-            await proxy.set_listening(False)
-        elif cls == "conn_reset":
-            p["fc"] = r.choice((4, 16, None))
-            proxy.arm("reset", fcs=None if p["fc"] is None else {p["fc"]})
-        elif cls == "silent_peer":
-            emu.set_silent(True)
-        elif cls == "delay_timeout":
-            emu.set_delay(2 * SOAK_TIMEOUT_S)
-        elif cls == "late_answer":
-            p["fc"] = r.choice((4, 16))
-            proxy.arm("stale", fcs={p["fc"]})
-        elif cls == "truncated_frame":
-            p["fc"] = r.choice((4, 16))
-            proxy.arm("truncate", fcs={p["fc"]})
-        elif cls == "wrong_reply":
-            p["mode"] = r.choice(("wrong_fc", "short_reply"))
-            proxy.arm(p["mode"], fcs={4})
-        elif cls == "exception_read":
-            p["code"] = r.choice((4, 6, 11))
-            emu.set_exception(4, p["code"])
-        elif cls == "exception_write":
-            p["code"] = r.choice((4, 6))
-            emu.set_exception(16, p["code"])
-        elif cls == "plc_reboot":
-            await emu.restart(keep_state=False)
-            dur = 0
+        if cls in LINK_CLASSES:
+            fault, value, fc = LINK_CLASSES[cls]
+            if cls == "conn_reset":
+                p["fc"] = fc = r.choice((4, 16, None))
+            elif cls in ("late_answer", "truncated_frame"):
+                p["fc"] = fc = r.choice((4, 16))
+            elif cls == "wrong_reply":
+                p["mode"] = fault = r.choice(("wrong_fc", "short_reply"))
+            elif cls == "exception_read":
+                p["code"] = value = r.choice((4, 6, 11))
+            elif cls == "exception_write":
+                p["code"] = value = r.choice((4, 6))
+            inj.link = (fault, fc)
+            await start_fault(rig, fault, value=value, fc=fc)
+            if LINK_FAULTS[fault].momentary:
+                dur = 0
+            elif cls == "plc_outage_cold":
+                dur = r.randint(loop.cfg.fallback.hold_ticks + 1, loop.cfg.fallback.hold_ticks + 5)
         elif cls == "watchdog_trip":
             core.advance(core.watchdog_s + 0.5)
             core.refresh_inputs()
@@ -606,12 +375,6 @@ class Soak:
             if self._bad_operator(rig):  # every request refused, nothing changed: detected at once
                 inj.detect_tick = self.k
             dur = 0
-        elif cls == "plc_restart_warm":
-            await emu.restart(keep_state=True)
-            dur = 0
-        elif cls == "plc_outage_cold":
-            await emu.stop()
-            dur = r.randint(loop.cfg.fallback.hold_ticks + 1, loop.cfg.fallback.hold_ticks + 5)
         elif cls == "second_writer":
             self._second = self._second_daemon(rig)
             dur = r.randint(3, 8)
@@ -630,27 +393,14 @@ class Soak:
         p["ticks"] = dur
         return inj
 
-    async def _clear(self, inj: Injection, rig: Any, proxy: FaultProxy) -> None:
-        core, emu, loop = rig.core, rig.emu, rig.loop
+    async def _clear(self, inj: Injection, rig: Any) -> None:
+        core, loop = rig.core, rig.loop
         ch = inj.params["channel"]
         cls = inj.cls
-        if cls == "conn_refused":
-            await proxy.set_listening(True)
-        elif cls in ("conn_reset", "late_answer", "truncated_frame", "wrong_reply"):
-            proxy.arm("pass")
-        elif cls == "silent_peer":
-            emu.set_silent(False)
-        elif cls == "delay_timeout":
-            emu.set_delay(0.0)
-        elif cls == "exception_read":
-            emu.set_exception(4, None)
-        elif cls == "exception_write":
-            emu.set_exception(16, None)
+        if inj.link is not None:
+            await clear_fault(rig, inj.link[0], fc=inj.link[1])
         elif cls == "watchdog_trip":
             loop.request_reset()  # the operator's reset: the daemon never resets a trip by itself
-        elif cls == "plc_outage_cold":
-            core.reboot()
-            await emu.start()
         elif cls == "second_writer":
             if self._second is not None:
                 self._second.port.close()
@@ -789,8 +539,7 @@ class Soak:
     # -- the run -------------------------------------------------------------------------------------------
     async def run(self) -> dict[str, Any]:
         from ..daemon.config import envelope, load_daemon_config
-        from ..daemon.testing import lockstep_rig
-        from ..io.modbus import ModbusPort
+        from ..sim.rig import build_rig
 
         self.out.mkdir(parents=True, exist_ok=True)
         cfg = load_daemon_config()
@@ -807,8 +556,8 @@ class Soak:
         warm = min(1000, max(self.ticks // 10, 1))
         rss_warm = rss_end = 0.0
         try:
-            async with lockstep_rig(
-                state, settle=(FUEL_068, 1.0), cfg=cfg, log=log, plant_seed=self.seed
+            async with build_rig(
+                state, transport="proxy", settle=(FUEL_068, 1.0), cfg=cfg, log=log, plant_seed=self.seed
             ) as rig:
                 rig.loop.on_tick = None  # keep nothing in memory: the historian is the record
                 from ..daemon.operator import OperatorServer
@@ -823,85 +572,78 @@ class Soak:
                     self._server = OperatorServer(rig.loop, sock, 0o660)
                 self._instrument(rig.core)
                 self._mark_historian(rig)
-                async with FaultProxy(rig.emu.port) as proxy:
-                    rig.port.close()
-                    rig.loop.port = ModbusPort(
-                        rig.core.regmap, "127.0.0.1", proxy.port, timeout_s=SOAK_TIMEOUT_S
-                    )
-                    rig.port = rig.loop.port
-                    T = rig.loop.wall_period_s
-                    next_fault = self.rng.randint(*self.gap)
-                    next_setpoint = next_fault // 2
-                    for k in range(self.ticks):
-                        self.k = k
-                        inj = self.active
-                        if inj is not None and self.k >= inj.start + inj.params["ticks"]:
-                            await self._clear(inj, rig, proxy)
-                            self.active = None
-                            next_fault = self.k + self.rng.randint(*self.gap)
-                            next_setpoint = self.k + (next_fault - self.k) // 2
-                        if self.active is None and self.k == next_fault:
-                            self.active = await self._inject(self._next_class(), rig, proxy)
-                            self.injections.append(self.active)
-                        if self.active is None and self.k == next_setpoint and self.rng.random() < 0.5:
-                            self._move_setpoint(rig.loop, "fuel")
-                        if self.active is not None:
-                            self._per_tick(self.active, rig)
-                            if self._second is not None:  # the second master ticks too
-                                self._second.clock.advance(T)
-                                with contextlib.suppress(Exception):
-                                    await self._second.tick()
-                        elif (
-                            rig.loop.state == "lockout"
-                            and rig.loop.fb.resume_refusal() is None
-                            and rig.loop.request_resume().ok
-                        ):
-                            # the operator re-admits fuel once the fault is gone (the daemon never does
-                            # by itself with the default configuration: auto_recoveries stays 0)
-                            self.operator_resumes += 1
-                        rig.clock.advance(T)
-                        before = rig.core.input_values
-                        self._seq0 = self._seq
-                        t = time.perf_counter()
-                        try:
-                            rec = await rig.loop.tick()
-                        except Exception:  # counted, logged, and the soak goes on with the next tick
-                            self.crashes += 1
-                            log.error("tick crashed", tick=self.k, traceback=traceback.format_exc())
-                            continue
-                        dt = time.perf_counter() - t
-                        self.worst_tick_s = max(self.worst_tick_s, dt)
-                        if self.active is None and rec["link"]:
-                            self.worst_clean_tick_s = max(self.worst_clean_tick_s, dt)
-                        self._observe(rec, before, rig, afr_min, density)
-                        if self.k + 1 == warm:
-                            gc.collect()
-                            rss_warm = rss_mb()
-                        if bar is not None and (self.k + 1) % 200 == 0:
-                            bar.update(self.k + 1, f"ticks, {len(self.injections)} faults")
+                T = rig.loop.wall_period_s
+                next_fault = self.rng.randint(*self.gap)
+                next_setpoint = next_fault // 2
+                for k in range(self.ticks):
+                    self.k = k
+                    inj = self.active
+                    if inj is not None and self.k >= inj.start + inj.params["ticks"]:
+                        await self._clear(inj, rig)
+                        self.active = None
+                        next_fault = self.k + self.rng.randint(*self.gap)
+                        next_setpoint = self.k + (next_fault - self.k) // 2
+                    if self.active is None and self.k == next_fault:
+                        self.active = await self._inject(self._next_class(), rig)
+                        self.injections.append(self.active)
+                    if self.active is None and self.k == next_setpoint and self.rng.random() < 0.5:
+                        self._move_setpoint(rig.loop, "fuel")
                     if self.active is not None:
-                        await self._clear(self.active, rig, proxy)
-                    await self._server.close()
-                    self._second_log.close()
-                    hist = rig.historian
-                    historian_stats = {
-                        "historian_failures": hist.failures if hist is not None else 0,
-                        "historian_dropped": hist.dropped if hist is not None else 0,
-                        "historian_recoveries": hist.recoveries if hist is not None else 0,
-                        "operator_connections_refused": self._server.refused,
-                    }
-                    gc.collect()
-                    rss_end = rss_mb()
-                    function_codes = dict(proxy.function_codes)
-                    fb = rig.loop.fb
-                    fallback = {
-                        "trips": fb.trips,
-                        "lockouts": fb.lockouts,
-                        "resumes": fb.resumes,
-                        "auto_recoveries": fb.auto_recoveries,
-                    }
-                    hist_path = rig.historian.path if rig.historian is not None else None
-                    rig.loop.port.close()
+                        self._per_tick(self.active, rig)
+                        if self._second is not None:  # the second master ticks too
+                            self._second.clock.advance(T)
+                            with contextlib.suppress(Exception):
+                                await self._second.tick()
+                    elif (
+                        rig.loop.state == "lockout"
+                        and rig.loop.fb.resume_refusal() is None
+                        and rig.loop.request_resume().ok
+                    ):
+                        # the operator re-admits fuel once the fault is gone (the daemon never does
+                        # by itself with the default configuration: auto_recoveries stays 0)
+                        self.operator_resumes += 1
+                    rig.clock.advance(T)
+                    before = rig.core.input_values
+                    self._seq0 = self._seq
+                    t = time.perf_counter()
+                    try:
+                        rec = await rig.loop.tick()
+                    except Exception:  # counted, logged, and the soak goes on with the next tick
+                        self.crashes += 1
+                        log.error("tick crashed", tick=self.k, traceback=traceback.format_exc())
+                        continue
+                    dt = time.perf_counter() - t
+                    self.worst_tick_s = max(self.worst_tick_s, dt)
+                    if self.active is None and rec["link"]:
+                        self.worst_clean_tick_s = max(self.worst_clean_tick_s, dt)
+                    self._observe(rec, before, rig, afr_min, density)
+                    if self.k + 1 == warm:
+                        gc.collect()
+                        rss_warm = rss_mb()
+                    if bar is not None and (self.k + 1) % 200 == 0:
+                        bar.update(self.k + 1, f"ticks, {len(self.injections)} faults")
+                if self.active is not None:
+                    await self._clear(self.active, rig)
+                await self._server.close()
+                self._second_log.close()
+                hist = rig.historian
+                historian_stats = {
+                    "historian_failures": hist.failures if hist is not None else 0,
+                    "historian_dropped": hist.dropped if hist is not None else 0,
+                    "historian_recoveries": hist.recoveries if hist is not None else 0,
+                    "operator_connections_refused": self._server.refused,
+                }
+                gc.collect()
+                rss_end = rss_mb()
+                function_codes = dict(rig.proxy.function_codes)
+                fb = rig.loop.fb
+                fallback = {
+                    "trips": fb.trips,
+                    "lockouts": fb.lockouts,
+                    "resumes": fb.resumes,
+                    "auto_recoveries": fb.auto_recoveries,
+                }
+                hist_path = rig.historian.path if rig.historian is not None else None
         finally:
             log.close()
             if bar is not None:

@@ -111,7 +111,7 @@ async def live_records(
 
     from ..daemon.logsetup import RecordingLog
     from ..daemon.operator import OperatorServer
-    from ..daemon.testing import lockstep_rig
+    from ..sim.rig import build_rig
     from .cli import apply
     from .live import LiveTest, SocketSession
     from .outputs import write_model_yaml
@@ -119,7 +119,7 @@ async def live_records(
 
     out: dict[str, Any] = {}
     log = RecordingLog()
-    async with lockstep_rig(
+    async with build_rig(
         state, settle=(FUEL_068, 1.0), plant_cfg=plant_cfg, plant_seed=seed, cfg=cfg, log=log
     ) as rig:
         await rig.run(30)

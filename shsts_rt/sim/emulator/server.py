@@ -11,10 +11,10 @@ async action hook hands every request to :class:`~shsts_rt.sim.emulator.plc.PlcC
   loop advances the core by the measured wall-clock time (``loop.time()``), every ``tick_s``; the core
   sub-steps the plant on its own fixed grid.
 * Fault injection for tests: ``drop_connections()``, ``set_silent(True)`` (connections stay open, requests
-  are swallowed: nothing answered, nothing applied), ``set_delay(s)``, ``set_exception(fc, code)``,
+  are swallowed: nothing answered, nothing applied), ``set_delay(s)``, ``set_exception(code, fc=...)``,
   ``restart(keep_state=True|False)`` (the listener and all connections go away and come back on the same
   port; keep_state=False is a PLC reboot: registers zero, plant physics kept). Sensor faults live on
-  ``core.faults``.
+  ``core.faults``. By name, for scenarios and the soak: :mod:`shsts_rt.sim.faults`.
 """
 
 from __future__ import annotations
@@ -81,7 +81,6 @@ def _install_pymodbus_filter() -> None:
 
 ALLOWED_FUNCTIONS = (3, 4, 16)
 _ANY_FC = -1  # key in the exception table: every function code
-_ALL = object()  # sentinel: set_exception called with one argument
 
 
 class Emulator:
@@ -189,25 +188,21 @@ class Emulator:
             raise ValueError(f"delay must be >= 0 s, got {seconds!r}")
         self._delay_s = seconds
 
-    def set_exception(self, function_code: int | None, code: int | None | object = _ALL) -> None:
-        """Answer function ``function_code`` with Modbus exception ``code``; ``code=None`` back to normal.
-
-        Called with one argument, ``set_exception(code)`` applies ``code`` to every function code and
-        ``set_exception(None)`` clears every injected exception (the form the HIL runner uses)."""
-        if code is _ALL:
-            self._exceptions.clear()
-            if function_code is not None:
-                ExcCodes(function_code)  # ValueError for a code Modbus does not define
-                self._exceptions[_ANY_FC] = function_code
-            return
-        if function_code is None:
-            raise ValueError("set_exception(function_code, code) needs a function code")
+    def set_exception(self, code: int | None, *, fc: int | None = None) -> None:
+        """Answer requests of function code ``fc`` (None: every one) with Modbus exception ``code``;
+        ``code=None`` ends it (for ``fc``, or with ``fc=None`` every injected exception)."""
         if code is None:
-            self._exceptions.pop(function_code, None)
+            if fc is None:
+                self._exceptions.clear()
+            else:
+                self._exceptions.pop(fc, None)
+            return
+        ExcCodes(code)  # ValueError for a code Modbus does not define
+        if fc is None:
+            self._exceptions.clear()
+            self._exceptions[_ANY_FC] = code
         else:
-            assert isinstance(code, int)
-            ExcCodes(code)
-            self._exceptions[function_code] = code
+            self._exceptions[fc] = code
 
     def _release_swallowed(self) -> None:
         for fut in self._swallowed:
