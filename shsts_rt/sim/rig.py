@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from ..clock import FakeClock
+from ..clock import Clock, FakeClock
 from ..daemon.config import SETPOINTS_NAME, DaemonConfig, SetpointsFile, load_daemon_config
 from ..daemon.historian import Historian
 from ..daemon.loop import ControlLoop
@@ -50,9 +50,9 @@ class Rig:
     emu: Any  # shsts_rt.sim.emulator.server.Emulator | None (in-process)
     port: Any
     loop: ControlLoop
-    clock: FakeClock
+    clock: Any  # a FakeClock unless build_rig was given another Clock
     store: SetpointStore | None
-    historian: Historian | None
+    historian: Any  # Historian | None
     records: list[dict[str, Any]] = field(default_factory=list)
     proxy: Any = None  # shsts_rt.sim.faults.FaultProxy with transport="proxy"
 
@@ -110,19 +110,22 @@ async def build_rig(
     setpoints: SetpointsFile | None = None,
     controller: Any = None,
     cfg: DaemonConfig | None = None,
-    historian: bool = True,
+    historian: bool | Any = True,
     plant_seed: int = 0,
     plant_cfg: Any = None,
     period_s: float | None = None,
     boot_settled: bool = False,
     timeout_s: float | None = None,
-    clock: FakeClock | None = None,
+    clock: Clock | None = None,
+    wrap_port: Callable[[Any], Any] | None = None,
     **loop_kw: Any,
 ) -> AsyncIterator[Rig]:
     """Build the rig (module doc). ``state_dir``: the setpoint store and the historian live there; None for
     a rig without state files (the HIL runner: ``setpoints`` then required, no historian). ``timeout_s``:
     the port's request timeout (default ``cfg.plc.timeout_s``); ``period_s``: the PLC's lockstep period
-    (default ``cfg.loop.period_s``); ``loop_kw`` go to :class:`ControlLoop`."""
+    (default ``cfg.loop.period_s``); ``historian``: on/off (in ``state_dir``) or a historian object;
+    ``clock``: default a FakeClock at 1000 s; ``wrap_port``: wraps the port before the loop gets it (the
+    timing benchmark's timing proxy); ``loop_kw`` go to :class:`ControlLoop`."""
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {', '.join(TRANSPORTS)}, got {transport!r}")
     cfg = cfg or load_daemon_config()
@@ -149,9 +152,11 @@ async def build_rig(
         if not store.path.exists():
             store.save(sp)
         sp = store.load()
-        if historian:
+        if historian is True:
             hist = Historian(Path(state_dir) / cfg.historian.file, cfg.historian.synchronous)
-    elif setpoints is None and settle is None:
+    if historian is not True and historian is not False:
+        hist = historian
+    if state_dir is None and setpoints is None and settle is None:
         raise ValueError("a rig without a state directory needs setpoints (or settle)")
     clock = clock if clock is not None else FakeClock(1000.0)
     timeout = timeout_s if timeout_s is not None else cfg.plc.timeout_s
@@ -173,6 +178,8 @@ async def build_rig(
                 proxy = await stack.enter_async_context(FaultProxy(emu.port))
                 target = proxy.port
             port = ModbusPort(regmap, "127.0.0.1", target, timeout_s=timeout)
+        if wrap_port is not None:
+            port = wrap_port(port)
         rig_ref: list[Rig] = []
         # the loop's port, not the one built here: a test may swap it (rig.loop.port = ...)
         stack.callback(lambda: (rig_ref[0].loop.port if rig_ref else port).close())
