@@ -111,14 +111,27 @@ def test_control_and_units_do_not_import_the_rig_side():
 # plots.py imports runner.limit_text lazily while runner imports plots: a known cycle in files another change
 # owns (issue 10); every other hil/ import, build <-> scenario included, must stay acyclic.
 KNOWN_HIL_CYCLE_EDGES = {("shsts_rt.hil.plots", "shsts_rt.hil.runner")}
+# the packages that never import the simulator (sim/); identify/bench.py is the identification's own bench
+# on a simulated rig, the rest of identify/ works on recorded data
+SIM_FREE = ("daemon", "io", "identify")
+SIM_ALLOWED = {"identify/bench.py"}
 
 
-def test_daemon_and_io_never_import_the_simulator():
-    files = [*(PKG / "daemon").rglob("*.py"), *(PKG / "io").rglob("*.py")]
-    assert len(files) > 5
+def test_daemon_io_and_identify_never_import_the_simulator():
+    files = [f for sub in SIM_FREE for f in (PKG / sub).rglob("*.py")]
+    files = [f for f in files if f.relative_to(PKG).as_posix() not in SIM_ALLOWED]
+    assert len(files) > 10
     for f in files:
         bad = {m for m in _module_imports(f) if _under(m, "shsts_rt.sim")}
         assert not bad, f"{f.relative_to(PKG)} imports {sorted(bad)}"
+
+
+def test_the_simulator_check_sees_a_lazy_import(tmp_path, monkeypatch):
+    monkeypatch.setattr(sys.modules[__name__], "PKG", tmp_path)
+    (tmp_path / "daemon").mkdir()
+    f = tmp_path / "daemon" / "app.py"
+    f.write_text("def run():\n    from ..sim.emulator.server import Emulator\n")
+    assert "shsts_rt.sim.emulator.server" in _module_imports(f)
 
 
 def test_the_hil_modules_import_each_other_without_a_cycle():
