@@ -1,6 +1,7 @@
 """``shsts-rt hil run SCENARIO --out DIR``: one scenario, the shipping daemon loop against the emulator.
 
-For every run of the scenario (its variants: with/without predictor, a1 ±20 %, ...):
+For every run of the scenario (its variants: with/without predictor, a1 ±20 %, ...), on the rig of
+:func:`shsts_rt.sim.rig.build_rig` (steps 1-3; the builder the soak, the benchmark and the tests use):
 
 1. the plant (:class:`shsts_rt.sim.plant.Plant`) is built from ``config/plant.yaml`` with the scenario's
    overrides and disturbances, seeded, and settled at the initial flows; the PLC program
@@ -13,7 +14,8 @@ For every run of the scenario (its variants: with/without predictor, a1 ±20 %, 
    it with a :class:`~shsts_rt.clock.FakeClock` (the only difference from production: time is driven,
    not waited for). Lockstep: tick k reads the plant at time k·T and its write moves the plant to
    (k+1)·T. Setpoint changes go through the loop's operator API (validated like an operator's), faults
-   through the emulator's fault injection;
+   by name through the one fault vocabulary (:mod:`shsts_rt.sim.faults`, the soak's too; the proxy
+   faults put a ``FaultProxy`` in front of the emulator);
 4. each tick's record is joined with the actual flows entering the combustor (the plant state, sampled
    at the same plant time as the measurement the tick read), then the metrics and checks are computed.
 
