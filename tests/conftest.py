@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from shsts_rt.plant import Plant, PlantConfig, load_plant_config
 from shsts_rt.registers import RegisterMap
+from shsts_rt.sim.plant import Plant, PlantConfig, load_plant_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -76,7 +76,7 @@ def emu_plant_cfg_quiet() -> PlantConfig:
 @pytest.fixture
 def emu_make_core(emu_regmap, emu_plant_cfg_quiet) -> Callable[..., object]:
     """Factory: ``emu_make_core(mode="lockstep", cfg=None, seed=0, **plc_kwargs) -> PlcCore``."""
-    from shsts_rt.emulator.plc import PlcCore
+    from shsts_rt.sim.emulator.plc import PlcCore
 
     def make(mode: str = "lockstep", cfg: PlantConfig | None = None, seed: int = 0, **kw: object) -> PlcCore:
         return PlcCore(Plant(cfg or emu_plant_cfg_quiet, seed=seed), emu_regmap, mode=mode, **kw)  # type: ignore[arg-type]
@@ -87,7 +87,7 @@ def emu_make_core(emu_regmap, emu_plant_cfg_quiet) -> Callable[..., object]:
 @pytest.fixture
 async def emu_lockstep(emu_make_core) -> AsyncIterator[object]:
     """A started lockstep Emulator on 127.0.0.1 (ephemeral port), quiet plant at rest."""
-    from shsts_rt.emulator.server import Emulator
+    from shsts_rt.sim.emulator.server import Emulator
 
     emu = Emulator(emu_make_core("lockstep"), host="127.0.0.1", port=0)
     await emu.start()
@@ -153,15 +153,14 @@ def rel_historian_rows(rig: object) -> list[dict[str, object]]:
 def rel_rig(tmp_path):
     """Factory: ``async with rel_rig(proxy=False, timeout_s=0.25, settle=..., cfg=None, **kw) as (rig, proxy,
     log)``: the daemon's lockstep rig (real NSMPC, real ModbusPort over loopback, FakeClock, historian) with a
-    RecordingLog, and optionally a :class:`shsts_rt.hil.soak.FaultProxy` between the port and the emulator."""
+    RecordingLog, and optionally (``build_rig(transport="proxy")``) a :class:`shsts_rt.sim.faults.FaultProxy`
+    between the port and the emulator."""
     import contextlib
     import dataclasses
 
     from shsts_rt.control import build_controller
     from shsts_rt.daemon.config import load_daemon_config
-    from shsts_rt.daemon.testing import lockstep_rig
-    from shsts_rt.hil.soak import FaultProxy
-    from shsts_rt.io.modbus import ModbusPort
+    from shsts_rt.sim.rig import build_rig
 
     counter = iter(range(1000))
 
@@ -180,19 +179,10 @@ def rel_rig(tmp_path):
         log = RecordingLog()
         ctrl = controller if controller is not None else build_controller(cfg.control, "nsmpc")
         sub = tmp_path / f"rig{next(counter)}"
-        async with lockstep_rig(sub, settle=settle, cfg=cfg, log=log, controller=ctrl, **kw) as rig:
-            px = None
-            if proxy:
-                px = FaultProxy(rig.emu.port)
-                await px.start()
-                rig.port.close()
-                port = ModbusPort(rig.core.regmap, "127.0.0.1", px.port, timeout_s=timeout_s)
-                rig.port = rig.loop.port = port
-            try:
-                yield rig, px, log
-            finally:
-                rig.loop.port.close()
-                if px is not None:
-                    await px.stop()
+        transport = "proxy" if proxy else kw.pop("transport", "tcp")
+        async with build_rig(
+            sub, transport=transport, settle=settle, cfg=cfg, log=log, controller=ctrl, **kw
+        ) as rig:
+            yield rig, rig.proxy, log
 
     return make

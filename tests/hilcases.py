@@ -150,7 +150,7 @@ def settled_sim(
 def nominal_plant(**replace: Any) -> Any:
     """``config/plant.yaml`` without sensor noise, seed 0 (dotted overrides with ``__`` for the dots)."""
     from shsts_rt import configutil
-    from shsts_rt.plant import Plant, load_plant_config
+    from shsts_rt.sim.plant import Plant, load_plant_config
 
     cfg = load_plant_config().without_noise()
     for key, value in replace.items():

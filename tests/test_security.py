@@ -26,10 +26,11 @@ from shsts_rt.clock import FakeClock
 from shsts_rt.control.api import ControlOutput
 from shsts_rt.daemon.app import run_daemon
 from shsts_rt.daemon.config import load_daemon_config
-from shsts_rt.emulator.plc import PlcCore
-from shsts_rt.emulator.server import Emulator
-from shsts_rt.plant import Plant, load_plant_config
 from shsts_rt.registers import RegisterMap
+from shsts_rt.sim.emulator.plc import PlcCore
+from shsts_rt.sim.emulator.server import Emulator
+from shsts_rt.sim.plant import Plant, load_plant_config
+from shsts_rt.sim.rig import emulator_server
 
 REPO = Path(__file__).resolve().parent.parent
 PKG = REPO / "shsts_rt"
@@ -117,7 +118,7 @@ async def test_daemon_with_emulator_listens_only_on_loopback_and_socket_is_0660(
             run_daemon(
                 cfg,
                 state_dir=state,
-                emulator=True,
+                emulator=emulator_server,
                 ticks=5,
                 wall_period_s=1.0,
                 quiet=True,

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ..configutil import ConfigError
-from . import outputs, plots, runner
+from . import evaluate, outputs, plots, runner
 from .scenario import DEFAULT_SCENARIO_DIR, Scenario, load_scenario, scenario_paths
 
 #: Figures shown per scenario in bench.md: (section, key, label, better) with better "low" | "high".
@@ -534,7 +534,7 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
                 "Failed checks: "
                 + "; ".join(
                     f"{c} {x['name']} = {_fmt(x['value']) if x['value'] is not None else 'n/a'} "
-                    f"(limit {_limit_text(x)})"
+                    f"(limit {evaluate.limit_text(x)})"
                     for c, x in failed
                 ),
             ]
@@ -565,10 +565,6 @@ def bench_markdown(doc: dict[str, Any], scenarios: Sequence[Scenario], controlle
         )
     lines.append(f"\nWhole bench: {doc['total_wall_s']:.1f} s wall.")
     return "\n".join(lines) + "\n"
-
-
-def _limit_text(x: dict[str, Any]) -> str:
-    return runner.limit_text(x)
 
 
 def _get(m: dict[str, Any] | None, section: str, key: str) -> float | None:

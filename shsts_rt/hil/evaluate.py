@@ -425,3 +425,18 @@ def _min_opt(a: float | None, b: float | None) -> float | None:
 
 def _max_opt(a: float | None, b: float | None) -> float | None:
     return b if a is None else (a if b is None else max(a, b))
+
+
+def limit_text(c: dict[str, Any]) -> str:
+    """``>= 0.1 and <= 2`` (``>``/``<`` for strict checks); ``n/a`` when a relative limit was missing."""
+    lt, gt = ("<", ">") if c.get("strict") else ("<=", ">=")
+    parts = []
+    if c.get("min_limit") is not None:
+        parts.append(f"{gt} {c['min_limit']:.4g}")
+    if c.get("limit") is not None:
+        parts.append(f"{lt} {c['limit']:.4g}")
+    text = " and ".join(parts) or "n/a"
+    floor, asked = c.get("limit_floor"), c.get("limit_asked")
+    if floor is not None and asked is not None and c.get("limit") == floor and floor > asked:
+        text += f": the physical floor, above the asked {asked:.4g}"
+    return text

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from .evaluate import column, first_disturbance_time, main_step
+from .evaluate import column, first_disturbance_time, limit_text, main_step
 from .scenario import RunSpec, Scenario
 
 UNITS = {"fuel": ("fuel flow", "L/min", "lpm"), "air": ("air flow", "kg/s", "kg_s")}
@@ -154,7 +154,6 @@ def _draw(ax: Any, panel: _Panel) -> None:
 
 # ------------------------------------------------------------------------------------------------ checks
 def _check_text(c: Mapping[str, Any]) -> str:
-    from .runner import limit_text
 
     v = c.get("value")
     value = "n/a" if v is None else f"{v:.4g}"

@@ -23,8 +23,8 @@ Schema (units in the key names; every key except ``duration_s`` and ``setpoints`
       - {t_s: 0, fuel_lpm: 5.23, air_kg_s: 1.0, afr: 14.7}
     disturbances:                     # input-voltage offsets (plant Disturbance)
       - {channel: air, t_s: 50, offset_v: 0.1}          # until_s: null = stays on
-    faults:                           # emulator fault injection (Modbus path only)
-      - {t_s: 80, kind: drop_connections}
+    faults:                           # link/PLC faults (shsts_rt.sim.faults; Modbus path only)
+      - {t_s: 80, kind: drop_connections}     # also: duration_s, value, fc
     runs:                             # variants drawn in the same figure (default: one run "main")
       - {name: coordinated, label: "with coordinator"}
       - {name: uncoordinated, label: "without", control: {"coordinator.enabled": false}}
@@ -53,7 +53,8 @@ from typing import Any, Literal
 from .. import configutil
 from ..configutil import ConfigError, Problem, rng
 from ..paths import scenario_dir
-from ..plant.config import Disturbance
+from ..sim.faults import FAULT_NAMES, fault_problem
+from ..sim.plant.config import Disturbance
 
 DEFAULT_SCENARIO_DIR = scenario_dir()  # the packaged hil/scenarios
 
@@ -104,7 +105,7 @@ METRIC_KEYS = (
     + tuple(f"robustness.{k}" for k in ROBUSTNESS_METRIC_KEYS)
 )
 
-FAULT_KINDS = ("drop_connections", "silent", "delay", "exception", "restart")
+FAULT_KINDS = FAULT_NAMES  # the one fault vocabulary (shsts_rt.sim.faults), shared with the soak
 
 
 @dataclass(frozen=True)
@@ -139,12 +140,19 @@ DisturbanceSpec = Disturbance
 
 @dataclass(frozen=True)
 class FaultSpec:
-    """Emulator fault injection at ``t_s`` (only over Modbus; the in-process path refuses it)."""
+    """Link/PLC fault ``kind`` (a name of :data:`shsts_rt.sim.faults.LINK_FAULTS`) at ``t_s``, for
+    ``duration_s`` (None: until the end); only over Modbus (the in-process path refuses it); the proxy
+    faults put a :class:`~shsts_rt.sim.faults.FaultProxy` in front of the emulator."""
 
     t_s: float = field(metadata=rng(ge=0))
-    kind: Literal["drop_connections", "silent", "delay", "exception", "restart"]
+    kind: str
     duration_s: float | None = field(default=None, metadata=rng(gt=0))
     value: float | None = None  # delay seconds, or the Modbus exception code
+    fc: int | None = field(default=None, metadata=rng(ge=1, le=127))  # only this function code
+
+    def check(self) -> list[tuple[str, str]]:
+        problem = fault_problem(self.kind)
+        return [("kind", problem)] if problem else []
 
 
 @dataclass(frozen=True)
@@ -385,9 +393,7 @@ def load_scenario(
     except ConfigError as exc:
         raise ConfigError(exc.problems + problems, str(p)) from None
     if validate_overrides and not problems:
-        from . import build as hilbuild  # late: pulls in plant and control
-
-        problems.extend(hilbuild.override_problems(sc))
+        problems.extend(override_problems(sc))
     if problems:
         raise ConfigError(problems, str(p))
     sc = dataclasses.replace(sc, name=sc.name or p.stem)
@@ -414,3 +420,55 @@ def _controller_names() -> tuple[str, ...]:
     from ..control.config import CONTROLLER_NAMES
 
     return tuple(CONTROLLER_NAMES)
+
+
+# -- plant / control overrides, tried against the default configurations ------------------------------
+def apply_overrides(cfg: Any, overrides: dict[str, Any], where: str) -> tuple[Any, list[Problem]]:
+    """Apply ``{dotted.path: value}`` one by one; collect a problem (with the scenario key) per failure."""
+    problems: list[Problem] = []
+    for dotted, value in overrides.items():
+        key = f"{where}.{dotted}"
+        try:
+            cfg = configutil.replace_path(cfg, dotted, value)
+        except ConfigError as exc:
+            for p in exc.problems:
+                problems.append(Problem(key, p.message if p.path == dotted else f"{p.path}: {p.message}"))
+        except (KeyError, TypeError):
+            problems.append(Problem(key, f"no such parameter {dotted!r} in the {where} configuration"))
+    return cfg, problems
+
+
+def prefixed_control(overrides: dict[str, Any]) -> dict[str, Any]:
+    return {f"control.{k}": v for k, v in overrides.items()}
+
+
+def unprefixed(p: Problem, run: RunSpec) -> Problem:
+    return Problem(p.path.replace("daemon.control.", "control."), p.message)
+
+
+def default_daemon_config() -> Any:
+    """The configuration the shipping daemon starts with (``config/shsts-rt.yaml`` when present)."""
+    from ..daemon.config import DEFAULT_CONFIG, DaemonConfig, load_daemon_config
+
+    return load_daemon_config() if DEFAULT_CONFIG.exists() else DaemonConfig()
+
+
+def override_problems(sc: Scenario) -> list[Problem]:
+    """Every plant/control override of every run, tried against the default configurations."""
+    problems: list[Problem] = []
+    from ..sim.plant.config import load_plant_config
+
+    plant_base: Any = load_plant_config()
+    control_base: Any = default_daemon_config()
+    for i, run in enumerate(sc.runs):
+        cfg, p = apply_overrides(plant_base, dict(sc.plant), "plant")
+        problems += p if i == 0 else []
+        _, p = apply_overrides(cfg, dict(run.plant), f"runs[{i}].plant")
+        problems += p
+        cfg, p = apply_overrides(control_base, prefixed_control(dict(sc.control)), "daemon")
+        problems += (
+            [Problem(x.path.replace("daemon.control.", "control."), x.message) for x in p] if i == 0 else []
+        )
+        _, p = apply_overrides(cfg, prefixed_control(dict(run.control)), "daemon")
+        problems += [Problem(x.path.replace("daemon.control.", f"runs[{i}].control."), x.message) for x in p]
+    return problems
