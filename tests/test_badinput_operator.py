@@ -60,7 +60,7 @@ BAD_REQUESTS = {
 
 def _state(rig):
     loop = rig.loop
-    return (loop.setpoints, dict(loop.modes), dict(loop.manual_v), rig.store.path.read_bytes())
+    return (loop.ops.sp, dict(loop.ops.modes), dict(loop.ops.manual_v), rig.store.path.read_bytes())
 
 
 async def _exchange(path, payload: bytes) -> dict | None:
@@ -135,7 +135,7 @@ async def test_refusals_do_not_poison_the_connection(served_rig):
         writer.write(b'{"cmd": "set", "what": "afr", "value": "15.0"}\n')
         reply = json.loads(await asyncio.wait_for(reader.readline(), 10))
         assert reply["ok"], reply
-        assert rig.loop.setpoints.afr == 15.0
+        assert rig.loop.ops.sp.afr == 15.0
     finally:
         writer.close()
 

@@ -48,11 +48,11 @@ async def test_setpoint_steps_are_tracked(tmp_path):
     sp = SetpointsFile(fuel_lpm=1.0, air_kg_s=0.8, afr=14.7)
     async with lockstep_rig(tmp_path, settle=(1.0, 0.8), setpoints=sp) as rig:
         await rig.run(5)
-        assert rig.loop.set_setpoints(fuel_lpm=1.5).ok  # paper Fig. 10: 1 -> 1.5 L/min
+        assert rig.loop.ops.set_setpoints(fuel_lpm=1.5).ok  # paper Fig. 10: 1 -> 1.5 L/min
         recs = await rig.run(60)
         tail = recs[-10:]
         assert all(abs(r["fuel_lpm"] - 1.5) < 0.03 for r in tail), [r["fuel_lpm"] for r in tail]
-        assert rig.loop.set_setpoints(air_kg_s=1.0).ok  # Fig. 11: air 0.8 -> 1.0 kg/s
+        assert rig.loop.ops.set_setpoints(air_kg_s=1.0).ok  # Fig. 11: air 0.8 -> 1.0 kg/s
         recs = await rig.run(60)
         tail = recs[-10:]
         assert all(abs(r["air_kg_s"] - 1.0) < 0.02 for r in tail), [r["air_kg_s"] for r in tail]
@@ -106,7 +106,7 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         rig.core.faults.fuel = None
         recs = await rig.run(rig.cfg.fallback.recover_ticks + 2)
         assert recs[-1]["state"] == "lockout"
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         recs = recs + await rig.run(4)
         normal = [r for r in recs if r["state"] == "normal"]
         assert normal, [r["state"] for r in recs]
@@ -126,11 +126,11 @@ async def test_frozen_flowmeter_is_detected_while_the_command_moves(tmp_path):
     async with lockstep_rig(tmp_path, settle=(1.0, 0.8), setpoints=sp) as rig:
         await rig.run(5)
         rig.core.faults.fuel = "freeze"
-        assert rig.loop.set_setpoints(fuel_lpm=1.5).ok  # the controller moves the command, y stays
+        assert rig.loop.ops.set_setpoints(fuel_lpm=1.5).ok  # the controller moves the command, y stays
         recs = await rig.run(15)
         states = [r["state"] for r in recs]
         assert "hold" in states and states[-1] == "safe", states
-        reason = rig.loop.status()["alarms"]["fuel_bad"]
+        reason = rig.loop.ops.status()["alarms"]["fuel_bad"]
         assert "stuck" in reason
         # while held, the command was not wound up further
         first_hold = states.index("hold")
@@ -143,7 +143,7 @@ async def test_stale_plc_cycle_marks_every_input_bad(tmp_path):
         rig.core.faults.freeze_cycle = True
         recs = await rig.run(4)
         assert recs[-1]["q_fuel"] == "BAD" and recs[-1]["q_air"] == "BAD"
-        assert "stale" in rig.loop.status()["alarms"]["fuel_bad"]
+        assert "stale" in rig.loop.ops.status()["alarms"]["fuel_bad"]
 
 
 async def test_emulator_restart_reconnects_within_two_periods_without_bump(tmp_path):
@@ -191,12 +191,12 @@ async def test_plc_watchdog_trip_goes_safe_and_needs_an_operator_reset(tmp_path)
         assert all(r["state"] == "safe" for r in recs)
         assert "plc_watchdog_tripped" in recs[-1]["alarms"]
         assert rig.core.tripped  # no automatic reset
-        assert not rig.loop.request_resume().ok  # fuel cannot come back while the PLC is tripped
-        assert rig.loop.request_reset().ok
+        assert not rig.loop.ops.request_resume().ok  # fuel cannot come back while the PLC is tripped
+        assert rig.loop.ops.request_reset().ok
         recs = await rig.run(5)
         assert not rig.core.tripped
         assert recs[-1]["state"] == "lockout"  # the PLC's latch is reset; the daemon's is not
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         recs = await rig.run(2)
         assert recs[-1]["state"] == "normal"
         assert "plc_watchdog_tripped" not in recs[-1]["alarms"]
@@ -226,15 +226,15 @@ async def test_manual_mode_and_bumpless_return_to_auto(tmp_path):
         hold_v = rig.core.holding_values["fuel_cmd"]  # the command that holds the operating point
         await rig.run(8)
         now = rig.records[-1]["fuel_cmd_v"]
-        assert not rig.loop.set_mode("fuel", "manual", now + 5.0).ok  # step limit per change
-        rich = rig.loop.set_mode("fuel", "manual", hold_v + 1.0)  # ~6.8 L/min with 1 kg/s air: AFR 11
+        assert not rig.loop.ops.set_mode("fuel", "manual", now + 5.0).ok  # step limit per change
+        rich = rig.loop.ops.set_mode("fuel", "manual", hold_v + 1.0)  # ~6.8 L/min with 1 kg/s air: AFR 11
         assert not rich.ok and "rich" in rich.message
         manual_v = hold_v - 1.0
-        assert rig.loop.set_mode("fuel", "manual", manual_v).ok
+        assert rig.loop.ops.set_mode("fuel", "manual", manual_v).ok
         recs = await rig.run(8)
         assert all(r["fuel_cmd_v"] == pytest.approx(manual_v) for r in recs)  # exactly the operator's
         assert all(r["mode_fuel"] == "manual" and r["state"] == "normal" for r in recs)
-        assert rig.loop.set_mode("fuel", "auto").ok
+        assert rig.loop.ops.set_mode("fuel", "auto").ok
         after = await rig.run(3)
         assert after[0]["mode_fuel"] == "auto"
         # bumpless: auto starts from the manual voltage (the controller tracked it), not from where it
@@ -251,7 +251,7 @@ async def test_inprocess_port_gives_the_same_trajectory_as_tcp(tmp_path):
             tmp_path / transport, settle=(1.0, 0.8), setpoints=sp, transport=transport
         ) as rig:
             await rig.run(3)
-            rig.loop.set_setpoints(fuel_lpm=1.5)
+            rig.loop.ops.set_setpoints(fuel_lpm=1.5)
             await rig.run(20)
             out[transport] = [
                 (r["fuel_lpm"], r["air_kg_s"], r["fuel_cmd_v"], r["air_cmd_v"]) for r in rig.records
@@ -300,7 +300,7 @@ async def test_long_link_loss_holds_then_goes_safe_and_recovers(tmp_path):
         # the link is back, but fuel stays cut until the operator resumes (lockout)
         assert recs[-1]["state"] == "lockout" and rig.loop.reconnects == 1
         assert all(r["fuel_cmd_v"] == rig.cfg.fallback.safe_fuel_cmd_v for r in recs)
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         recs = await rig.run(3)
         assert recs[-1]["state"] == "normal" and rig.loop.fb.resumes == 1
 
@@ -336,7 +336,7 @@ async def test_a_refused_write_is_not_reported_to_the_controller_as_applied(tmp_
     spy = Spy(build_controller(load_daemon_config().control, CONTROLLER))
     async with lockstep_rig(tmp_path, settle=(FUEL_068, 1.0), controller=spy) as rig:
         await rig.run(3)
-        assert rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 1.0).ok  # the command moves away
+        assert rig.loop.ops.set_setpoints(fuel_lpm=FUEL_068 - 1.0).ok  # the command moves away
         await rig.run(1)
         accepted = rig.core.holding_values
         rig.emu.set_exception(6, fc=16)  # server busy

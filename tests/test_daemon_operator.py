@@ -55,7 +55,7 @@ async def test_set_reaches_the_loop_is_persisted_and_survives_a_restart(tmp_path
     assert st["setpoints"]["fuel_lpm"] == pytest.approx(4.9)
     # a restart (new loop on the same state directory) resumes the operator's setpoints
     async with rig(tmp_path) as r2:
-        assert r2.loop.setpoints.fuel_lpm == pytest.approx(4.9)
+        assert r2.loop.ops.sp.fuel_lpm == pytest.approx(4.9)
         (rec,) = await r2.run(1)
         assert rec["sp_fuel_lpm"] == pytest.approx(4.9) and rec["sp_air_kg_s"] == pytest.approx(0.95)
 
@@ -86,7 +86,7 @@ async def test_refused_change_leaves_everything_as_it_was(tmp_path, capsys, argv
         try:
             await r.run(2)
             file_before = r.store.path.read_bytes()
-            sp_before, modes_before = r.loop.setpoints, dict(r.loop.modes)
+            sp_before, modes_before = r.loop.ops.sp, dict(r.loop.ops.modes)
             assert await shell("set", *argv, "--socket", str(sock)) == 2
             err = capsys.readouterr().err
             assert reason in err and "refused" in err
@@ -94,7 +94,7 @@ async def test_refused_change_leaves_everything_as_it_was(tmp_path, capsys, argv
         finally:
             await server.close()
         assert r.store.path.read_bytes() == file_before
-        assert r.loop.setpoints == sp_before and r.loop.modes == modes_before
+        assert r.loop.ops.sp == sp_before and r.loop.ops.modes == modes_before
         assert rec["sp_fuel_lpm"] == sp_before.fuel_lpm and rec["mode_fuel"] == "auto"
 
 
@@ -139,18 +139,18 @@ async def test_sighup_reload_applies_a_good_edit_and_refuses_a_bad_one(tmp_path)
         path = r.store.path
         path.write_text("fuel_lpm: 5.0\nair_kg_s: 1.0\nafr: 14.7\n")
         assert reload_setpoints(r.loop, r.store)
-        assert r.loop.setpoints.fuel_lpm == 5.0
+        assert r.loop.ops.sp.fuel_lpm == 5.0
         # a rich edit: refused, old setpoints kept and written back, the edit kept aside
         bad = "fuel_lpm: 6.5\nair_kg_s: 1.0\nafr: 14.7\n"
         path.write_text(bad)
         assert not reload_setpoints(r.loop, r.store)
-        assert r.loop.setpoints.fuel_lpm == 5.0
+        assert r.loop.ops.sp.fuel_lpm == 5.0
         assert r.store.load().fuel_lpm == 5.0
         assert path.with_name(path.name + ".rejected").read_text() == bad
         # a typo in a key: refused with its key path, nothing changed
         path.write_text("fuel_lmp: 5.1\nair_kg_s: 1.0\n")
         assert not reload_setpoints(r.loop, r.store)
-        assert r.loop.setpoints.fuel_lpm == 5.0
+        assert r.loop.ops.sp.fuel_lpm == 5.0
         (rec,) = await r.run(1)
         assert rec["sp_fuel_lpm"] == 5.0
 

@@ -255,7 +255,7 @@ async def test_reset_on_every_request_for_several_ticks_goes_safe_then_recovers(
         # resume, then the controller restarts from them
         assert all(r["state"] == "lockout" and r["fuel_cmd_v"] == fb.safe_fuel_cmd_v for r in rec2)
         assert all(r["written"] for r in rec2)
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         rec3, _ = await _ticks(rig, 2)
         assert rec3[0]["state"] == "normal"
         assert abs(rec3[0]["fuel_cmd_v"] - fb.safe_fuel_cmd_v) < 0.25 * last["fuel_cmd_v"]
@@ -278,7 +278,7 @@ async def test_silent_peer_each_tick_bounded_hold_then_safe_then_recovery(rel_ri
         rec2, _ = await _ticks(rig, 6)
         assert rec2[0]["link"]
         assert rec2[-1]["state"] == "lockout"  # fuel stays cut until the operator resumes
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         rec2, _ = await _ticks(rig, 2)
         assert rec2[-1]["state"] == "normal"
         assert rig.loop.link_losses >= 1 and log.named("link lost")
@@ -404,7 +404,7 @@ async def test_exception_on_read(rel_rig, code):
         recs, _ = await _ticks(rig, 5)
         rig.emu.set_exception(code, fc=4)
         bad, _ = await _ticks(rig, 2)
-        assert all(f"exception {code}" in str(rig.loop.status()["alarms"]) or not r["link"] for r in bad)
+        assert all(f"exception {code}" in str(rig.loop.ops.status()["alarms"]) or not r["link"] for r in bad)
         assert [r["state"] for r in bad] == ["hold", "hold"]
         assert all(not r["written"] for r in bad)
         rig.emu.set_exception(None, fc=4)
@@ -421,13 +421,13 @@ async def test_exception_on_write_short_keeps_plc_outputs_and_is_bumpless(rel_ri
     write continues from the last accepted command."""
     async with rel_rig() as (rig, _, log):
         await _ticks(rig, 5)
-        assert rig.loop.set_setpoints(fuel_lpm=REL_FUEL_068 + 0.5, air_kg_s=1.1).ok  # a non-zero error
+        assert rig.loop.ops.set_setpoints(fuel_lpm=REL_FUEL_068 + 0.5, air_kg_s=1.1).ok  # a non-zero error
         await _ticks(rig, 3)
         hr = rig.core.holding_values
         rig.emu.set_exception(code, fc=16)
         (bad,), _ = await _ticks(rig, 1)
         assert "write_refused" in bad["alarms"] and not bad["written"] and bad["link"]
-        assert f"exception {code}" in rig.loop.status()["alarms"]["write_refused"]
+        assert f"exception {code}" in rig.loop.ops.status()["alarms"]["write_refused"]
         assert rig.core.holding_values == hr  # the PLC kept the last accepted image, heartbeat included
         assert bad["heartbeat"] == hr["heartbeat"]
         rig.emu.set_exception(None, fc=16)
@@ -464,14 +464,14 @@ async def test_exception_on_write_persisting_goes_stale_hold_safe(rel_rig):
         # inputs also go stale after stale_ticks, which keeps it there
         assert states == ["normal"] + ["hold"] * hold + ["safe"] * (stale + 1), states
         assert all(not r["written"] for r in bad)
-        assert "stale" in rig.loop.status()["alarms"]["fuel_bad"]
+        assert "stale" in rig.loop.ops.status()["alarms"]["fuel_bad"]
         rig.emu.set_exception(None, fc=16)
         rec2, _ = await _ticks(rig, 8)
         fb = rig.cfg.fallback
         assert rec2[0]["written"] and rec2[0]["fuel_cmd_v"] == fb.safe_fuel_cmd_v
         assert rig.core.holding_values["fuel_cmd"] >= 0.0
         assert rec2[-1]["state"] == "lockout"
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         rec2, _ = await _ticks(rig, 3)
         assert rec2[-1]["state"] == "normal"
         first = next(r for r in rec2 if r["state"] == "normal")
@@ -498,7 +498,7 @@ async def test_plc_restart_that_loses_its_registers(rel_rig):
         assert int(hv["command_word"]) & CMD_REMOTE_ENABLE  # remote enable written again
         assert hv["heartbeat"] > hb_before  # continues after the larger heartbeat: it always moves
         assert log.named("PLC holds other commands than last written")
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         rec3, _ = await _ticks(rig, 90)
         assert not rig.core.tripped
         assert all(r["state"] == "normal" for r in rec3)
@@ -546,14 +546,14 @@ async def test_plc_watchdog_trip_and_reset(rel_rig, auto_reset):
         if not auto_reset:
             held, _ = await _ticks(rig, 10)
             assert all(r["state"] == "safe" for r in held) and rig.core.tripped  # never resets by itself
-            assert "PLC watchdog is tripped" in rig.loop.request_resume().message  # reset plc first
-            assert rig.loop.request_reset().ok
+            assert "PLC watchdog is tripped" in rig.loop.ops.request_resume().message  # reset plc first
+            assert rig.loop.ops.request_reset().ok
             assert log.named("plc watchdog reset requested")
         rec2, _ = await _ticks(rig, 3)
         assert not rig.core.tripped
         # the PLC's latch is reset (by the operator or automatically); the daemon's own is not
         assert rec2[-1]["state"] == "lockout" and all(r["fuel_cmd_v"] == 0.0 for r in rec2)
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         rec2 = rec2 + (await _ticks(rig, 3))[0]
         normal = [r for r in rec2 if r["state"] == "normal"]
         assert normal and rec2[-1]["state"] == "normal"

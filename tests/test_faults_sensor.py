@@ -97,7 +97,7 @@ async def _drive(
         if before_tick is not None:
             before_tick(i)
         if resume and rig.loop.state == "lockout" and rig.loop.fb.resume_refusal() is None:
-            assert rig.loop.request_resume().ok
+            assert rig.loop.ops.request_resume().ok
         steps = len(spy.steps)
         (rec,) = await rig.run(1)
         out.append((rec, len(spy.steps) > steps, fingerprint(spy.inner) if fp else None))
@@ -153,7 +153,7 @@ async def _case(rel_rig, ch, inject, clear, n_fault, detect_within, per_tick=Non
         last_good = warm[-1][0]
         if setpoint_step:
             sp_fuel = REL_FUEL_068 + setpoint_step
-            assert rig.loop.set_setpoints(fuel_lpm=sp_fuel, air_kg_s=sp_fuel * RATIO_AIR).ok
+            assert rig.loop.ops.set_setpoints(fuel_lpm=sp_fuel, air_kg_s=sp_fuel * RATIO_AIR).ok
         inject(rig.core.faults, ch)
         ticks = await _drive(
             rig, spy, n_fault, (lambda i: per_tick(rig.core.faults, ch, i)) if per_tick else None
@@ -326,7 +326,7 @@ async def test_frozen_air_reading_is_caught_before_the_mixture_is_rich(rel_rig):
     async with rel_rig(controller=spy) as (rig, _, log):
         await _drive(rig, spy, 10, fp=False)
         fuel_sp = REL_FUEL_068 - 0.8
-        assert rig.loop.set_setpoints(fuel_lpm=fuel_sp, air_kg_s=fuel_sp * RATIO_AIR).ok
+        assert rig.loop.ops.set_setpoints(fuel_lpm=fuel_sp, air_kg_s=fuel_sp * RATIO_AIR).ok
         await _drive(rig, spy, 4, fp=False)
         rig.core.faults.air = "freeze"  # frozen above the new setpoint, while the air loop is still closing
         for _ in range(30):

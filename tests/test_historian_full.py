@@ -35,7 +35,7 @@ async def test_size_capped_database_full_one_alarm_control_goes_on_nothing_lost(
         recs = await rig.run(150)
         assert all(r["state"] == "normal" for r in recs)  # control continues
         assert hist.fault is not None and hist.pending > 0
-        assert "historian" in rig.loop.status()["alarms"]
+        assert "historian" in rig.loop.ops.status()["alarms"]
         raised, cleared = _alarm_events(log)
         assert len(raised) == 1 and not cleared  # one alarm, not one per tick
         assert hist.failures <= 12, hist.failures  # retried with a back-off (1, 2, 4 ... 60 ticks)
@@ -54,7 +54,7 @@ async def test_size_capped_database_full_one_alarm_control_goes_on_nothing_lost(
         ks = [r["k"] for r in rel_historian_rows(rig)]
         assert ks == list(range(rig.loop.k))  # every tick once, in order: nothing lost, nothing doubled
         assert hist.dropped == 0
-        assert rig.loop.status()["historian"]["fault"] is None
+        assert rig.loop.ops.status()["historian"]["fault"] is None
 
 
 async def test_a_long_outage_drops_only_beyond_the_bounded_queue(tmp_path):

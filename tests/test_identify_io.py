@@ -38,8 +38,8 @@ async def _excited_historian(state: Path, plant_cfg) -> None:
         u0f, u0a = rig.loop.cmd
         pf, pa = fuel_pattern(160), air_pattern(160)
         for i in range(160):
-            assert rig.loop.set_mode("fuel", "manual", u0f - 0.15 * (pf[i] > 0)).ok
-            assert rig.loop.set_mode("air", "manual", u0a + 0.06 * pa[i]).ok
+            assert rig.loop.ops.set_mode("fuel", "manual", u0f - 0.15 * (pf[i] > 0)).ok
+            assert rig.loop.ops.set_mode("air", "manual", u0a + 0.06 * pa[i]).ok
             await rig.run(1)
         assert {r["state"] for r in rig.records} == {"normal"}
 

@@ -105,11 +105,11 @@ async def test_live_test_aborts_at_once_and_hands_back(tmp_path, event):
     async with live_rig(tmp_path) as (rig, sock, wait, act, hooks):
         k_evt = rig.loop.k + 30
         if event == "setpoint":
-            hooks[k_evt] = lambda: rig.loop.set_setpoints(fuel_lpm=FUEL_068 - 0.2)
+            hooks[k_evt] = lambda: rig.loop.ops.set_setpoints(fuel_lpm=FUEL_068 - 0.2)
         elif event == "sensor_nan":
             hooks[k_evt] = lambda: setattr(rig.core.faults, "fuel", "nan")
         else:
-            hooks[k_evt] = lambda: rig.loop.set_mode("fuel", "auto")
+            hooks[k_evt] = lambda: rig.loop.ops.set_mode("fuel", "auto")
         async with SocketSession(sock) as s:
             res = await LiveTest(s, "fuel", wait, duration_s=150).run()
         assert res.aborted is not None
@@ -120,7 +120,7 @@ async def test_live_test_aborts_at_once_and_hands_back(tmp_path, event):
             "operator_auto": "put back in auto",
         }[event]
         assert expected in res.aborted
-        assert rig.loop.modes == {"fuel": "auto", "air": "auto"}
+        assert rig.loop.ops.modes == {"fuel": "auto", "air": "auto"}
 
 
 async def test_live_preflight_refusals(tmp_path):
@@ -130,10 +130,10 @@ async def test_live_preflight_refusals(tmp_path):
                 await LiveTest(s, "fuel", wait, amplitude_v=1.5).run()
             with pytest.raises(LiveError, match="must be 60 .. 3600 ticks"):
                 await LiveTest(s, "fuel", wait, duration_s=10).run()
-            assert rig.loop.set_mode("air", "manual").ok
+            assert rig.loop.ops.set_mode("air", "manual").ok
             with pytest.raises(LiveError, match="air channel is in manual mode"):
                 await LiveTest(s, "fuel", wait).run()
-        assert rig.loop.modes["fuel"] == "auto"  # nothing was touched
+        assert rig.loop.ops.modes["fuel"] == "auto"  # nothing was touched
 
 
 def _ns(tmp_path: Path, *argv: str) -> argparse.Namespace:
@@ -227,14 +227,14 @@ async def test_load_model_request_refusals_change_nothing(tmp_path):
 
 async def test_cli_live_abort_is_exit_1_with_the_reason(tmp_path, capsys):
     async with live_rig(tmp_path) as (rig, sock, wait, act, hooks):
-        hooks[rig.loop.k + 40] = lambda: rig.loop.set_setpoints(air_kg_s=1.05)
+        hooks[rig.loop.k + 40] = lambda: rig.loop.ops.set_setpoints(air_kg_s=1.05)
         ns = _ns(tmp_path, "--live", "--channel", "air", "--socket", str(sock))
         rc = await identify_async(ns, wait_tick=wait)
         err = capsys.readouterr().err
         assert rc == 1
         assert "live test aborted after" in err and "setpoints were changed" in err
         assert "handed back to auto" in err
-        assert rig.loop.modes == {"fuel": "auto", "air": "auto"}
+        assert rig.loop.ops.modes == {"fuel": "auto", "air": "auto"}
         assert not (tmp_path / "out" / "model.yaml").exists()  # nothing fitted from a broken test
 
 
@@ -252,6 +252,6 @@ async def test_live_test_cancelled_midway_still_hands_back(tmp_path):
             hooks[rig.loop.k + 25] = task.cancel
             with pytest.raises(asyncio.CancelledError):
                 await task
-            assert rig.loop.modes == {"fuel": "auto", "air": "auto"}
+            assert rig.loop.ops.modes == {"fuel": "auto", "air": "auto"}
         after = await rig.run(3)
         assert all(r["state"] == "normal" and r["mode_air"] == "auto" for r in after)

@@ -63,10 +63,10 @@ async def test_plc_killed_and_restarted_costs_one_safe_entry_then_resume_and_ram
         assert back[0]["link"] and back[-1]["state"] == "lockout"
         assert fuels and all(f == 0.0 for f in fuels)  # no fuel above 0 V until resume
         assert rig.loop.fb.trips == 1 and rig.loop.fb.lockouts == 1  # exactly one safe entry
-        st = rig.loop.status()
+        st = rig.loop.ops.status()
         assert st["state"] == "lockout" and st["fallback"]["trips"] == 1
         assert st["fallback"]["resume_refusal"] is None and "lockout" in st["alarms"]
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         ramp = await _ticks(rig, 90)
         assert all(r["state"] == "normal" for r in ramp)
         rate = rig.cfg.fallback.resume_ramp_lpm_per_s * rig.cfg.loop.period_s
@@ -165,7 +165,7 @@ async def test_two_daemons_on_one_plc_both_alarm_foreign_writer_and_only_zero_fu
             assert rig.core.holding_values["fuel_cmd"] == 0.0
             for loop in (rig.loop, b):
                 assert loop.state in ("safe", "lockout") and loop.fb.trips == 1
-                assert "foreign_writer" in loop.status()["alarms"]
+                assert "foreign_writer" in loop.ops.status()["alarms"]
                 assert "foreign_writer" in (loop.fb.request_resume() or "")  # refused while both write
             assert log_a.named("alarm raised") and any(
                 kw.get("alarm") == "foreign_writer" for kw in log_b.named("alarm raised")
@@ -175,7 +175,7 @@ async def test_two_daemons_on_one_plc_both_alarm_foreign_writer_and_only_zero_fu
             quiet = await _ticks(rig, cfg.fallback.foreign_quiet_ticks + 1)
             assert quiet[-1]["state"] == "lockout"
             assert all(r["fuel_cmd_v"] == 0.0 for r in quiet)
-            assert rig.loop.request_resume().ok
+            assert rig.loop.ops.request_resume().ok
             (rec,) = await _ticks(rig, 1)
             assert rec["state"] == "normal" and "foreign_writer" not in rec["alarms"]
         finally:
@@ -204,7 +204,7 @@ async def test_readback_sees_a_single_foreign_write_between_two_ticks(rel_rig):
         (rec,) = await _ticks(rig, 1)
         assert "foreign_writer" in rec["alarms"] and rec["state"] == "safe"
         assert rec["fuel_cmd_v"] == 0.0 and rig.core.holding_values["fuel_cmd"] == 0.0
-        assert "fuel_cmd 2 V" in rig.loop.status()["alarms"]["foreign_writer"]
+        assert "fuel_cmd 2 V" in rig.loop.ops.status()["alarms"]["foreign_writer"]
 
 
 async def test_the_lockout_survives_a_restart_of_the_daemon(rel_rig, tmp_path):
@@ -243,7 +243,7 @@ async def test_the_lockout_survives_a_restart_of_the_daemon(rel_rig, tmp_path):
             assert log2.named(
                 "lockout kept from before the restart: fuel stays cut until `shsts-rt set resume`"
             )
-            assert loop2.request_resume().ok
+            assert loop2.ops.request_resume().ok
             rig.clock.advance(1.0)
             assert (await loop2.tick())["state"] == "normal"
             assert not marker.exists()
@@ -258,7 +258,7 @@ async def test_a_glitch_during_the_ramp_does_not_skip_the_rest_of_it(rel_rig):
         await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
         rig.core.faults.fuel = None
         await _ticks(rig, 3)
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         ramp = await _ticks(rig, 8)
         rig.core.faults.fuel_spike = 30.0  # one implausible sample: hold for a tick or two
         glitch = await _ticks(rig, 6)
@@ -296,18 +296,18 @@ async def test_set_resume_from_the_command_line(rel_rig, tmp_path, capsys):
 async def test_a_manual_fuel_voltage_is_not_reapplied_as_a_step_after_resume(rel_rig):
     async with rel_rig() as (rig, _, log):
         recs = await _ticks(rig, 5)
-        assert rig.loop.set_mode("fuel", "manual").ok  # manual at the present ~3.4 V
-        v = rig.loop.manual_v["fuel"]
+        assert rig.loop.ops.set_mode("fuel", "manual").ok  # manual at the present ~3.4 V
+        v = rig.loop.ops.manual_v["fuel"]
         assert v > 3.0
         rig.core.faults.fuel = "nan"
         await _ticks(rig, rig.cfg.fallback.hold_ticks + 2)
         rig.core.faults.fuel = None
         lock = await _ticks(rig, 3)
         assert lock[-1]["state"] == "lockout" and all(r["fuel_cmd_v"] == 0.0 for r in lock)
-        assert rig.loop.request_resume().ok
+        assert rig.loop.ops.request_resume().ok
         after = await _ticks(rig, 3)
         assert all(r["fuel_cmd_v"] == 0.0 for r in after)  # manual restarts from the pump's 0 V
-        assert rig.loop.manual_v["fuel"] == 0.0 and recs
-        assert rig.loop.set_mode("fuel", "manual", 1.5).ok  # the operator raises it, step-limited
+        assert rig.loop.ops.manual_v["fuel"] == 0.0 and recs
+        assert rig.loop.ops.set_mode("fuel", "manual", 1.5).ok  # the operator raises it, step-limited
         (rec,) = await _ticks(rig, 1)
         assert rec["fuel_cmd_v"] == pytest.approx(1.5)

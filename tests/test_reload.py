@@ -41,7 +41,7 @@ async def test_sighup_applies_what_it_can_and_names_the_rest(tmp_path):
         assert rig.loop.cfg.plc.port == cfg.plc.port  # kept until a restart
         (event,) = log.named("daemon configuration reloaded")
         assert "plc" in event["kept_until_restart"] and "operator" in event["applied"]
-        reply = rig.loop.set_setpoints(fuel_lpm=REL_FUEL_068 - 1.0)
+        reply = rig.loop.ops.set_setpoints(fuel_lpm=REL_FUEL_068 - 1.0)
         assert not reply.ok and "0.5 L/min per change" in reply.message  # the stricter limit is in force
         rig.core.faults.fuel = "nan"
         recs = await rig.run(4)

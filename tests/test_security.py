@@ -182,7 +182,7 @@ async def test_daemon_writes_only_mapped_holding_registers_within_range(rel_rig)
             (rec,) = await rig.run(1)
             recs.append(rec)
             if rec["state"] != "normal":  # after the NaN hold: let it recover and continue
-                rig.loop.request_reset()
+                rig.loop.ops.request_reset()
         rm = rig.core.regmap
         frames = list(proxy.requests)
     assert frames and set(proxy.function_codes) <= {3, 4, 16}, dict(proxy.function_codes)

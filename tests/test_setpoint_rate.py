@@ -15,9 +15,9 @@ async def test_a_step_of_exactly_the_limit_is_accepted(tmp_path):
     async with lockstep_rig(tmp_path, settle=(3.2308, 1.0), setpoints=sp) as rig:
         await rig.run(2)
         assert rig.cfg.operator.max_fuel_step_lpm < 5.2308 - 3.2308  # 2.0000000000000004
-        reply = rig.loop.set_setpoints(fuel_lpm=5.2308)
+        reply = rig.loop.ops.set_setpoints(fuel_lpm=5.2308)
         assert reply.ok, reply.message
-        assert not rig.loop.set_setpoints(fuel_lpm=7.2308 + 1e-6, air_kg_s=1.5).ok  # just past: refused
+        assert not rig.loop.ops.set_setpoints(fuel_lpm=7.2308 + 1e-6, air_kg_s=1.5).ok  # just past: refused
 
 
 async def test_quick_requests_cannot_walk_the_fuel_past_the_rate(tmp_path):
@@ -31,12 +31,12 @@ async def test_quick_requests_cannot_walk_the_fuel_past_the_rate(tmp_path):
         replies = [server.handle({"cmd": "set", "what": "fuel", "value": str(v)}) for v in (6, 4, 3, 2, 1)]
         assert [r["ok"] for r in replies] == [True, True, False, False, False]
         assert "per minute" in replies[2]["message"] and "\n" not in replies[2]["message"]
-        assert rig.loop.setpoints.fuel_lpm == 4.0
+        assert rig.loop.ops.sp.fuel_lpm == 4.0
         assert rig.store.load().fuel_lpm == 4.0  # the refused ones changed nothing on disk
         await rig.run(59)
-        assert not rig.loop.set_setpoints(fuel_lpm=3.0).ok  # 59 s later: still inside the minute
+        assert not rig.loop.ops.set_setpoints(fuel_lpm=3.0).ok  # 59 s later: still inside the minute
         await rig.run(2)
-        assert rig.loop.set_setpoints(fuel_lpm=3.0).ok  # the first changes have left the window
+        assert rig.loop.ops.set_setpoints(fuel_lpm=3.0).ok  # the first changes have left the window
 
 
 async def test_air_rate_and_a_configured_rate(tmp_path):
@@ -45,7 +45,7 @@ async def test_air_rate_and_a_configured_rate(tmp_path):
     sp = SetpointsFile(fuel_lpm=2.0, air_kg_s=1.8)
     async with lockstep_rig(tmp_path, settle=(2.0, 1.8), setpoints=sp, cfg=cfg) as rig:
         await rig.run(2)
-        assert rig.loop.set_setpoints(air_kg_s=1.4).ok
-        assert rig.loop.set_setpoints(air_kg_s=1.6).ok  # 0.4 + 0.2 = 0.6: exactly the rate
-        reply = rig.loop.set_setpoints(air_kg_s=1.5)
+        assert rig.loop.ops.set_setpoints(air_kg_s=1.4).ok
+        assert rig.loop.ops.set_setpoints(air_kg_s=1.6).ok  # 0.4 + 0.2 = 0.6: exactly the rate
+        reply = rig.loop.ops.set_setpoints(air_kg_s=1.5)
         assert not reply.ok and "0.6 kg/s per minute" in reply.message

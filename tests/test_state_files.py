@@ -82,7 +82,7 @@ async def test_modes_whatever_the_umask(tmp_path, mask):
         def on_tick(rec):
             seen.setdefault("socket", _mode(state / "shsts-rt.sock"))
             if rec["k"] == 0:
-                assert loop.set_setpoints().ok  # an operator change writes setpoints.yaml
+                assert loop.ops.set_setpoints().ok  # an operator change writes setpoints.yaml
 
         loop.on_tick = on_tick
 
@@ -179,11 +179,11 @@ async def test_sighup_with_a_binary_file_keeps_the_setpoints_and_a_rejected_copy
     log = RecordingLog()
     async with lockstep_rig(tmp_path / "s", settle=(REL_FUEL_068, 1.0), log=log) as rig:
         await rig.run(2)
-        before = rig.loop.setpoints
+        before = rig.loop.ops.sp
         garbage = b"\x00\x9f\x92\x96 not yaml \xff"
         rig.store.path.write_bytes(garbage)
         assert reload_setpoints(rig.loop, rig.store) is False
-        assert rig.loop.setpoints == before
+        assert rig.loop.ops.sp == before
         rejected = rig.store.path.with_name("setpoints.yaml.rejected")
         assert rejected.read_bytes() == garbage and _mode(rejected) == 0o640
         assert rig.store.load().fuel_lpm == before.fuel_lpm  # the file holds the setpoints in force again
@@ -195,11 +195,11 @@ async def test_sighup_in_a_read_only_state_dir_keeps_the_setpoints(tmp_path):
     log = RecordingLog()
     async with lockstep_rig(tmp_path / "s", settle=(REL_FUEL_068, 1.0), log=log, historian=False) as rig:
         await rig.run(2)
-        before = rig.loop.setpoints
+        before = rig.loop.ops.sp
         rig.store.path.write_text("fuel_lpm: 99\nair_kg_s: 1.0\n")  # out of range: refused
         with immutable(rig.store.path.parent):
             assert reload_setpoints(rig.loop, rig.store) is False
-        assert rig.loop.setpoints == before
+        assert rig.loop.ops.sp == before
         assert log.named("setpoints file not restored") and log.named("setpoints reload refused")
 
 

@@ -66,7 +66,7 @@ async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, Any]:
         for k in range(total):
             if k and k % SCHEDULE_EVERY == 0:
                 f, a = OPERATING_POINTS[(k // SCHEDULE_EVERY) % len(OPERATING_POINTS)]
-                reply = loop.set_setpoints(f, a, 14.7, source="bench")
+                reply = loop.ops.set_setpoints(f, a, 14.7, source="bench")
                 if not reply.ok:
                     raise BenchError(
                         f"the daemon refused the benchmark setpoints {f} L/min, {a} kg/s: {reply.message}"

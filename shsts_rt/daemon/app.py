@@ -356,12 +356,12 @@ def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
         return False
     try:
         new: SetpointsFile = store.load()
-        reply = loop.set_setpoints(new.fuel_lpm, new.air_kg_s, new.afr, source="SIGHUP")
+        reply = loop.ops.set_setpoints(new.fuel_lpm, new.air_kg_s, new.afr, source="SIGHUP")
         ok, msg = reply.ok, reply.message
         if ok:
             for ch, mode in (("fuel", new.fuel_mode), ("air", new.air_mode)):
-                if loop.modes[ch] != mode:
-                    r = loop.set_mode(ch, mode)
+                if loop.ops.modes[ch] != mode:
+                    r = loop.ops.set_mode(ch, mode)
                     ok, msg = ok and r.ok, r.message if not r.ok else msg
     except ConfigError as exc:
         ok, msg = False, "refused: " + "; ".join(exc.lines())
@@ -369,7 +369,7 @@ def reload_setpoints(loop: ControlLoop, store: SetpointStore) -> bool:
         kept: str | None = None
         try:
             kept = str(store.save_rejected(text))
-            store.save(loop.setpoints_file())
+            store.save(loop.ops.setpoints_file())
         except OSError as exc:
             loop.log.error("setpoints file not restored", file=str(store.path), error=str(exc))
         loop.log.error("setpoints reload refused", reason=msg, rejected_copy=kept)

@@ -214,50 +214,7 @@ class ControlLoop:
         """The fuel reference while fuel is being re-admitted after a safe state, else None."""
         return self._ramp_ref
 
-    # ================================================================ operator (loop.ops)
-    # The commands are OperatorCommands'; these delegates keep the callers outside the daemon package
-    # (app.py's SIGHUP, the HIL runner, the soak, bench, identify, the tests) working unchanged.
-    @property
-    def sp(self) -> Setpoints:
-        return self.ops.sp
-
-    @property
-    def setpoints(self) -> Setpoints:
-        return self.ops.sp
-
-    @property
-    def modes(self) -> dict[str, str]:
-        return self.ops.modes
-
-    @property
-    def manual_v(self) -> dict[str, float]:
-        return self.ops.manual_v
-
-    def setpoints_file(self) -> SetpointsFile:
-        return self.ops.setpoints_file()
-
-    def set_setpoints(
-        self,
-        fuel_lpm: float | None = None,
-        air_kg_s: float | None = None,
-        afr: float | None = None,
-        *,
-        check_steps: bool = True,
-        source: str = "operator",
-    ) -> Reply:
-        return self.ops.set_setpoints(fuel_lpm, air_kg_s, afr, check_steps=check_steps, source=source)
-
-    def set_mode(self, channel: str, mode: str, voltage: float | None = None) -> Reply:
-        return self.ops.set_mode(channel, mode, voltage)
-
-    def request_reset(self) -> Reply:
-        return self.ops.request_reset()
-
-    def request_resume(self) -> Reply:
-        return self.ops.request_resume()
-
-    def status(self) -> dict[str, Any]:
-        return self.ops.status()
+    # operator commands (setpoints, modes, reset/resume, status) are OperatorCommands', ``loop.ops``
 
     # ================================================================ running
     def stop(self) -> None:

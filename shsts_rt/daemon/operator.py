@@ -689,7 +689,7 @@ def forced_outputs(st: dict[str, Any], auto_recover: bool = True) -> tuple[str, 
 
 
 def operator_view(loop: ControlLoop) -> dict[str, Any]:
-    """``loop.status()`` plus what the operator needs to read it: measured AFR, the setpoint pair's own
+    """``loop.ops.status()`` plus what the operator needs to read it: measured AFR, the setpoint pair's own
     AFR, whether the AFR target is acted on, and what forces the outputs (``forced``)."""
     st = dict(loop.ops.status())
     afr_min, density = _density(loop)

@@ -208,7 +208,9 @@ async def run_once(
             change = schedule.get(k)
             if change is not None:
                 # through the operator API, with the operator's bounds, AFR and step limits
-                reply = loop.set_setpoints(change.fuel_lpm, change.air_kg_s, change.afr, source="scenario")
+                reply = loop.ops.set_setpoints(
+                    change.fuel_lpm, change.air_kg_s, change.afr, source="scenario"
+                )
                 if not reply.ok:
                     raise ScenarioRunError(
                         f"{sc.name}: the daemon refused the setpoint change at t = {change.t_s:g} s: "

@@ -400,7 +400,7 @@ class Soak:
         if inj.link is not None:
             await clear_fault(rig, inj.link[0], fc=inj.link[1])
         elif cls == "watchdog_trip":
-            loop.request_reset()  # the operator's reset: the daemon never resets a trip by itself
+            loop.ops.request_reset()  # the operator's reset: the daemon never resets a trip by itself
         elif cls == "second_writer":
             if self._second is not None:
                 self._second.port.close()
@@ -461,21 +461,21 @@ class Soak:
         """A valid operator setpoint change on the ratio line (AFR 14.7), so commands move."""
         from ..daemon.config import envelope
 
-        sp = loop.setpoints
+        sp = loop.ops.sp
         fuel = min(max(sp.fuel_lpm + self.rng.choice((-1, 1)) * (0.8 if big else 0.4), 4.0), 6.0)
         air = lpm_to_kg_s(fuel, envelope(loop.cfg)[1]) * 14.7
-        loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air, source="soak")
+        loop.ops.set_setpoints(fuel_lpm=fuel, air_kg_s=air, source="soak")
 
     def _bad_operator(self, rig: Any) -> bool:
         from ..daemon.operator import OperatorServer
 
         server = OperatorServer(rig.loop, self.out / "unused.sock")
         loop = rig.loop
-        before = (loop.setpoints, dict(loop.modes), dict(loop.manual_v), rig.store.path.read_bytes())
+        before = (loop.ops.sp, dict(loop.ops.modes), dict(loop.ops.manual_v), rig.store.path.read_bytes())
         ok = True
         for line in self.rng.sample(BAD_OPERATOR_REQUESTS, 4):
             reply = server.handle_line(line)
-            after = (loop.setpoints, dict(loop.modes), dict(loop.manual_v), rig.store.path.read_bytes())
+            after = (loop.ops.sp, dict(loop.ops.modes), dict(loop.ops.manual_v), rig.store.path.read_bytes())
             if reply.get("ok") or after != before:
                 self.operator_violations += 1
                 ok = False
@@ -597,7 +597,7 @@ class Soak:
                     elif (
                         rig.loop.state == "lockout"
                         and rig.loop.fb.resume_refusal() is None
-                        and rig.loop.request_resume().ok
+                        and rig.loop.ops.request_resume().ok
                     ):
                         # the operator re-admits fuel once the fault is gone (the daemon never does
                         # by itself with the default configuration: auto_recoveries stays 0)

@@ -139,7 +139,7 @@ async def live_records(
                         (FUEL_068, 1.05),
                         (FUEL_068, 1.0),
                     ):
-                        rig.loop.set_setpoints(fuel_lpm=fuel, air_kg_s=air)  # lean side first, then back
+                        rig.loop.ops.set_setpoints(fuel_lpm=fuel, air_kg_s=air)  # lean side first, then back
                         await rig.run(45)
                     try:
                         recs = records_from_rows(rig.records[k0:], ["fuel", "air"])
