@@ -394,6 +394,18 @@ def test_worst_run_and_quantiles_from_records():
     assert campaign.check_stats(recs)["x"]["worst"]["id"] == "r1"
     seeds = bench.seed_stats(recs)
     assert seeds["passed"] == 3 and seeds["runs"] == 5 and seeds["checks"]["x"]["worst_seed"] == 1
+    # a tie names the same worst run whatever order the runs finished in (the bench's pool order varies)
+    tied = [
+        {
+            "id": f"t{i}",
+            "seed": i,
+            "passed": True,
+            "checks": [{"name": "x", "value": 0.5, "limit": 1.0, "passed": True}],
+        }
+        for i in (3, 1, 2)
+    ]
+    for order in (tied, tied[::-1], tied[1:] + tied[:1]):
+        assert bench.seed_stats(order)["checks"]["x"]["worst_seed"] == 1
     infl = campaign.influence(recs, ["p"])
     assert infl["p"] is not None and 0.0 <= infl["p"] <= 1.0
 

@@ -524,7 +524,9 @@ def spread(values: Iterable[float | None]) -> dict[str, float | int | None]:
 def check_stats(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per check name: pass rate, the worst run, the spread of its value (records of one controller)."""
     by_name: dict[str, list[tuple[Mapping[str, Any], Mapping[str, Any]]]] = {}
-    for rec in records:
+    # in run-id order, not completion order: among runs with the same margin the worst is then always the
+    # first id (the bench's seed runs finish in pool order; a tie otherwise named a different seed per run)
+    for rec in sorted(records, key=lambda r: str(r.get("id"))):
         for ch in rec.get("checks") or []:
             by_name.setdefault(ch["name"], []).append((rec, ch))
     out = {}
