@@ -144,3 +144,15 @@ async def test_retention_prunes_old_rows_in_a_thread_while_the_loop_ticks(tmp_pa
         assert all(r["k"] != -1 for r in rows)
         assert [r["k"] for r in rows] == list(range(rig.loop.k))  # no tick row lost while pruning
         assert worst < 0.5
+
+
+def test_pruning_a_new_historian_before_its_first_row_is_no_error(tmp_path):
+    """The daemon prunes at start, before the first tick has written a row (and so the ``time`` column):
+    that is nothing to prune, not an sqlite error logged as "historian pruning failed"."""
+    hist = Historian(tmp_path / "new.sqlite")
+    try:
+        assert hist.prune(time.time()) == 0
+        hist.record({"time": 1.0, "t": 0.0, "k": 0})
+        assert hist.prune(2.0) == 1  # once rows exist, pruning works as before
+    finally:
+        hist.close()
