@@ -186,8 +186,8 @@ class Historian:
         removed = 0
         db = sqlite3.connect(str(self.path), isolation_level=None, timeout=1.0)
         try:
-            # a new file has no ``time`` column until its first row (columns are added as rows bring them):
-            # nothing to prune then (the daemon's start-up pruning logged "no such column: time" on a new file)
+            # a new file has no ``time`` column until its first row (columns come with the rows): nothing to
+            # prune then (the daemon's start-up pruning logged "no such column: time" on a new file)
             if "time" not in {r[1] for r in db.execute("PRAGMA table_info(ticks)")}:
                 return 0
             while True:
