@@ -179,7 +179,7 @@ def _solve(
         prob.setup(
             P, f, Afull, bl, bu, verbose=False, eps_abs=1e-5, eps_rel=1e-5, max_iter=20000, polishing=True
         )
-        res = prob.solve()
+        res = prob.solve(raise_error=False)  # a failed solve is a status here (None below), not an exception
         if res.info.status_val not in (1, 2):  # solved, solved inaccurate
             return None, int(res.info.iter)
         return np.asarray(res.x, dtype=float), int(res.info.iter)
