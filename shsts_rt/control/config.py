@@ -182,6 +182,10 @@ class ChannelConfig:
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     rbf: RbfConfig = field(default_factory=RbfConfig)
     ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: no reference trajectory
+    # lag channel (the fuel), NSMPC with the model predictor: a step of the demand is fed forward as the
+    # static inverse at the highest gain the envelope's bounds admit, and the law's reference takes out
+    # the part of it still in flight (nsmpc.RigLoop._command); False: the law alone answers a step
+    setpoint_ff: bool = True
     u_min_v: float = 0.0
     u_max_v: float = 10.0
     rate_v_per_s: float = field(default=5.0, metadata=rng(gt=0))  # command slew limit

@@ -204,6 +204,8 @@ class RigLoop:
         self._dev_prev: tuple[float, float] | None = None
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
+        self._last_ref: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's reference
+        self._u_before = {"fuel": 0.0, "air": 0.0}  # the command before this tick
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
@@ -227,6 +229,13 @@ class RigLoop:
         self._air_bounds = FlowBounds(
             cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s
         )
+        # the demand step's feed-forward (lag channel, ``ChannelConfig.setpoint_ff``): z = the state the
+        # channel model still has to travel to the steady state of the fed-forward moves (x_ss - x), so
+        # C z is the flow of those moves the prediction does not show yet
+        self._ff_z: dict[str, np.ndarray | None] = {"fuel": None, "air": None}
+        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
+        self._ff_step = {"fuel": 0.0, "air": 0.0}  # this tick's fed-forward step, V (as applied)
+        self._ff_planned = {"fuel": 0.0, "air": 0.0}
         self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
         self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
         self.initialised = False
@@ -250,10 +259,15 @@ class RigLoop:
         self._dev_prev = None
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev = {"fuel": None, "air": None}
+        self._last_ref = {"fuel": meas.fuel_lpm, "air": meas.air_kg_s}  # the flows the commands hold
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
         self._engaged = False
         self._reset_shift_models()
+        self._ff_z = {"fuel": None, "air": None}
+        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
+        self._ff_step = {"fuel": 0.0, "air": 0.0}
+        self._ff_planned = {"fuel": 0.0, "air": 0.0}
         self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
         self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
         self._fuel_hi = self._fuel_bounds.upper
@@ -395,6 +409,53 @@ class RigLoop:
         pair = ad / lpm_to_kg_s(fd, env.fuel_density_kg_per_l)
         return max(env.afr_min, min(sp.afr, pair))
 
+    def _ref_prev(self, ch: str, ref: float) -> float:
+        prev = self._last_ref[ch]
+        return ref if prev is None else prev
+
+    def _ff_law_ref(
+        self, ch: str, obj: ChannelLaw, ref: float, step: float, dt: float
+    ) -> tuple[float, float]:
+        """The law's reference with the demand feed-forward still in flight taken out (ref - C z), and its
+        rate (how fast the prediction moves with the moves fed forward), so the law answers only what the
+        feed-forward leaves: the gain margin and the plant's error."""
+        pred = obj.predictor
+        assert isinstance(pred, ModelPredictor)
+        z = self._ff_z[ch]
+        if z is None:
+            z = np.zeros(len(pred.Bd))
+        z = pred.Ad @ z  # one period of the channel model since the last tick
+        before = float(pred.C @ z)
+        if step != 0.0:
+            z = z + self._ff_gain(pred) * step
+        self._ff_z[ch] = z
+        self._ff_step[ch] = self._ff_planned[ch] = step
+        inflight = float(pred.C @ z)
+        rate = (self._ff_inflight[ch] - before) / dt
+        self._ff_inflight[ch] = inflight
+        return ref - inflight, rate
+
+    @staticmethod
+    def _ff_gain(pred: ModelPredictor) -> np.ndarray:
+        """(I - Ad)^-1 Bd: the steady state one volt of the channel model settles to."""
+        n = len(pred.Bd)
+        return np.asarray(np.linalg.solve(np.eye(n) - pred.Ad, pred.Bd), dtype=float)
+
+    def _ff_settle(self, ch: str, obj: ChannelLaw, du: float) -> None:
+        """Limits (slew, range, the rich-command guard) may have taken part of the fed-forward step back:
+        the in-flight state counts only the part of it the command really made."""
+        planned = self._ff_planned[ch]
+        z = self._ff_z[ch]
+        if planned == 0.0 or z is None:
+            return
+        applied = min(planned, max(du, 0.0)) if planned > 0 else max(planned, min(du, 0.0))
+        if applied != self._ff_step[ch]:
+            pred = obj.predictor
+            assert isinstance(pred, ModelPredictor)
+            self._ff_z[ch] = z + self._ff_gain(pred) * (applied - self._ff_step[ch])
+            self._ff_step[ch] = applied
+            self._ff_inflight[ch] = float(pred.C @ self._ff_z[ch])
+
     def _command(
         self,
         ch: str,
@@ -413,6 +474,7 @@ class RigLoop:
         ccfg: ChannelConfig = getattr(self.cfg, ch)
         env = self.cfg.envelope
         u_prev = self.u_prev[ch]
+        self._u_before[ch] = u_prev
         lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
         hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
         cap_hi = hi
@@ -441,16 +503,39 @@ class RigLoop:
             air_floor = self._air_bounds.min_command(need)
             if air_floor > lo:
                 lo = min(air_floor, hi)
+        sp_ff = (
+            self.feedforward
+            and ccfg.setpoint_ff
+            and ccfg.model.kind == "lag"
+            and isinstance(obj, NsmpcChannel)
+            and isinstance(obj.predictor, ModelPredictor)
+        )
+        self._ff_step[ch] = self._ff_planned[ch] = 0.0
         if ch in manual:
             u = float(manual[ch])
             self.ff[ch] = 0.0
+            self._ff_z[ch] = None
+            self._ff_inflight[ch] = 0.0
             obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)
             limited.append(f"{ch}.manual")
         else:
             ff = 0.0
             law_ref = ref
+            law_rate = rate_ref
             if self.feedforward and ccfg.model.kind == "lag":
                 ff = (ref - base_ref) / self._gain_est[ch]  # static inverse of the coordinator/envelope shift
+                step = 0.0
+                moved = self._base_prev[ch] is None or base_ref != self._base_prev[ch]  # None: the start
+                if sp_ff and moved and ref == base_ref:
+                    # the demand moved and is this tick's reference (no select or correction holds it): feed
+                    # the move forward as its static inverse at the highest gain the bounds admit (never an
+                    # overshoot from the feed-forward on any plant of the envelope's range; the law takes
+                    # the rest). While a select holds the reference its own feed-forward above governs, as
+                    # before (measured: fed forward under the select too, the robustness ramps moved by
+                    # 0.02 V and nothing else)
+                    bounds = self._fuel_bounds if ch == "fuel" else self._air_bounds
+                    g_ff = max(self._gain_est[ch], bounds.g_hi)
+                    step = (ref - self._ref_prev(ch, ref)) / g_ff
                 if self._base_prev[ch] is not None and base_ref != self._base_prev[ch]:
                     # The operator's demand moved (a setpoint step): the envelope's shift ref - base_ref
                     # jumps by -delta(base_ref) with no change of the limit itself. Fed forward, that jump
@@ -462,7 +547,11 @@ class RigLoop:
                     # bias), so re-basing here loses nothing later. With a fuel reference trajectory
                     # (ref_tau_s > 0) base_ref moves every tick of a transient and the envelope's
                     # feed-forward then rests until it settles (the rich-command guard still acts).
-                    obj.track(u_prev - ff)
+                    obj.track(u_prev - ff + step)
+                elif step != 0.0:
+                    obj.track(u_prev - self.ff[ch] + step)  # the start: the law's output now + the step
+                if sp_ff:
+                    law_ref, law_rate = self._ff_law_ref(ch, obj, ref, step, dt)
             elif self.feedforward:
                 # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
@@ -474,7 +563,7 @@ class RigLoop:
                     ref - step_shift
                 )  # the pulse moves the flow by step_shift; the law follows a tick later
             # the law works on the command without the feed-forward (its bias absorbs the difference)
-            u = obj.control(law_ref, dt, lo - ff, cap_hi - ff, ref_rate=rate_ref) + ff
+            u = obj.control(law_ref, dt, lo - ff, cap_hi - ff, ref_rate=law_rate) + ff
             if u > cap_hi:
                 limited.append(
                     "env.fuel_cmd" if cap_hi < hi else f"{ch}.rate" if hi < ccfg.u_max_v else f"{ch}.range"
@@ -490,6 +579,7 @@ class RigLoop:
                     else f"{ch}.range"
                 )
             u = clamp(u, lo, cap_hi)
+            self._ff_settle(ch, obj, u - u_prev)
             self.ff[ch] = ff
             # the coordination part of the feed-forward drives the shift model (see _realised)
             ff_coord = ff - (
@@ -504,6 +594,7 @@ class RigLoop:
         self.u_prev[ch] = u
         self.last_out[ch] = u
         self._base_prev[ch] = base_ref
+        self._last_ref[ch] = ref
         return u
 
     def step(
@@ -613,6 +704,7 @@ class RigLoop:
                 u_f = max(lo_f, cap2)
                 limited.append("env.fuel_cmd")
                 fuel.track(u_f - self.ff["fuel"])
+                self._ff_settle("fuel", fuel, u_f - self._u_before["fuel"])
                 self.u_prev["fuel"] = self.last_out["fuel"] = u_f
         limited[:0] = acted_all
         self._env_acted = bool(acted_all)
