@@ -244,3 +244,35 @@ def test_hil_metric_additions():
     y = np.ones(20)
     y[-3] = 1.002
     assert M.steady_state_band(t, np.ones(20), y, window_s=5.0) == pytest.approx(0.002)
+
+
+# ---------------------------------------------------------------- the fuel demand's feed-forward (issue 14)
+def _no_setpoint_ff(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, fuel=dataclasses.replace(cfg.fuel, setpoint_ff=False))
+
+
+def test_fuel_step_on_the_dead_time_bound_with_the_demand_fed_forward(fuel_step):
+    # issue 14's target: IAE <= 1.05 x the dead-time bound with overshoot <= 1 % (lmpc: 1.03, 0.02 %)
+    assert fuel_step["iae_ratio"] <= 1.05
+    assert fuel_step["overshoot_pct"] <= 1.0
+    assert fuel_step["settling_s"] <= 6.0
+    # and it is the feed-forward that does it: the law alone is 1.29 x, 9 s
+    off = R.fuel_step(_no_setpoint_ff(CFG), "nsmpc")
+    assert off["iae_ratio"] >= 1.2 and off["settling_s"] >= 8.0
+
+
+@pytest.mark.parametrize("gain_scale", [0.7, 1.0])
+def test_the_fed_forward_step_does_not_overshoot_on_a_pump_at_or_below_the_model_gain(gain_scale):
+    # unidentified (default) margins: the feed-forward is the static inverse at the highest gain the
+    # bounds admit (1.5 x), so on these pumps it alone never overshoots and the law does the rest. (A
+    # hotter pump overshoots with or without it, the law trusting the nominal model over the dead time:
+    # 1.3 x 22.8 % without, 27.9 % with; docs/control.md "Fuel demand feed-forward")
+    plant = R._plant(fuel__gain_scale=gain_scale)
+    sched = [(0.0, Setpoints(0.0, 1.0)), (5.0, Setpoints(1.0, 1.0))]
+    r = R._run(DEFAULT, "nsmpc", plant, (0.0, 1.0), sched, 80.0)
+    t, y = r["t"], r["fuel_meas"]
+    assert M.overshoot_pct(t, y, 0.0, 1.0, 5.0) <= 1.0
+    assert M.settling_time(t, y, 1.0, 0.02, 5.0) <= 25.0
+    assert M.iae(t, r["fuel_sp"], y, 5.0) <= 2.0 * M.dead_time_iae_bound(1.0, 3.0, 1.0)
