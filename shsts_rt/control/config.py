@@ -186,6 +186,11 @@ class ChannelConfig:
     # static inverse at the highest gain the envelope's bounds admit, and the law's reference takes out
     # the part of it still in flight (nsmpc.RigLoop._command); False: the law alone answers a step
     setpoint_ff: bool = True
+    # integrating channel (the air), NSMPC: when an upset has carried the predicted flow above its reference
+    # in steady state, the law's reference restarts from the prediction and returns along the channel's
+    # own reference trajectory (ref_tau_s) with its velocity feed-forward, as predictive control's
+    # trajectory does (nsmpc.RigLoop.step); False: the sliding surface alone (1/c) sets the return
+    disturbance_recovery: bool = True
     u_min_v: float = 0.0
     u_max_v: float = 10.0
     rate_v_per_s: float = field(default=5.0, metadata=rng(gt=0))  # command slew limit

@@ -206,6 +206,7 @@ class RigLoop:
         self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
         self._last_ref: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's reference
         self._u_before = {"fuel": 0.0, "air": 0.0}  # the command before this tick
+        self._rec = 0.0  # the air law's recovery offset above its reference, kg/s (_recovery)
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
         self._engaged = False  # the coordinator has engaged since the last setpoint change
@@ -260,6 +261,7 @@ class RigLoop:
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev = {"fuel": None, "air": None}
         self._last_ref = {"fuel": meas.fuel_lpm, "air": meas.air_kg_s}  # the flows the commands hold
+        self._rec = 0.0
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
         self._engaged = False
@@ -408,6 +410,44 @@ class RigLoop:
             return env.afr_min
         pair = ad / lpm_to_kg_s(fd, env.fuel_density_kg_per_l)
         return max(env.afr_min, min(sp.afr, pair))
+
+    def _recovery(
+        self, sp: Setpoints, a_hat: float, a_ref: float, dt: float, manual: dict[str, float]
+    ) -> tuple[float, float]:
+        """The air law's offset above its reference and the offset's rate (``disturbance_recovery``).
+
+        In steady state (no setpoint transient, no manual) an upset that carried the predicted air above
+        its reference (the lean side) restarts the law's reference from the prediction (less the reading's
+        3-sigma noise), and the offset returns to 0 along the channel's own reference trajectory (ref_tau_s)
+        with its velocity feed-forward: the return is driven by the model, not left to the sliding surface's
+        1/c (10 s). Only above the reference: below it the air is short of what the fuel needs and the
+        full law and the selects bring it back. Returns (0, 0) when off."""
+        ccfg = self.cfg.air
+        tau = ccfg.ref_tau_s
+        steady = self._sp_age_s >= self.cfg.coordinator.hold_after_change_s
+        if (
+            not ccfg.disturbance_recovery
+            or tau <= 0
+            or ccfg.model.kind != "integrating"
+            or not isinstance(self.air, NsmpcChannel)
+            or not isinstance(self.air.predictor, ModelPredictor)
+            or not steady
+            or manual
+        ):
+            self._rec = 0.0
+            return 0.0, 0.0
+        prev = self._rec
+        rec = prev * math.exp(-dt / tau)
+        rate = (rec - prev) / dt
+        dev = a_hat - a_ref - 3.0 * self._air_noise
+        if dev > rec and not self._env_acted:
+            # re-based: the trajectory restarts from the prediction; not while a select acts (there the
+            # flows are the envelope's business, and the excursion is often the loops' own overshoot
+            # returning from a rich-side upset, which re-based was no longer braked: measured, the
+            # robustness air_gain_high upset overshot the air 6.0 % against 4.6 %)
+            rec = dev
+        self._rec = rec
+        return rec, rate
 
     def _ref_prev(self, ch: str, ref: float) -> float:
         prev = self._last_ref[ch]
@@ -681,12 +721,13 @@ class RigLoop:
             env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=self._r_min
         )
         acted_all += [a for a in acted if a.startswith("env.air")]
+        rec, rec_rate = self._recovery(sp, a_hat, a_ref, dt, manual)
         u_a = self._command(
             "air",
             air,
-            a_ref,
+            a_ref + rec,
             ar,
-            air.traj.rate,
+            air.traj.rate + rec_rate,
             a_hat,
             meas,
             dt,
