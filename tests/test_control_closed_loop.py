@@ -276,3 +276,32 @@ def test_the_fed_forward_step_does_not_overshoot_on_a_pump_at_or_below_the_model
     assert M.overshoot_pct(t, y, 0.0, 1.0, 5.0) <= 1.0
     assert M.settling_time(t, y, 1.0, 0.02, 5.0) <= 25.0
     assert M.iae(t, r["fuel_sp"], y, 5.0) <= 2.0 * M.dead_time_iae_bound(1.0, 3.0, 1.0)
+
+
+# ------------------------------------------------------------------- the air's upset recovery (issue 14)
+def _no_recovery(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, air=dataclasses.replace(cfg.air, disturbance_recovery=False))
+
+
+def test_a_lean_side_air_upset_returns_along_the_reference_trajectory():
+    on = R.air_disturbance(CFG, "nsmpc", 0.1)
+    off = R.air_disturbance(_no_recovery(CFG), "nsmpc", 0.1)
+    # the return is the trajectory's (4 s), not the sliding surface's 1/c = 10 s: 9 s against 13 s
+    assert on["recovery_s"] <= 10.0 < off["recovery_s"]
+    assert on["iae"] < 0.7 * off["iae"]
+    assert abs(on["sse"]) <= 1e-4
+    # a rich-side upset (the air below its reference) is left to the full law: unchanged
+    low_on = R.air_disturbance(CFG, "nsmpc", -0.1)
+    low_off = R.air_disturbance(_no_recovery(CFG), "nsmpc", -0.1)
+    assert low_on["recovery_s"] == low_off["recovery_s"]
+    assert low_on["iae"] == pytest.approx(low_off["iae"], rel=1e-6)
+
+
+def test_fig7_with_the_recovery_stays_on_the_causality_floor_and_never_rich(fig7):
+    co, unc, _ = fig7
+    off = R.coordinated(_no_recovery(CFG), "nsmpc", "air")
+    assert co["rich_time_s"] == 0.0
+    assert co["ratio_peak_pct"] <= off["ratio_peak_pct"] + 1e-6  # 3.98 %, the floor
+    assert co["ratio_iae"] < off["ratio_iae"]  # 19.1 against 19.8 % s
