@@ -549,3 +549,5 @@ def _trajectory(sp: float, y_now: float, tau_s: float, dt: float, n: int) -> np.
 
 def _clip(y: float) -> float:
     return min(max(float(y), -MEAS_CLIP), MEAS_CLIP)
+
+
