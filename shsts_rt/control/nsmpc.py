@@ -55,6 +55,9 @@ from .rbf_smc import RbfSlidingMode
 MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
 DELAY_DEADBAND = 0.2  # ticks: the predictor takes a new dead-time estimate only beyond this change
 GAIN_DEADBAND = 0.03  # relative: ... and a new gain estimate
+# the overshoot (share of a fed-forward demand step) the law may spend on the bounds' hottest pump by
+# closing the gain margin before the reading shows the step: issue 14's Fig. 3 tolerance (<= 1 %)
+FF_OVERSHOOT_BUDGET = 0.01
 RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
 
@@ -237,6 +240,10 @@ class RigLoop:
         self._ff_inflight = {"fuel": 0.0, "air": 0.0}
         self._ff_step = {"fuel": 0.0, "air": 0.0}  # this tick's fed-forward step, V (as applied)
         self._ff_planned = {"fuel": 0.0, "air": 0.0}
+        # the gain margin of the fed-forward moves held out of the law's reference until the reading can
+        # show them (_ff_law_ref): {"held": flow, "age": ticks, "release": ticks, "y0", "ymd0"} or None
+        self._ff_hold: dict[str, dict[str, float] | None] = {"fuel": None, "air": None}
+        self._ff_moved = {"fuel": 0.0, "air": 0.0}
         self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
         self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
         self.initialised = False
@@ -270,6 +277,7 @@ class RigLoop:
         self._ff_inflight = {"fuel": 0.0, "air": 0.0}
         self._ff_step = {"fuel": 0.0, "air": 0.0}
         self._ff_planned = {"fuel": 0.0, "air": 0.0}
+        self._ff_hold = {"fuel": None, "air": None}
         self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
         self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
         self._fuel_hi = self._fuel_bounds.upper
@@ -454,7 +462,7 @@ class RigLoop:
         return ref if prev is None else prev
 
     def _ff_law_ref(
-        self, ch: str, obj: ChannelLaw, ref: float, step: float, dt: float
+        self, ch: str, obj: ChannelLaw, ref: float, step: float, release: float, dt: float, y: float
     ) -> tuple[float, float]:
         """The law's reference with the demand feed-forward still in flight taken out (ref - C z), and its
         rate (how fast the prediction moves with the moves fed forward), so the law answers only what the
@@ -466,14 +474,86 @@ class RigLoop:
             z = np.zeros(len(pred.Bd))
         z = pred.Ad @ z  # one period of the channel model since the last tick
         before = float(pred.C @ z)
-        if step != 0.0:
-            z = z + self._ff_gain(pred) * step
+        if step + release != 0.0:
+            z = z + self._ff_gain(pred) * (step + release)
         self._ff_z[ch] = z
-        self._ff_step[ch] = self._ff_planned[ch] = step
+        self._ff_step[ch] = self._ff_planned[ch] = step + release
         inflight = float(pred.C @ z)
         rate = (self._ff_inflight[ch] - before) / dt
         self._ff_inflight[ch] = inflight
-        return ref - inflight, rate
+        return ref - inflight - self._ff_held(ch, pred, ref, step, y), rate
+
+    def _ff_release(self, ch: str, pred: ModelPredictor, y: float) -> float:
+        """The gain margin of the fed-forward moves (the part of the demand's move the feed-forward at the
+        bounds' highest gain leaves to the law), held out of the law's reference until the reading can
+        show the moves (the dead time + 1 tick): closing it before is trusting the model's gain, which on
+        a pump hotter than the model overshoots. At the release the reading's rise against the model's
+        tells the gain; a hotter one than the model's goes to the predictor (and the feed-forward's static
+        inverse) at once, before the bounds' fit has the 5 informative ticks it needs, so the law closes
+        the rest of the margin on the plant's gain. A reading that rose less than the model's (a colder
+        pump or a later reading: the two are not told apart in one move) changes nothing."""
+        hold = self._ff_hold[ch]
+        self._ff_moved[ch] = 0.0  # how far a new gain moved this tick's prediction (the law got the old)
+        if hold is not None:
+            hold["age"] += 1
+            u = self.u_prev[ch]  # the command over the last period
+            if hold["age"] == 1:
+                hold["u1"] = u  # the command the step left (the law's part of the margin included)
+            hold["u_dev"] = max(hold.get("u_dev", 0.0), abs(u - hold["u1"]))
+            if hold["age"] >= hold["release"]:
+                self._ff_hold[ch] = None
+                dym = pred._ym_delayed() - hold["ymd0"]
+                dy = y - hold["y0"]
+                noise = max(self._fuel_noise, pred.model.noise_sigma)
+                # one move, the commands still since (else the law has answered a reading that showed the
+                # step earlier than the model's dead time, and the ratio mixes two commands)
+                still = hold["u_dev"] <= 0.05 * abs(hold["du"]) + 1e-6
+                if still and abs(dym) > max(10.0 * noise, 0.5 * abs(hold["dr"])) and dy * dym > 0:
+                    bounds = self._fuel_bounds if ch == "fuel" else self._air_bounds
+                    g_old = pred.gain
+                    # not capped at the bounds' g_hi: a hotter gain only lowers the fuel the law asks
+                    g = min(g_old * dy / dym, 2.0 * bounds.prior_hi)
+                    if g < g_old * (1.0 - GAIN_DEADBAND):
+                        # the reading rose less than the model: a colder pump, a later reading or a slower
+                        # pump (a1), not told apart in one move; the law closes the margin on the record
+                        return 0.0
+                    if g > g_old * (1.0 + GAIN_DEADBAND):
+                        before = float(pred.C @ pred.x) + pred._resid_f
+                        pred.set_gain(g)
+                        # the new gain explains the reading's rise: the robustness filter's lag behind the
+                        # raw residual was that gain error (kept, the prediction would sit below the reading
+                        # by it and the law would close the margin a second time)
+                        pred._resid_f = pred._resid
+                        self._ff_moved[ch] = float(pred.C @ pred.x) + pred._resid_f - before
+                        self._gain_est[ch] = g
+                    # the held margin is fed forward now, at the gain the reading has shown, less what
+                    # the moves already made deliver beyond the old gain's word
+                    rest = float(hold["held"]) - (pred.gain - g_old) * float(hold["du"])
+                    return rest / pred.gain if rest * float(hold["held"]) > 0 else 0.0
+        return 0.0
+
+    def _ff_held(self, ch: str, pred: ModelPredictor, ref: float, step: float, y: float) -> float:
+        """A demand step fed forward this tick starts (or extends) the hold of its gain margin
+        (_ff_release); returns what the law's reference leaves out."""
+        hold = self._ff_hold[ch]
+        if step != 0.0:
+            dr = ref - self._ref_prev(ch, ref)
+            # the margin less what the law may close at once: x more of the model's flow is x g_hi / g on
+            # the hottest pump, so FF_OVERSHOOT_BUDGET dr g / g_hi of it overshoots by the budget at most
+            margin = dr - pred.gain * step
+            allow = FF_OVERSHOOT_BUDGET * pred.gain * step
+            held = margin - allow if abs(margin) > abs(allow) else 0.0
+            release = math.ceil(pred.d + pred.d_frac - 1e-9) + 1
+            if hold is None:
+                ymd0 = pred._ym_delayed()
+                hold = {"held": held, "age": 0, "release": release, "y0": y, "ymd0": ymd0}
+                hold.update(dr=dr, du=step)
+            else:
+                hold.update(
+                    held=hold["held"] + held, age=0, release=release, dr=hold["dr"] + dr, du=hold["du"] + step
+                )
+            self._ff_hold[ch] = hold
+        return self._ff_moved[ch] + (0.0 if hold is None else hold["held"])
 
     @staticmethod
     def _ff_gain(pred: ModelPredictor) -> np.ndarray:
@@ -492,6 +572,10 @@ class RigLoop:
         if applied != self._ff_step[ch]:
             pred = obj.predictor
             assert isinstance(pred, ModelPredictor)
+            hold = self._ff_hold[ch]
+            if hold is not None:  # the part of the step taken back is the law's again
+                hold["held"] += pred.gain * (self._ff_step[ch] - applied)
+                hold["du"] -= self._ff_step[ch] - applied
             self._ff_z[ch] = z + self._ff_gain(pred) * (applied - self._ff_step[ch])
             self._ff_step[ch] = applied
             self._ff_inflight[ch] = float(pred.C @ self._ff_z[ch])
@@ -556,6 +640,7 @@ class RigLoop:
             self.ff[ch] = 0.0
             self._ff_z[ch] = None
             self._ff_inflight[ch] = 0.0
+            self._ff_hold[ch] = None
             obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)
             limited.append(f"{ch}.manual")
         else:
@@ -565,6 +650,10 @@ class RigLoop:
             if self.feedforward and ccfg.model.kind == "lag":
                 ff = (ref - base_ref) / self._gain_est[ch]  # static inverse of the coordinator/envelope shift
                 step = 0.0
+                release = 0.0
+                if sp_ff:
+                    assert isinstance(obj.predictor, ModelPredictor)
+                    release = self._ff_release(ch, obj.predictor, meas.fuel_lpm)
                 moved = self._base_prev[ch] is None or base_ref != self._base_prev[ch]  # None: the start
                 if sp_ff and moved and ref == base_ref:
                     # the demand moved and is this tick's reference (no select or correction holds it): feed
@@ -587,11 +676,12 @@ class RigLoop:
                     # bias), so re-basing here loses nothing later. With a fuel reference trajectory
                     # (ref_tau_s > 0) base_ref moves every tick of a transient and the envelope's
                     # feed-forward then rests until it settles (the rich-command guard still acts).
-                    obj.track(u_prev - ff + step)
-                elif step != 0.0:
-                    obj.track(u_prev - self.ff[ch] + step)  # the start: the law's output now + the step
+                    obj.track(u_prev - ff + step + release)
+                elif step != 0.0 or release != 0.0:
+                    # the start or a released margin: the law's output now + the step
+                    obj.track(u_prev - self.ff[ch] + step + release)
                 if sp_ff:
-                    law_ref, law_rate = self._ff_law_ref(ch, obj, ref, step, dt)
+                    law_ref, law_rate = self._ff_law_ref(ch, obj, ref, step, release, dt, meas.fuel_lpm)
             elif self.feedforward:
                 # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
