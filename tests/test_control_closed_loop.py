@@ -198,7 +198,7 @@ def test_transient_select_is_only_ever_leaner():
     prev = ctl._r_min
     for _ in range(60):
         ctl.step(Setpoints(PAPER_FUEL_LPM, 1.0, 14.7), m, 1.0)
-        # relaxing towards afr_min is a ramp (nsmpc.RMIN_RELAX_PER_S), never a step
+        # relaxing towards afr_min is a ramp (twochannel.RMIN_RELAX_PER_S), never a step
         assert prev - ctl._r_min <= 0.02 + 1e-9
         prev = ctl._r_min
     assert ctl._r_min == pytest.approx(14.0)  # steady state: the afr_min head-room again

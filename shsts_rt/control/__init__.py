@@ -26,13 +26,14 @@ __all__ = [
 def build_controller(cfg: ControlConfig | None = None, name: str | None = None) -> RigController:
     """A fresh rig controller. ``name`` None -> ``cfg.default``; an unknown name -> ValueError."""
     from .baselines import pi_channels
-    from .nsmpc import NsmpcChannel, RigLoop
+    from .nsmpc import NsmpcChannel
+    from .twochannel import TwoChannelController
 
     cfg = cfg if cfg is not None else ControlConfig()
     name = cfg.default if name is None else name
     dt = cfg.period_s
     if name == "nsmpc":
-        return RigLoop(
+        return TwoChannelController(
             name,
             cfg,
             NsmpcChannel("fuel", cfg.fuel, dt),
@@ -40,7 +41,7 @@ def build_controller(cfg: ControlConfig | None = None, name: str | None = None) 
             coordinated=cfg.coordinator.enabled,
         )
     if name == "nsmpc_nopred":
-        return RigLoop(
+        return TwoChannelController(
             name,
             cfg,
             NsmpcChannel("fuel", cfg.fuel, dt, predictor="none"),
@@ -49,10 +50,10 @@ def build_controller(cfg: ControlConfig | None = None, name: str | None = None) 
         )
     if name in ("pi", "smith_pi"):  # the air's trajectory feed-forward is in PiChannel (fair baselines)
         f, a = pi_channels(cfg, smith=name == "smith_pi")
-        return RigLoop(name, cfg, f, a, coordinated=False, feedforward=False)
+        return TwoChannelController(name, cfg, f, a, coordinated=False, feedforward=False)
     if name == "ratio":
         f, a = pi_channels(cfg, smith=False)
-        return RigLoop(name, cfg, f, a, coordinated=False, mode="ratio", feedforward=False)
+        return TwoChannelController(name, cfg, f, a, coordinated=False, mode="ratio", feedforward=False)
     if name == "lmpc":
         from .lmpc import LinearMpc  # needs the [mpc] extra (daqp); a clear error names it
 

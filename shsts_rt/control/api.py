@@ -78,7 +78,7 @@ def require_finite(**values: float) -> None:
 def check_step_inputs(
     sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
 ) -> dict[str, float]:
-    """The input guard every RigController runs before a step (one copy: nsmpc.RigLoop, lmpc): every
+    """The input guard every RigController runs before a step (one copy: TwoChannelController, lmpc): every
     value finite, setpoints >= 0, AFR > 0, dt > 0, manual channels 'fuel' / 'air' with finite voltages;
     InputError naming what is wrong otherwise. Returns the manual voltages as a new dict."""
     require_finite(

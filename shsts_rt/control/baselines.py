@@ -82,7 +82,7 @@ class PiChannel(PredictedChannel):
         # integral winds up over every trajectory: 14.6 % overshoot on the 0.8 -> 1.0 kg/s air step,
         # against 24 % for the plain loop on a step setpoint)
         self._refs: deque[float] = deque(maxlen=ref_delay + 1)
-        # NSMPC's air feed-forward (nsmpc.RigLoop, integrating channel): the velocity the reference
+        # NSMPC's air feed-forward (TwoChannelController, integrating channel): the velocity the reference
         # trajectory asks for, ref_rate / k'; the PI's velocity-form state u excludes it (track subtracts it)
         self.velocity_ff = velocity_ff and cfg.model.kind == "integrating"
         self.ff = 0.0

@@ -184,12 +184,12 @@ class ChannelConfig:
     ref_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))  # 0: no reference trajectory
     # lag channel (the fuel), NSMPC with the model predictor: a step of the demand is fed forward as the
     # static inverse at the highest gain the envelope's bounds admit, and the law's reference takes out
-    # the part of it still in flight (nsmpc.RigLoop._command); False: the law alone answers a step
+    # the part of it still in flight (TwoChannelController._command); False: the law alone answers a step
     setpoint_ff: bool = True
     # integrating channel (the air), NSMPC: when an upset has carried the predicted flow above its reference
     # in steady state, the law's reference restarts from the prediction and returns along the channel's
     # own reference trajectory (ref_tau_s) with its velocity feed-forward, as predictive control's
-    # trajectory does (nsmpc.RigLoop.step); False: the sliding surface alone (1/c) sets the return
+    # trajectory does (TwoChannelController.step); False: the sliding surface alone (1/c) sets the return
     disturbance_recovery: bool = True
     u_min_v: float = 0.0
     u_max_v: float = 10.0
@@ -300,7 +300,7 @@ class EnvelopeConfig:
     cannot exceed measured air / afr_min (the selects alone bound only setpoints).
     ``transient_at_target``: for 20 s after a setpoint change (``coordinator.hold_after_change_s``) the
     selects and the command guard use min(AFR setpoint, the setpoint pair's own AFR) instead of afr_min
-    when that is leaner (Fig. 6 ran 2.5 % rich of 14.7 without it; see nsmpc.RigLoop._transient_afr_min).
+    when that is leaner (Fig. 6 ran 2.5 % rich of 14.7 without it; TwoChannelController._transient_afr_min).
     """
 
     afr_min: float = field(default=14.0, metadata=rng(gt=0))
@@ -308,7 +308,9 @@ class EnvelopeConfig:
     afr_max: float | None = None
     fuel_density_kg_per_l: float = field(default=0.78, metadata=rng(gt=0, le=2))
     rich_cmd_guard: bool = True
-    transient_at_target: bool = True  # setpoint transients cross-limit at the target ratio (nsmpc.RigLoop)
+    transient_at_target: bool = (
+        True  # setpoint transients cross-limit at the target ratio (TwoChannelController)
+    )
     # the plants the guard and the air floor must hold for (predictor.FlowBounds): gain factors of the
     # channel model's gain and the dead-time margin either side of the model's (a rig is never its model)
     fuel_gain_factors: tuple[float, float] = (0.7, 1.5)

@@ -50,7 +50,7 @@ def cross_limit(
     """(fuel_ref L/min, air_ref kg/s, names of the selects that acted).
 
     ``afr_min``: the R_min of this tick when the rig loop tightens it (a setpoint transient, see
-    nsmpc.RigLoop); never below ``cfg.afr_min`` (only ever leaner)."""
+    TwoChannelController); never below ``cfg.afr_min`` (only ever leaner)."""
     r_min = cfg.afr_min if afr_min is None else max(cfg.afr_min, afr_min)
     rho = cfg.fuel_density_kg_per_l
     acted: list[str] = []

@@ -19,7 +19,7 @@ What a control engineer fields today with standard tools, built on the project's
   plan respects that).
   Solver: DAQP (dual active set, ``daqp``); OSQP as an option (``lmpc.solver: osqp``). Both in the
   ``[mpc]`` extra; without it ``build_controller(cfg, "lmpc")`` raises ImportError naming the extra.
-* **Safety**, identical to what every RigLoop controller gets (nsmpc.RigLoop): R_min is
+* **Safety**, identical to what every two-channel controller gets (TwoChannelController): R_min is
   ``envelope.afr_min`` or, for ``coordinator.hold_after_change_s`` after a setpoint change, the
   leaner setpoint-pair/target ratio (``transient_at_target``); the rich-command guard (:class:`RichGuard`)
   keeps its own estimators of the actual flows, independent of the MPC's filter, and caps the fuel command
@@ -49,9 +49,8 @@ from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, requ
 from .config import ChannelConfig, ControlConfig, LmpcConfig, ModelConfig
 from .limits import clamp, lpm_to_kg_s
 from .predictor import ModelPredictor, discrete_model
+from .twochannel import MIN_FLOW, RATIO_TOLERANCE  # the same "no ratio" and "at the ratio" rules
 
-MIN_FLOW = 1e-3  # as nsmpc.MIN_FLOW: below this there is no ratio to hold
-RATIO_TOLERANCE = 0.10  # as nsmpc.RATIO_TOLERANCE: setpoints within 10 % of the AFR are "at the ratio"
 MEAS_CLIP = 1.0e4  # L/min or kg/s: the filter never sees more (a float32 register can carry 3e38)
 INSTALL_HINT = "pip install 'shsts-rt[mpc]'"
 
@@ -190,7 +189,7 @@ def _solve(
 
 
 class RichGuard:
-    """The rig's rich-command guard exactly as nsmpc.RigLoop keeps it, with its own estimators of the
+    """The rig's rich-command guard exactly as TwoChannelController keeps it, with its own estimators of the
     actual flows (independent of the MPC's filter, so the MPC cannot weaken it).
 
     Two implementations of the same contract, whichever the control package has: the robust flow bounds
@@ -244,8 +243,8 @@ class RichGuard:
         return float(cap_fn(env, uf0, self.fuel_hi, air, self.cfg.fuel.model.gain, afr_min=r_min))
 
     def r_guard(self, r_min: float) -> float:
-        """The R_min the guard holds the fuel to: afr_min with the bounds (RigLoop: the head-room to the
-        transient's target ratio absorbs the bounds' conservatism), the tick's R_min without."""
+        """The R_min the guard holds the fuel to: afr_min with the bounds (TwoChannelController: the head-room
+        to the transient's target ratio absorbs the bounds' conservatism), the tick's R_min without."""
         return self.cfg.envelope.afr_min if self.robust else r_min
 
     def cap_now(self, uf0: float, r_min: float) -> float:
@@ -260,7 +259,7 @@ class RichGuard:
 
     def air_floor(self, uf: float) -> float:
         """The lowest air command whose flow one period ahead still burns the fuel ``uf`` makes at
-        afr_min (the bounds' air command floor; -inf without the bounds, as RigLoop had none)."""
+        afr_min (the bounds' air command floor; -inf without the bounds, as TwoChannelController had none)."""
         if not self.robust:
             return -math.inf
         env = self.cfg.envelope
@@ -331,7 +330,7 @@ class LinearMpc:
 
     # ------------------------------------------------------------------------------------------ step
     def _r_min(self, sp: Setpoints, dt: float) -> float:
-        """R_min of this tick, as nsmpc.RigLoop._transient_afr_min (same envelope for every controller)."""
+        """R_min of this tick, as TwoChannelController._transient_afr_min (one envelope, every controller)."""
         key = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         if key != self._sp_last:
             self._sp_last = key
@@ -391,9 +390,9 @@ class LinearMpc:
         if slack > 1e-6:
             limited.append("lmpc.afr_soft")
 
-        # 4 limits: range and slew (exact, whatever the solver's tolerance), the guard in RigLoop's order:
-        # fuel within the first pass, the air above its floor for that fuel, the fuel within the second
-        # pass for that air
+        # 4 limits: range and slew (exact, whatever the solver's tolerance), the guard in
+        # TwoChannelController's order: fuel within the first pass, the air above its floor for that fuel,
+        # the fuel within the second pass for that air
         if "fuel" in manual:
             u_f = float(manual["fuel"])
             limited.append("fuel.manual")

@@ -1,0 +1,766 @@
+"""The two-channel controller behind every controller name (``build_controller``): two channel laws (NSMPC,
+:mod:`.nsmpc`; PI, Smith-PI, ratio, :mod:`.baselines`) + coordinator + safety envelope behind the
+RigController contract (api.py). Its own module since issue 10 (it was ``TwoChannelController``).
+
+One tick of :class:`TwoChannelController` (all controllers share it; only the channel laws differ):
+
+1. guard: every input finite (InputError otherwise), setpoints >= 0, AFR > 0, dt > 0
+2. predict: each channel's predictor takes its measurement and the command applied over the last period
+3. demands: the operator's setpoints (``ratio`` mode: air demand = fuel demand x AFR, the ratio station)
+   through each channel's reference trajectory r_i
+4. coordinate (coordinated mode only, see below): relative corrections corr_f, corr_a of the references
+5. envelope: cross-limiting selects on the references with the *measured* flows
+6. control, fuel first: each channel's law -> command, plus the feed-forward of the coordinator's
+   correction (fuel: static inverse (ref - r)/gain; air: a one-period velocity pulse), so following
+   does not wait for the loops' integral action; the air correction is computed after the fuel command
+   (the air follows the fuel deviation expected over the next period). On the fuel the same static
+   inverse follows the envelope's select while it moves with the measured air, but not the jump of
+   ref - r a setpoint step causes (re-based, see ``_command``: it cut the fuel at Fig. 6's step)
+7. limits: slew, range, rich-command guard; each that acts is named in ``limited``
+8. the channels are told the applied commands (anti-windup, bumpless)
+
+Coordinated mode (decision; the paper does not say how two operator setpoints and a ratio combine): the
+coordinator runs when both setpoints are positive, their ratio is the target AFR within
+``RATIO_TOLERANCE`` and the setpoints have not changed for ``coordinator.hold_after_change_s`` (the
+paper's 0.068 kg/s = 5.23 L/min and 1.0 kg/s at 14.7). Each channel then tracks its own setpoint and
+the coordinator corrects both references so each flow follows the other's upset.
+With setpoints not in the ratio (a single-channel test, light-off) there is no ratio to hold: the channels
+run independently, always inside the envelope. During a setpoint change each loop's tracking error
+would look like an upset to the coordinator, which then fought the change (measured: a ratio-consistent
+step 4 -> 5.23 L/min with the coordinator on at once dipped both flows and spent 1 s rich); there the
+cross-limiting selects govern the ratio ("air leads on increase, fuel leads on decrease").
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Literal, Protocol
+
+import numpy as np
+
+from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, require_finite
+from .config import ChannelConfig, ControlConfig
+from .coupling import FuzzyPiCoordinator
+from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
+from .nsmpc import NsmpcChannel, ReferenceTrajectory
+from .predictor import (
+    ArPredictor,
+    FlowBounds,
+    ModelPredictor,
+    NoPredictor,
+    discrete_model,
+)
+
+MIN_FLOW = 1e-3  # L/min or kg/s: below this there is no ratio to coordinate (light-off, purge)
+DELAY_DEADBAND = 0.2  # ticks: the predictor takes a new dead-time estimate only beyond this change
+GAIN_DEADBAND = 0.03  # relative: ... and a new gain estimate
+# the overshoot (share of a fed-forward demand step) the law may spend on the bounds' hottest pump by
+# closing the gain margin before the reading shows the step: issue 14's Fig. 3 tolerance (<= 1 %)
+FF_OVERSHOOT_BUDGET = 0.01
+RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
+RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
+
+
+class ChannelLaw(Protocol):
+    """What TwoChannelController needs from a channel (NsmpcChannel, baselines.PiChannel)."""
+
+    traj: ReferenceTrajectory
+    predictor: ArPredictor | ModelPredictor | NoPredictor
+
+    def reset(self, y: float, u: float, sp: float) -> None: ...
+    def predict(self, y: float, u_prev: float) -> float: ...
+    def reference(self, sp: float, dt: float) -> float: ...
+    def control(
+        self, ref: float, dt: float, lo: float, hi: float, adapt: bool = True, ref_rate: float = 0.0
+    ) -> float: ...
+    def track(self, u: float) -> None: ...
+    def components(self) -> dict[str, float]: ...
+
+
+class TwoChannelController:
+    """Both channels, the coordinator and the envelope: a RigController (api.py)."""
+
+    def __init__(
+        self,
+        name: str,
+        cfg: ControlConfig,
+        fuel: ChannelLaw,
+        air: ChannelLaw,
+        coordinated: bool = True,
+        mode: Literal["independent", "ratio"] = "independent",
+        feedforward: bool = True,
+    ) -> None:
+        self.name = name
+        self.cfg = cfg
+        self.fuel = fuel
+        self.air = air
+        self.coordinator = FuzzyPiCoordinator(cfg.coordinator) if coordinated else None
+        self.mode = mode
+        self.feedforward = feedforward
+        self.u_prev = {"fuel": 0.0, "air": 0.0}
+        self.last_out = {"fuel": 0.0, "air": 0.0}
+        self.corr = (0.0, 0.0)
+        self.ff = {"fuel": 0.0, "air": 0.0}  # feed-forward share of the last command, V
+        self._env_acted = False
+        self._dev_prev: tuple[float, float] | None = None
+        self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
+        self._last_ref: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's reference
+        self._u_before = {"fuel": 0.0, "air": 0.0}  # the command before this tick
+        self._rec = 0.0  # the air law's recovery offset above its reference, kg/s (_recovery)
+        self._sp_last: tuple[float, float, float] | None = None
+        self._sp_age_s = 0.0
+        self._engaged = False  # the coordinator has engaged since the last setpoint change
+        self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
+        self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
+        self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
+        self._noise_var = {"fuel": 0.0, "air": 0.0}
+        self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
+        self._fuel_noise = 0.0  # ... and of the fuel reading, L/min
+        self._shift_model = {
+            ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
+        }
+        self._reset_shift_models()
+        # the rich-command guard and the air floor keep their own bounds on the actual flows, independent
+        # of the law's predictor (a controller without one must not weaken them) and valid over the
+        # envelope's plant ranges (a rig is never its model: predictor.FlowBounds)
+        env = cfg.envelope
+        self._fuel_bounds = FlowBounds(
+            cfg.fuel.model, cfg.period_s, env.fuel_gain_factors, env.fuel_delay_margin_s
+        )
+        self._air_bounds = FlowBounds(
+            cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s
+        )
+        # the demand step's feed-forward (lag channel, ``ChannelConfig.setpoint_ff``): z = the state the
+        # channel model still has to travel to the steady state of the fed-forward moves (x_ss - x), so
+        # C z is the flow of those moves the prediction does not show yet
+        self._ff_z: dict[str, np.ndarray | None] = {"fuel": None, "air": None}
+        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
+        self._ff_step = {"fuel": 0.0, "air": 0.0}  # this tick's fed-forward step, V (as applied)
+        self._ff_planned = {"fuel": 0.0, "air": 0.0}
+        # the gain margin of the fed-forward moves held out of the law's reference until the reading can
+        # show them (_ff_law_ref): {"held": flow, "age": ticks, "release": ticks, "y0", "ymd0"} or None
+        self._ff_hold: dict[str, dict[str, float] | None] = {"fuel": None, "air": None}
+        self._ff_moved = {"fuel": 0.0, "air": 0.0}
+        self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
+        self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
+        self.initialised = False
+        self.coord_on = False
+        self._r_min = cfg.envelope.afr_min
+
+    # ------------------------------------------------------------------------------------- lifecycle
+    def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
+        check_step_inputs(sp, meas, 1.0)
+        require_finite(fuel_cmd_v=fuel_cmd_v, air_cmd_v=air_cmd_v)
+        fd, ad = self._demands(sp)
+        self.fuel.reset(meas.fuel_lpm, fuel_cmd_v, fd)
+        self.air.reset(meas.air_kg_s, air_cmd_v, ad)
+        if self.coordinator is not None:
+            self.coordinator.reset()
+        self.u_prev = {"fuel": float(fuel_cmd_v), "air": float(air_cmd_v)}
+        self.last_out = dict(self.u_prev)
+        self.corr = (0.0, 0.0)
+        self.ff = {"fuel": 0.0, "air": 0.0}
+        self._env_acted = False
+        self._dev_prev = None
+        self._shift_prev = {"fuel": 0.0, "air": 0.0}
+        self._base_prev = {"fuel": None, "air": None}
+        self._last_ref = {"fuel": meas.fuel_lpm, "air": meas.air_kg_s}  # the flows the commands hold
+        self._rec = 0.0
+        self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
+        self._sp_age_s = 0.0
+        self._engaged = False
+        self._reset_shift_models()
+        self._ff_z = {"fuel": None, "air": None}
+        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
+        self._ff_step = {"fuel": 0.0, "air": 0.0}
+        self._ff_planned = {"fuel": 0.0, "air": 0.0}
+        self._ff_hold = {"fuel": None, "air": None}
+        self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
+        self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
+        self._fuel_hi = self._fuel_bounds.upper
+        self._air_lo = self._air_bounds.lower
+        self.initialised = True
+
+    def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
+        require_finite(fuel_cmd_v=fuel_cmd_v, air_cmd_v=air_cmd_v)
+        for ch, u in (("fuel", fuel_cmd_v), ("air", air_cmd_v)):
+            if u != self.last_out[ch]:
+                getattr(self, ch).track(u - self.ff[ch])
+                self.u_prev[ch] = float(u)
+                self.last_out[ch] = float(u)
+
+    def _reset_shift_models(self) -> None:
+        self._shift_x = {ch: np.zeros(len(m[1])) for ch, m in self._shift_model.items()}
+        self._realised = {"fuel": 0.0, "air": 0.0}  # flow moved by the coordination feed-forward so far
+
+    NOISE_FILTER = 0.97  # EWMA factor of the air estimate's noise (about 30 ticks)
+
+    def _track_noise(self) -> None:
+        """Estimate each reading's noise sigma from its model residual's second differences
+        (r(k) - 2 r(k-1) + r(k-2): an offset and a ramp, i.e. an input disturbance on the integrating
+        channel, drop out; white noise gives 6 sigma^2), smoothed over ~30 ticks (NOISE_FILTER)."""
+        for ch in ("fuel", "air"):
+            pred = getattr(self, ch).predictor
+            if not isinstance(pred, ModelPredictor):
+                continue
+            hist = self._resid_hist[ch]
+            hist.append(pred.components()["resid"])
+            if len(hist) == 3:
+                d2 = hist[2] - 2.0 * hist[1] + hist[0]
+                # winsorised at 3 sigma (the estimate's, or the model's while it is smaller): the one-tick
+                # kink an input disturbance makes at its onset is not noise (measured: Fig. 7's onset alone
+                # widened the dead band to 0.7 % for 30 s and the fuel stopped following the air early)
+                sigma = math.sqrt(self._noise_var[ch])
+                clip = 3.0 * math.sqrt(6.0) * max(sigma, getattr(self.cfg, ch).model.noise_sigma)
+                d2 = max(-clip, min(clip, d2))
+                self._noise_var[ch] = (
+                    self.NOISE_FILTER * self._noise_var[ch] + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
+                )
+        self._air_noise = math.sqrt(self._noise_var["air"])
+        self._fuel_noise = math.sqrt(self._noise_var["fuel"])
+
+    def _adapt_delays(self) -> None:
+        """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has
+        rejected every candidate but one (FlowBounds: a fit of the reading's increments on the model's,
+        per candidate dead time), that one. Decision, measured: an air reading 2 s late against the
+        model's 1 s overshot the air 10-30 % and a 4 s fuel dead time against 3 s overshot the fuel
+        whatever the filter; the record tells the dead time within a few moves."""
+        for ch, bounds in (("fuel", self._fuel_bounds), ("air", self._air_bounds)):
+            pred = getattr(self, ch).predictor
+            # with a dead band: an estimate that moves with the noise must not move the prediction (the
+            # model's history re-read at another delay each tick is noise passed into the command)
+            d_est = bounds.delay_estimate
+            if (
+                isinstance(pred, ModelPredictor)
+                and d_est is not None
+                and abs(d_est - (pred.d + pred.d_frac)) > DELAY_DEADBAND
+            ):
+                pred.set_delay(d_est)
+            # the lag channel's gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded,
+            # 2.0 unloaded); the feed-forward's static inverse uses the same estimate
+            g = bounds.gain_estimate()
+            if g is not None and bounds.kind == "lag" and abs(g / self._gain_est[ch] - 1.0) > GAIN_DEADBAND:
+                self._gain_est[ch] = g
+                if isinstance(pred, ModelPredictor):
+                    pred.set_gain(g)
+            # the coordination shift model's gain too (both channels): with the nominal gain on a 1.34 x
+            # pump it under-counted what the coordination had moved, so the fuel's "own" upset looked
+            # positive, the air followed it up, the fuel followed the air: both ran 15 % over their
+            # setpoints at start-up (measured, robustness campaign draw 35)
+            if g is not None and bounds.excited:
+                model_gain = getattr(self.cfg, ch).model.gain
+                self._shift_gain[ch] = min(max(g / model_gain, 0.5), 2.0)
+                law = getattr(self, ch)
+                # only ever de-tuned (a weaker plant keeps the tuned scale: normalised the other way, a
+                # 0.7 x pump's fuel oscillated 1.2 %, measured with hil/scenarios/robustness/fuel_gain_low)
+                ratio = max(1.0, self._shift_gain[ch])
+                if hasattr(law, "gain_ratio") and abs(ratio / law.gain_ratio - 1.0) > GAIN_DEADBAND:
+                    law.gain_ratio = ratio
+
+    # ------------------------------------------------------------------------------------------ step
+
+    def _demands(self, sp: Setpoints) -> tuple[float, float]:
+        if self.mode == "ratio":
+            return sp.fuel_lpm, lpm_to_kg_s(sp.fuel_lpm, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr
+        return sp.fuel_lpm, sp.air_kg_s
+
+    def _coordinated(self, sp: Setpoints, fd: float, ad: float, dt: float) -> bool:
+        key = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
+        if key != self._sp_last:
+            self._sp_last = key
+            self._sp_age_s = 0.0
+            self._engaged = False
+        else:
+            self._sp_age_s += dt
+        if self._sp_age_s < self.cfg.coordinator.hold_after_change_s:
+            return False  # a setpoint transient is the envelope's business
+        if self.coordinator is None or fd < MIN_FLOW or ad < MIN_FLOW:
+            return False
+        rf, ra = self.fuel.traj.r, self.air.traj.r
+        if rf is None or ra is None or rf < MIN_FLOW or ra < MIN_FLOW:
+            return False
+        ratio = ad / (lpm_to_kg_s(fd, self.cfg.envelope.fuel_density_kg_per_l) * sp.afr)
+        if abs(ratio - 1.0) > RATIO_TOLERANCE:
+            return False
+        if not self._engaged:
+            # Engage only once the transient is over: both flows (predicted) inside engage_band of their
+            # references and no envelope select acting. Decision, measured: engaged by the clock alone
+            # (20 s after a change) while a slow plant still had the fuel held by the envelope, the
+            # coordinator read that deficit as an upset, pulled the air down to follow it, the envelope
+            # lowered the fuel further: a limit cycle of +-0.5 L/min that never settled. Once engaged it
+            # stays on until the next setpoint change (an upset is exactly what it is for).
+            band = self.cfg.coordinator.engage_band
+            f_dev = abs(self.fuel.y_hat / rf - 1.0) if hasattr(self.fuel, "y_hat") else 0.0
+            a_dev = abs(self.air.y_hat / ra - 1.0) if hasattr(self.air, "y_hat") else 0.0
+            self._engaged = f_dev <= band and a_dev <= band and not self._env_acted
+        return self._engaged
+
+    def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
+        """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
+        transient (the ``coordinator.hold_after_change_s`` = 20 s after a setpoint change or the start,
+        whether or not a coordinator is configured): there the leaner of afr_min and min(AFR target,
+        the setpoint pair's own AFR). Steady state (upsets, Figs 7/8, the uncoordinated references)
+        keeps afr_min, so the baselines' and the coordinator's steady-state figures do not move.
+
+        Decision (measured, docs/control.md): the afr_min head-room (14.0 = 5 % rich of 14.7) is for the
+        coordinator's corrections and the upsets it rejects in steady state. In a transient it let the
+        fuel reach its setpoint while the air (4 s trajectory) still lagged: Fig. 6's 65 -> 100 % step
+        ran 2.5 % rich of 14.7 (AFR 14.33) for several seconds. With the target ratio governing the
+        transient the fuel waits for the measured air at the setpoint ratio (rich peak 0). The setpoint
+        pair's own AFR bounds it so a lean AFR target with a richer (still >= afr_min) pair cannot hold
+        the fuel below its setpoint for ever; only ever leaner than afr_min."""
+        env = self.cfg.envelope
+        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
+        if not env.transient_at_target or self.coord_on or not transient or fd < MIN_FLOW or ad < MIN_FLOW:
+            return env.afr_min
+        pair = ad / lpm_to_kg_s(fd, env.fuel_density_kg_per_l)
+        return max(env.afr_min, min(sp.afr, pair))
+
+    def _recovery(
+        self, sp: Setpoints, a_hat: float, a_ref: float, dt: float, manual: dict[str, float]
+    ) -> tuple[float, float]:
+        """The air law's offset above its reference and the offset's rate (``disturbance_recovery``).
+
+        In steady state (no setpoint transient, no manual) an upset that carried the predicted air above
+        its reference (the lean side) restarts the law's reference from the prediction (less the reading's
+        3-sigma noise), and the offset returns to 0 along the channel's own reference trajectory (ref_tau_s)
+        with its velocity feed-forward: the return is driven by the model, not left to the sliding surface's
+        1/c (10 s). Only above the reference: below it the air is short of what the fuel needs and the
+        full law and the selects bring it back. Returns (0, 0) when off."""
+        ccfg = self.cfg.air
+        tau = ccfg.ref_tau_s
+        steady = self._sp_age_s >= self.cfg.coordinator.hold_after_change_s
+        if (
+            not ccfg.disturbance_recovery
+            or tau <= 0
+            or ccfg.model.kind != "integrating"
+            or not isinstance(self.air, NsmpcChannel)
+            or not isinstance(self.air.predictor, ModelPredictor)
+            or not steady
+            or manual
+        ):
+            self._rec = 0.0
+            return 0.0, 0.0
+        prev = self._rec
+        rec = prev * math.exp(-dt / tau)
+        rate = (rec - prev) / dt
+        dev = a_hat - a_ref - 3.0 * self._air_noise
+        if dev > rec and not self._env_acted:
+            # re-based: the trajectory restarts from the prediction; not while a select acts (there the
+            # flows are the envelope's business, and the excursion is often the loops' own overshoot
+            # returning from a rich-side upset, which re-based was no longer braked: measured, the
+            # robustness air_gain_high upset overshot the air 6.0 % against 4.6 %)
+            rec = dev
+        self._rec = rec
+        return rec, rate
+
+    def _ref_prev(self, ch: str, ref: float) -> float:
+        prev = self._last_ref[ch]
+        return ref if prev is None else prev
+
+    def _ff_law_ref(
+        self, ch: str, obj: ChannelLaw, ref: float, step: float, release: float, dt: float, y: float
+    ) -> tuple[float, float]:
+        """The law's reference with the demand feed-forward still in flight taken out (ref - C z), and its
+        rate (how fast the prediction moves with the moves fed forward), so the law answers only what the
+        feed-forward leaves: the gain margin and the plant's error."""
+        pred = obj.predictor
+        assert isinstance(pred, ModelPredictor)
+        z = self._ff_z[ch]
+        if z is None:
+            z = np.zeros(len(pred.Bd))
+        z = pred.Ad @ z  # one period of the channel model since the last tick
+        before = float(pred.C @ z)
+        if step + release != 0.0:
+            z = z + self._ff_gain(pred) * (step + release)
+        self._ff_z[ch] = z
+        self._ff_step[ch] = self._ff_planned[ch] = step + release
+        inflight = float(pred.C @ z)
+        rate = (self._ff_inflight[ch] - before) / dt
+        self._ff_inflight[ch] = inflight
+        return ref - inflight - self._ff_held(ch, pred, ref, step, y), rate
+
+    def _ff_release(self, ch: str, pred: ModelPredictor, y: float) -> float:
+        """The gain margin of the fed-forward moves (the part of the demand's move the feed-forward at the
+        bounds' highest gain leaves to the law), held out of the law's reference until the reading can
+        show the moves (the dead time + 1 tick): closing it before is trusting the model's gain, which on
+        a pump hotter than the model overshoots. At the release the reading's rise against the model's
+        tells the gain; a hotter one than the model's goes to the predictor (and the feed-forward's static
+        inverse) at once, before the bounds' fit has the 5 informative ticks it needs, so the law closes
+        the rest of the margin on the plant's gain. A reading that rose less than the model's (a colder
+        pump or a later reading: the two are not told apart in one move) changes nothing."""
+        hold = self._ff_hold[ch]
+        self._ff_moved[ch] = 0.0  # how far a new gain moved this tick's prediction (the law got the old)
+        if hold is not None:
+            hold["age"] += 1
+            u = self.u_prev[ch]  # the command over the last period
+            if hold["age"] == 1:
+                hold["u1"] = u  # the command the step left (the law's part of the margin included)
+            hold["u_dev"] = max(hold.get("u_dev", 0.0), abs(u - hold["u1"]))
+            if hold["age"] >= hold["release"]:
+                self._ff_hold[ch] = None
+                dym = pred._ym_delayed() - hold["ymd0"]
+                dy = y - hold["y0"]
+                noise = max(self._fuel_noise, pred.model.noise_sigma)
+                # one move, the commands still since (else the law has answered a reading that showed the
+                # step earlier than the model's dead time, and the ratio mixes two commands)
+                still = hold["u_dev"] <= 0.05 * abs(hold["du"]) + 1e-6
+                if still and abs(dym) > max(10.0 * noise, 0.5 * abs(hold["dr"])) and dy * dym > 0:
+                    bounds = self._fuel_bounds if ch == "fuel" else self._air_bounds
+                    g_old = pred.gain
+                    # not capped at the bounds' g_hi: a hotter gain only lowers the fuel the law asks
+                    g = min(g_old * dy / dym, 2.0 * bounds.prior_hi)
+                    if g < g_old * (1.0 - GAIN_DEADBAND):
+                        # the reading rose less than the model: a colder pump, a later reading or a slower
+                        # pump (a1), not told apart in one move; the law closes the margin on the record
+                        return 0.0
+                    if g > g_old * (1.0 + GAIN_DEADBAND):
+                        before = float(pred.C @ pred.x) + pred._resid_f
+                        pred.set_gain(g)
+                        # the new gain explains the reading's rise: the robustness filter's lag behind the
+                        # raw residual was that gain error (kept, the prediction would sit below the reading
+                        # by it and the law would close the margin a second time)
+                        pred._resid_f = pred._resid
+                        self._ff_moved[ch] = float(pred.C @ pred.x) + pred._resid_f - before
+                        self._gain_est[ch] = g
+                    # the held margin is fed forward now, at the gain the reading has shown, less what
+                    # the moves already made deliver beyond the old gain's word
+                    rest = float(hold["held"]) - (pred.gain - g_old) * float(hold["du"])
+                    return rest / pred.gain if rest * float(hold["held"]) > 0 else 0.0
+        return 0.0
+
+    def _ff_held(self, ch: str, pred: ModelPredictor, ref: float, step: float, y: float) -> float:
+        """A demand step fed forward this tick starts (or extends) the hold of its gain margin
+        (_ff_release); returns what the law's reference leaves out."""
+        hold = self._ff_hold[ch]
+        if step != 0.0:
+            dr = ref - self._ref_prev(ch, ref)
+            # the margin less what the law may close at once: x more of the model's flow is x g_hi / g on
+            # the hottest pump, so FF_OVERSHOOT_BUDGET dr g / g_hi of it overshoots by the budget at most
+            margin = dr - pred.gain * step
+            allow = FF_OVERSHOOT_BUDGET * pred.gain * step
+            held = margin - allow if abs(margin) > abs(allow) else 0.0
+            release = math.ceil(pred.d + pred.d_frac - 1e-9) + 1
+            if hold is None:
+                ymd0 = pred._ym_delayed()
+                hold = {"held": held, "age": 0, "release": release, "y0": y, "ymd0": ymd0}
+                hold.update(dr=dr, du=step)
+            else:
+                hold.update(
+                    held=hold["held"] + held, age=0, release=release, dr=hold["dr"] + dr, du=hold["du"] + step
+                )
+            self._ff_hold[ch] = hold
+        return self._ff_moved[ch] + (0.0 if hold is None else hold["held"])
+
+    @staticmethod
+    def _ff_gain(pred: ModelPredictor) -> np.ndarray:
+        """(I - Ad)^-1 Bd: the steady state one volt of the channel model settles to."""
+        n = len(pred.Bd)
+        return np.asarray(np.linalg.solve(np.eye(n) - pred.Ad, pred.Bd), dtype=float)
+
+    def _ff_settle(self, ch: str, obj: ChannelLaw, du: float) -> None:
+        """Limits (slew, range, the rich-command guard) may have taken part of the fed-forward step back:
+        the in-flight state counts only the part of it the command really made."""
+        planned = self._ff_planned[ch]
+        z = self._ff_z[ch]
+        if planned == 0.0 or z is None:
+            return
+        applied = min(planned, max(du, 0.0)) if planned > 0 else max(planned, min(du, 0.0))
+        if applied != self._ff_step[ch]:
+            pred = obj.predictor
+            assert isinstance(pred, ModelPredictor)
+            hold = self._ff_hold[ch]
+            if hold is not None:  # the part of the step taken back is the law's again
+                hold["held"] += pred.gain * (self._ff_step[ch] - applied)
+                hold["du"] -= self._ff_step[ch] - applied
+            self._ff_z[ch] = z + self._ff_gain(pred) * (applied - self._ff_step[ch])
+            self._ff_step[ch] = applied
+            self._ff_inflight[ch] = float(pred.C @ self._ff_z[ch])
+
+    def _command(
+        self,
+        ch: str,
+        obj: ChannelLaw,
+        ref: float,
+        base_ref: float,
+        rate_ref: float,
+        y_hat: float,
+        meas: Measurements,
+        dt: float,
+        manual: dict[str, float],
+        limited: list[str],
+        coord_shift: float = 0.0,
+    ) -> float:
+        """One channel's command: law (+ feed-forward) inside slew, range and the rich-command guard."""
+        ccfg: ChannelConfig = getattr(self.cfg, ch)
+        env = self.cfg.envelope
+        u_prev = self.u_prev[ch]
+        self._u_before[ch] = u_prev
+        lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
+        hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
+        cap_hi = hi
+        air_floor = -math.inf
+        if ch == "fuel" and env.rich_cmd_guard:
+            # the highest command whose fuel flow one period ahead stays within what the air (its lower
+            # bound now) burns at R_min, for every plant of the envelope's ranges
+            # (at afr_min, not at the transient's target ratio: the selects keep the nominal plant at the
+            # target; the guard is the hard limit, and the head-room between the two absorbs the bounds'
+            # transient conservatism, which at the target ratio cut the fuel every few ticks of a load
+            # step and limit-cycled the fuel loop, measured)
+            cap = self._fuel_bounds.max_command(fuel_limit_lpm(env, self._air_lo))
+            cap_hi = max(ccfg.u_min_v, min(hi, cap))
+            # a cut the rich-command guard asks for is never slowed by the slew limit (fuel leads on a
+            # decrease): the lower slew bound yields to the cap
+            lo = min(lo, cap_hi)
+        if ch == "air" and env.rich_cmd_guard and "fuel" not in manual:
+            # the air's side of the same guard: the air may not fall faster than the fuel (its upper bound
+            # one period ahead, after this tick's fuel command) allows at afr_min ("fuel leads on a
+            # decrease", on the commands). Decision, measured: without it the air law's rejection of
+            # Fig. 7's upset drove the air's lower bound below the setpoint and the fuel guard then had
+            # to cut the fuel the coordinator had just raised (ratio error 21 % lean against the 4 %
+            # floor); with it the air comes down only as fast as the fuel can follow
+            f_next = self._fuel_bounds.next_upper(self.u_prev["fuel"])
+            need = lpm_to_kg_s(max(f_next, 0.0), env.fuel_density_kg_per_l) * env.afr_min
+            air_floor = self._air_bounds.min_command(need)
+            if air_floor > lo:
+                lo = min(air_floor, hi)
+        sp_ff = (
+            self.feedforward
+            and ccfg.setpoint_ff
+            and ccfg.model.kind == "lag"
+            and isinstance(obj, NsmpcChannel)
+            and isinstance(obj.predictor, ModelPredictor)
+        )
+        self._ff_step[ch] = self._ff_planned[ch] = 0.0
+        if ch in manual:
+            u = float(manual[ch])
+            self.ff[ch] = 0.0
+            self._ff_z[ch] = None
+            self._ff_inflight[ch] = 0.0
+            self._ff_hold[ch] = None
+            obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)
+            limited.append(f"{ch}.manual")
+        else:
+            ff = 0.0
+            law_ref = ref
+            law_rate = rate_ref
+            if self.feedforward and ccfg.model.kind == "lag":
+                ff = (ref - base_ref) / self._gain_est[ch]  # static inverse of the coordinator/envelope shift
+                step = 0.0
+                release = 0.0
+                if sp_ff:
+                    assert isinstance(obj.predictor, ModelPredictor)
+                    release = self._ff_release(ch, obj.predictor, meas.fuel_lpm)
+                moved = self._base_prev[ch] is None or base_ref != self._base_prev[ch]  # None: the start
+                if sp_ff and moved and ref == base_ref:
+                    # the demand moved and is this tick's reference (no select or correction holds it): feed
+                    # the move forward as its static inverse at the highest gain the bounds admit (never an
+                    # overshoot from the feed-forward on any plant of the envelope's range; the law takes
+                    # the rest). While a select holds the reference its own feed-forward above governs, as
+                    # before (measured: fed forward under the select too, the robustness ramps moved by
+                    # 0.02 V and nothing else)
+                    bounds = self._fuel_bounds if ch == "fuel" else self._air_bounds
+                    g_ff = max(self._gain_est[ch], bounds.g_hi)
+                    step = (ref - self._ref_prev(ch, ref)) / g_ff
+                if self._base_prev[ch] is not None and base_ref != self._base_prev[ch]:
+                    # The operator's demand moved (a setpoint step): the envelope's shift ref - base_ref
+                    # jumps by -delta(base_ref) with no change of the limit itself. Fed forward, that jump
+                    # cut the fuel by 1.07 V at Fig. 6's ratio-consistent step (fuel 3.4 -> 1.94 L/min,
+                    # 93 % lean) while the limit had *risen*. Re-base the law's bias so this tick's ff
+                    # level change is not applied: the envelope's feed-forward follows moves of the limit
+                    # (the measured air), never moves of the demand, which the law itself tracks.
+                    # Only increments of ff reach the command (track(u - ff) puts each level into the
+                    # bias), so re-basing here loses nothing later. With a fuel reference trajectory
+                    # (ref_tau_s > 0) base_ref moves every tick of a transient and the envelope's
+                    # feed-forward then rests until it settles (the rich-command guard still acts).
+                    obj.track(u_prev - ff + step + release)
+                elif step != 0.0 or release != 0.0:
+                    # the start or a released margin: the law's output now + the step
+                    obj.track(u_prev - self.ff[ch] + step + release)
+                if sp_ff:
+                    law_ref, law_rate = self._ff_law_ref(ch, obj, ref, step, release, dt, meas.fuel_lpm)
+            elif self.feedforward:
+                # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
+                # pulse that moves the flow by this tick's change of the coordinator's shift (not the
+                # envelope's: its selects use readings up to 3 s old and must not be chased that hard)
+                step_shift = coord_shift - self._shift_prev[ch]
+                ff = (rate_ref + step_shift / dt) / ccfg.model.gain
+                self._shift_prev[ch] = coord_shift
+                law_ref = (
+                    ref - step_shift
+                )  # the pulse moves the flow by step_shift; the law follows a tick later
+            # the law works on the command without the feed-forward (its bias absorbs the difference)
+            u = obj.control(law_ref, dt, lo - ff, cap_hi - ff, ref_rate=law_rate) + ff
+            if u > cap_hi:
+                limited.append(
+                    "env.fuel_cmd" if cap_hi < hi else f"{ch}.rate" if hi < ccfg.u_max_v else f"{ch}.range"
+                )
+            elif u < lo:
+                limited.append(
+                    "env.fuel_cmd"
+                    if lo == cap_hi < u_prev - ccfg.rate_v_per_s * dt
+                    else "env.air_cmd"
+                    if lo == air_floor
+                    else f"{ch}.rate"
+                    if lo > ccfg.u_min_v
+                    else f"{ch}.range"
+                )
+            u = clamp(u, lo, cap_hi)
+            self._ff_settle(ch, obj, u - u_prev)
+            self.ff[ch] = ff
+            # the coordination part of the feed-forward drives the shift model (see _realised)
+            ff_coord = ff - (
+                rate_ref / ccfg.model.gain
+                if ccfg.model.kind == "integrating"
+                else (ref - base_ref - coord_shift) / self._gain_est[ch]
+            )
+            Ad, Bd, C = self._shift_model[ch]
+            self._shift_x[ch] = Ad @ self._shift_x[ch] + Bd * ff_coord
+            self._realised[ch] = float(C @ self._shift_x[ch]) * self._shift_gain[ch]
+        obj.track(u - self.ff[ch])
+        self.u_prev[ch] = u
+        self.last_out[ch] = u
+        self._base_prev[ch] = base_ref
+        self._last_ref[ch] = ref
+        return u
+
+    def step(
+        self, sp: Setpoints, meas: Measurements, dt: float, manual: dict[str, float] | None = None
+    ) -> ControlOutput:
+        manual = check_step_inputs(sp, meas, dt, manual)
+        if not self.initialised:
+            self.initialise(sp, meas, self.u_prev["fuel"], self.u_prev["air"])
+        fuel, air = self.fuel, self.air
+        env = self.cfg.envelope
+        limited: list[str] = []
+
+        # 2 predict (with the command applied over the last period)
+        f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
+        self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
+        self._air_lo = self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])[0]
+        self._adapt_delays()
+        self._track_noise()
+        # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
+        # seen before the late reading shows it; only ever tightens the fuel select)
+        air_sel = min(meas.air_kg_s, self._air_bounds.nominal)
+        a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])
+
+        # 3 demands and reference trajectories
+        fd, ad = self._demands(sp)
+        fr = fuel.reference(fd, dt)
+        ar = air.reference(ad, dt)
+
+        # 4 coordinator (coordinated mode): e_sync, fuzzy gains, integral
+        co = self.coordinator
+        self.coord_on = self._coordinated(sp, fd, ad, dt) and not manual
+        # R_min tightens at once but relaxes at most RMIN_RELAX_PER_S: when a setpoint transient ends the
+        # selects open from the target ratio to afr_min as a ramp, not a step (decision, measured: the
+        # step of the fuel select, 1.5 % of the flow at Fig. 6's end of transient, kicked the fuel law
+        # to a 2.5 % overshoot of the step)
+        r_new = self._transient_afr_min(sp, fd, ad)
+        self._r_min = max(r_new, self._r_min - RMIN_RELAX_PER_S * dt) if self.initialised else r_new
+        corr_f = corr_a = 0.0
+        dev_a_lead = 0.0
+        if co is not None and self.coord_on:
+            dev_f, dev_a = f_hat / fr - 1.0, a_hat / ar - 1.0
+            if self.cfg.coordinator.follow == "own":
+                # the air's own upset: its deviation minus what the coordinator's shifts have moved so far
+                # (a model of the channel driven by the coordination feed-forward alone)
+                dev_a = (a_hat - self._realised["air"]) / ar - 1.0
+            # lead: this tick's fuel command acts over the next period while the air keeps moving, so the
+            # fuel follows the air deviation extrapolated lead_s ahead from the prediction's last change
+            dev_a_lead = dev_a
+            if self._dev_prev is not None:
+                dev_a_lead = dev_a + self.cfg.coordinator.lead_s / dt * (dev_a - self._dev_prev[1])
+            self._dev_prev = (dev_f, dev_a)
+            co.set_noise(self._air_noise / ar, self._fuel_noise / fr)
+            co.begin(f_hat / fr - 1.0, a_hat / ar - 1.0 + dev_a_lead - dev_a, dt, freeze=self._env_acted)
+            corr_f = co.fuel_correction(dev_a_lead, (f_hat - self._realised["fuel"]) / fr - 1.0)
+        elif co is not None:
+            co.reset()
+            self._dev_prev = None
+
+        # 5 envelope on the fuel reference (measured air), 6-7 fuel command
+        f_ref, _, acted = cross_limit(
+            env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, air_sel, afr_min=self._r_min
+        )
+        acted_all = [a for a in acted if a.startswith("env.fuel")]
+        u_f = self._command(
+            "fuel", fuel, f_ref, fr, 0.0, f_hat, meas, dt, manual, limited, coord_shift=fr * corr_f
+        )
+
+        # the air follows the fuel deviation expected over the next period, after this fuel command
+        if co is not None and self.coord_on:
+            f_next = f_hat + fuel.predictor.next_delta(u_f)
+            # the fuel's *own* expected deviation (without the shift it was told to make to follow the air):
+            # following the total would close a loop air -> fuel -> air that amplifies every air upset
+            corr_a = co.air_correction(
+                f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
+            )
+        self.corr = (corr_f, corr_a)
+        # air floor: from the larger of the measured fuel and the model's estimate of the actual fuel (the
+        # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner). Not the upper
+        # bound: a floor that moves with the bound's transient conservatism closed a loop air floor ->
+        # air bound -> fuel cap that limit-cycled (measured); the fuel cap above already holds the
+        # mixture over the whole plant range, the floor is the second line
+        f_floor = max(meas.fuel_lpm, self._fuel_bounds.nominal)
+        _, a_ref, acted = cross_limit(
+            env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=self._r_min
+        )
+        acted_all += [a for a in acted if a.startswith("env.air")]
+        rec, rec_rate = self._recovery(sp, a_hat, a_ref, dt, manual)
+        u_a = self._command(
+            "air",
+            air,
+            a_ref + rec,
+            ar,
+            air.traj.rate + rec_rate,
+            a_hat,
+            meas,
+            dt,
+            manual,
+            limited,
+            coord_shift=ar * corr_a,
+        )
+        # second pass of the rich-command guard, now that the air command is known: the fuel over the next
+        # period must stay within what the air *expected* over that period burns at afr_min
+        if env.rich_cmd_guard and "fuel" not in manual:
+            a_next = self._air_bounds.next_lower(u_a)
+            cap2 = self._fuel_bounds.max_command(fuel_limit_lpm(env, a_next))
+            lo_f = self.cfg.fuel.u_min_v  # as in the first pass: the slew limit never slows this cut
+            if u_f > max(lo_f, cap2):
+                u_f = max(lo_f, cap2)
+                limited.append("env.fuel_cmd")
+                fuel.track(u_f - self.ff["fuel"])
+                self._ff_settle("fuel", fuel, u_f - self._u_before["fuel"])
+                self.u_prev["fuel"] = self.last_out["fuel"] = u_f
+        limited[:0] = acted_all
+        self._env_acted = bool(acted_all)
+        out = {"fuel": u_f, "air": u_a}
+
+        comps: dict[str, float] = {}
+        for ch, obj in (("fuel", fuel), ("air", air)):
+            for k, v in obj.components().items():
+                comps[f"{ch}.{k}"] = float(v)
+        last = co.last if (co is not None and self.coord_on) else {}
+        for k in ("e_sync", "kp_f", "ki_f", "kp_a", "ki_a", "fuel_corr", "air_corr"):
+            comps[f"coord.{k}"] = float(last.get(k, 0.0))
+        comps["coord.on"] = 1.0 if self.coord_on else 0.0
+        comps["coord.dev_a_lead"] = dev_a_lead
+        comps["env.fuel_sp"] = f_ref
+        comps["env.air_sp"] = a_ref
+        comps["env.fuel_hi"] = self._fuel_hi
+        comps["env.fuel_nom"] = self._fuel_bounds.nominal
+        comps["env.air_lo"] = self._air_lo
+        comps["env.fuel_gain_hi"] = self._fuel_bounds.g_hi
+        comps["env.fuel_gain"] = self._fuel_bounds.gain_estimate() or 0.0  # 0: not learnt yet
+        comps["coord.air_noise"] = self._air_noise
+        comps["coord.fuel_noise"] = self._fuel_noise
+        comps["env.fuel_delays"] = float(sum(2**d for d in self._fuel_bounds.kept))
+        comps["env.air_delays"] = float(sum(2**d for d in self._air_bounds.kept))
+        for ch, obj in (("fuel", fuel), ("air", air)):
+            pred = obj.predictor
+            comps[f"{ch}.d"] = float(getattr(pred, "d", 0)) + float(getattr(pred, "d_frac", 0.0))
+        return ControlOutput(out["fuel"], out["air"], comps, tuple(dict.fromkeys(limited)))
