@@ -6,8 +6,8 @@ with :func:`load_control_config` / :func:`shsts_rt.configutil.build` so every pr
 Defaults: the paper's values where it gives them (RBF m = 5, centres [-3, -1.5, 0, 1.5, 3], b = 2;
 Levinson order 6, 5 steps ahead, the fuel AR coefficients; fuzzy Delta-K domains), and measured choices
 where it does not (eta, alpha, c, error scales, reference trajectory, base PI gains of the coordinator,
-limits). The reason for each choice is in ``docs/control.md``; the numbers come from
-``python -m shsts_rt.control.report``.
+limits). The reason for each choice is in ``docs/control.md``; the numbers come from ``shsts-rt hil bench``
+(the paper's scenarios and ``hil/scenarios/control/``, the ablations).
 
 Fuel and air need different defaults for the same kind of block, so each block has a fuel and an air
 subclass that only overrides defaults: a partial YAML section (``fuel: {rbf: {eta: 0.1}}``) keeps the

@@ -23,7 +23,7 @@ Law (decisions; the paper gives neither the allocation nor Fig. 2's text):
   self-terms (weight w) and the base integral gains are parameters but default to 0: each channel's loop
   already returns its own flow to its setpoint, and with them the fuel over-corrected a fuel upset. The
   fuzzy Delta-K from Table 1 still act on K_p and (through max(0, Delta-K_I)) on K_I. The measured
-  effect of each of these choices is in docs/control.md (``python -m shsts_rt.control.report``).
+  effect of each of these choices is in docs/control.md (the ablation scenarios, hil/scenarios/control/).
 * own_a can be led by ``lead_s`` (default 0: measured no better);
   own_f_next is the fuel's expected deviation over the next period *after* this tick's fuel command (the
   fuel loop removes most of an upset within one period, and the air should not chase what is gone).
