@@ -246,3 +246,28 @@ def test_an_unscheduled_link_fault_fails_the_run(tmp_path, monkeypatch):
     bad = [c for c in res.checks if c["metric"] == "link_faults"]
     assert [c["run"] for c in bad] == ["plus"] and bad[0]["value"] == 1.0
     assert res.passed is False
+
+
+def test_alarm_events_come_out_in_the_same_order_whatever_the_hash_seed(tmp_path):
+    """Two alarms raised in one tick (air_bad and fallback_hold on air_delay_2s with lmpc at tick 263) are
+    logged in the tick's stage order, not a set's hash order: a set of strings iterates differently per
+    process (PYTHONHASHSEED), and two bench runs of the same code listed the events in different orders."""
+    import os
+    import subprocess
+    import sys
+
+    events = []
+    for seed in ("1", "2", "3"):
+        out = tmp_path / f"h{seed}"
+        subprocess.run(
+            [sys.executable, "-m", "shsts_rt", "hil", "run", "hil/scenarios/robustness/air_delay_2s.yaml",
+             "--controller", "lmpc", "--inprocess", "--no-plots", "--out", str(out)],
+            cwd=Path(__file__).resolve().parents[1], env={**os.environ, "PYTHONHASHSEED": seed},
+            capture_output=True, text=True, check=False,
+        )  # fmt: skip
+        doc = json.loads((out / "metrics.json").read_text())
+        evs = [(e.get("tick"), e.get("event"), e.get("alarm")) for e in doc["runs"]["main"]["events"]]
+        events.append(evs)
+    same_tick = [e for e in events[0] if e[1] == "alarm raised" and e[0] == 263]
+    assert len(same_tick) >= 2  # the case this test is about: more than one alarm raised in one tick
+    assert events[0] == events[1] == events[2]

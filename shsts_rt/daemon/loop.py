@@ -752,8 +752,10 @@ class ControlLoop:
 
     def _update_alarms(self, alarms: dict[str, str]) -> None:
         """Alarms as state transitions: log raised / cleared once, with the reason."""
-        for key in alarms.keys() - self._alarms.keys():
+        # in the alarms' own (stage) order, not a set's: a set of strings iterates in hash order, which
+        # changes from process to process, and the HIL event lists came out in a different order per run
+        for key in [k for k in alarms if k not in self._alarms]:
             self.log.warning("alarm raised", alarm=key, reason=alarms[key], tick=self.k)
-        for key in self._alarms.keys() - alarms.keys():
+        for key in [k for k in self._alarms if k not in alarms]:
             self.log.info("alarm cleared", alarm=key, tick=self.k)
         self._alarms = dict(alarms)
