@@ -65,3 +65,13 @@ def test_centroid_of_a_triangle():
     mu = np.maximum(0, 1 - np.abs(x - 1.0))
     assert centroid(x, mu) == pytest.approx(1.0)
     assert centroid(x, np.zeros_like(x)) == 0.0
+
+
+@pytest.mark.parametrize("out_range", [0.05, 0.3, 1.0, 2.5])
+def test_the_output_domain_only_scales_the_result(out_range):
+    # what the coordinator's one inference for its four gains rests on (coupling.FuzzyPiCoordinator.gains)
+    rng = np.random.default_rng(7)
+    for e, de in rng.uniform(-1.2, 1.2, size=(200, 2)):
+        assert mamdani(e, de, out_range) == pytest.approx(
+            out_range * mamdani(e, de, 1.0), rel=1e-12, abs=1e-15
+        )

@@ -64,12 +64,16 @@ class FuzzyPiCoordinator:
         c = self.cfg
         if not c.fuzzy:
             return c.kp0_fuel, c.ki0_fuel, c.kp0_air, c.ki0_air
-        g = c.grid_points
+        # one inference for the four gains: the output domains differ only in scale, and with the labels
+        # and the grid scaled alike the centroid scales too, mamdani(E, EC, R) = R * mamdani(E, EC, 1)
+        # (to rounding; tests/test_control_fuzzy.py). Four inferences were ~45 % of the tick's computation
+        # (cProfile of 1,500 in-process ticks), and the bench's compute p99 was over its 1 ms target
+        u = mamdani(E, EC, 1.0, c.grid_points)
         return (
-            max(0.0, c.kp0_fuel + mamdani(E, EC, c.dkp_fuel, g)),
-            max(0.0, c.ki0_fuel + mamdani(E, EC, c.dki_fuel, g)),
-            max(0.0, c.kp0_air + mamdani(E, EC, c.dkp_air, g)),
-            max(0.0, c.ki0_air + mamdani(E, EC, c.dki_air, g)),
+            max(0.0, c.kp0_fuel + c.dkp_fuel * u),
+            max(0.0, c.ki0_fuel + c.dki_fuel * u),
+            max(0.0, c.kp0_air + c.dkp_air * u),
+            max(0.0, c.ki0_air + c.dki_air * u),
         )
 
     def begin(self, dev_f: float, dev_a: float, dt: float, freeze: bool = False) -> None:
