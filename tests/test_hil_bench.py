@@ -86,3 +86,33 @@ def test_markdown_marks_where_a_baseline_beats_nsmpc(tmp_path):
     assert "pi fuel.overshoot_pct = 3.00 (limit <= 1)" in md
     # a controller that never reached the setpoint wins nothing, however small its IAE here
     assert "ratio 3.00 vs nsmpc" not in md and "| ratio | 0/1 | 3.00 |" in md
+
+
+def test_targets_table_prints_the_bench_figures_and_n_a_for_what_is_missing(tmp_path, capsys):
+    from shsts_rt.hil import targets
+
+    def fig3(ctl, iae_ratio, overshoot):
+        fuel = {"iae_over_bound": iae_ratio, "overshoot_pct": overshoot, "settling_time_s": 8.0}
+        return {"scenario": "fig3_fuel_step", "controller": ctl, "passed": True,
+                "runs": {"main": {"channels": {"fuel": fuel}}}}  # fmt: skip
+
+    rows = [
+        fig3("nsmpc", 1.057, 0.0027),
+        fig3("lmpc", 1.026, 0.0235),
+        {"scenario": "fuel_gain_high", "controller": "nsmpc", "passed": True,
+         "seeds": {"passed": 9, "runs": 10, "checks": {"robustness.rich_ticks": {"max": 2.0}}}},
+    ]  # fmt: skip
+    table = targets.targets_table(rows, controllers=("nsmpc", "lmpc"))
+    lines = table.splitlines()
+    assert lines[0] == "| figure | target | nsmpc | lmpc |"
+    assert "| Fig 3 fuel step: IAE / dead-time bound | <= 1.05 | 1.06 | 1.03 |" in lines
+    assert "| Fig 3: overshoot % | <= 1 | 0.0027 | 0.0235 |" in lines
+    assert "| Fig 6: rich time s | 0 | n/a | n/a |" in lines  # no fig6 rows in this bench.json
+    assert "| robustness over seeds: runs passed |  | 9/10 | 0/0 |" in lines
+    assert lines[-1].endswith("| 2 | 0 |")  # nsmpc's worst seed had 2 rich ticks
+    # the command: a file in, the table out; a file that is not a bench.json is a one-line error
+    p = tmp_path / "bench.json"
+    p.write_text(json.dumps(rows))
+    assert targets.main([str(p)]) == 0 and capsys.readouterr().out.startswith("| figure |")
+    p.write_text("{}")
+    assert targets.main([str(p)]) == 2 and "not a hil bench bench.json" in capsys.readouterr().err
