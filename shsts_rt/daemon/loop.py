@@ -146,7 +146,8 @@ class ControlLoop:
         log: Any = None,
         lockout_path: Path | None = None,
     ) -> None:
-        self.cfg = cfg
+        self.regmap = regmap or RegisterMap.from_file(cfg.plc_map_path())
+        self.cfg = cfg  # the property below: what is derived from it follows every assignment
         self.port = port
         self.controller = controller
         self.clock = clock
@@ -155,12 +156,10 @@ class ControlLoop:
         self.notifier = notifier or Notifier("")
         # repeated messages (every tick, or a flapping alarm) are summarised: logsetup.Deduplicator
         self.log = Deduplicator(log or get_logger(), now=lambda: self.k * self.period_s)
-        self.regmap = regmap or RegisterMap.from_file(cfg.plc_map_path())
         self.period_s = cfg.loop.period_s
         self.wall_period_s = wall_period_s or cfg.loop.period_s
         self.ops = OperatorCommands(self, setpoints, persist)  # the operator's commands and setpoints
         self.quality = InputQuality(cfg.quality, cfg.loop.period_s, cfg.control)
-        self.afr_min, self.density = envelope(cfg)
         # state
         self.k = 0  # completed ticks
         self.fb = Fallback(cfg.fallback)  # the fallback state machine (daemon/fallback.py)
@@ -199,6 +198,19 @@ class ControlLoop:
         self.reconnects = 0
         self.link_losses = 0
         self.write_failures = 0
+
+    @property
+    def cfg(self) -> DaemonConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: DaemonConfig) -> None:
+        """The configuration and what the tick derives from it (the envelope's afr_min and fuel density,
+        the last line's limits), derived once here and again at every replacement (SIGHUP reload,
+        identify's load-model), not in every tick."""
+        self._cfg = cfg
+        self.afr_min, self.density = envelope(cfg)
+        self._lastline_cfg = LastLineConfig.of(cfg, self.regmap, self.density)
 
     @property
     def state(self) -> str:
@@ -460,7 +472,7 @@ class ControlLoop:
         limited, else the hold or safe commands; None while the actuators are not known."""
         if self.cmd is None:
             return None, []
-        cfg = LastLineConfig.of(self.cfg, self.regmap, self.density)
+        cfg = self._lastline_cfg
         if out is not None:
             return last_line(out, self.cmd, cfg, meas=meas)
         return last_line(
