@@ -16,13 +16,11 @@ checks refuse (a rich setpoint pair, 9 L/min at 1 kg/s) run the bare controller 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import dataclasses
 import functools
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
-from unittest import mock
 
 import numpy as np
 
@@ -100,29 +98,14 @@ def _configs(name: str, run: str, control: tuple[tuple[str, Any], ...]) -> tuple
     return build.plant_config_for(sc, spec), build.daemon_config_for(sc, spec)
 
 
-@contextlib.contextmanager
-def _shared_configs(key: tuple[str, str, tuple[tuple[str, Any], ...]]) -> Iterator[None]:
-    # The runner builds both configurations per run (hil/build.py); a runner hook taking prebuilt ones
-    # would make this unnecessary. If the builders are renamed, runs just build their own again.
-    names = ("plant_config_for", "daemon_config_for")
-    if not all(callable(getattr(build, n, None)) for n in names):
-        yield
-        return
-    plant_cfg, daemon_cfg = _configs(*key)
-    with (
-        mock.patch.object(build, names[0], lambda sc, run, base=None: plant_cfg),
-        mock.patch.object(build, names[1], lambda sc, run, base=None: daemon_cfg),
-    ):
-        yield
-
-
 @functools.cache
 def _case(name: str, run: str | None, controller: str, control: tuple[tuple[str, Any], ...]) -> Case:
     sc = scenario(name, dict(control))
     spec = sc.run(run) if run is not None else sc.runs[0]
     ctl = spec.controller or controller  # a reference run keeps its controller (as the runner does)
-    with _shared_configs((name, spec.name, control)):
-        res = asyncio.run(runner.run_once(sc, spec, ctl, inprocess=True))
+    res = asyncio.run(
+        runner.run_once(sc, spec, ctl, inprocess=True, configs=_configs(name, spec.name, control))
+    )
     return Case(sc, spec.name, ctl, res.figures, tuple(res.rows))
 
 

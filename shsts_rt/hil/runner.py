@@ -137,16 +137,21 @@ async def run_once(
     *,
     inprocess: bool = False,
     progress: Progress | None = None,
+    configs: tuple[Any, Any] | None = None,
 ) -> RunResult:
-    """One run: plant + PLC + (Modbus server) + the shipping ControlLoop, ``sc.ticks`` ticks."""
+    """One run: plant + PLC + (Modbus server) + the shipping ControlLoop, ``sc.ticks`` ticks.
+    ``configs``: the run's (plant, daemon) configurations as ``build.plant_config_for`` /
+    ``build.daemon_config_for`` give them, built once by a caller that runs one run with several
+    controllers (building them costs about as much as 100 ticks); default: built here."""
     from ..clock import FakeClock
     from ..control import build_controller
     from ..daemon.config import SetpointsFile, validate_setpoints
     from ..sim.faults import LINK_FAULTS, clear_fault, start_fault
     from ..sim.rig import build_rig
 
-    plant_cfg = build.plant_config_for(sc, run)
-    dcfg = build.daemon_config_for(sc, run)
+    if configs is None:
+        configs = (build.plant_config_for(sc, run), build.daemon_config_for(sc, run))
+    plant_cfg, dcfg = configs
     controller = build_controller(dcfg.control, controller_name)
     sp0 = sc.setpoints[0]
     assert sp0.fuel_lpm is not None and sp0.air_kg_s is not None  # Scenario.check
