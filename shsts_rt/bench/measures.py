@@ -25,15 +25,6 @@ from .plan import (
 from .probes import ForeignLoad, _TimedHistorian, _TimedPort, stats_ms
 
 
-def _lockstep_core(cfg: Any, settle: tuple[float, float]) -> tuple[Any, Any]:
-    """The emulator's PLC program in lockstep, plant settled at ``settle`` (a running rig)."""
-    from ..registers import RegisterMap
-    from ..sim.rig import build_plc
-
-    regmap = RegisterMap.from_file(cfg.plc_map_path())
-    return build_plc(regmap, period_s=cfg.loop.period_s, settle=settle), regmap
-
-
 # ================================================================================================ compute
 async def measure_compute(plan: BenchPlan, state_dir: Path) -> dict[str, Any]:
     """The daemon tick's computation: ``ControlLoop.tick`` minus port and historian time (module doc)."""
