@@ -132,17 +132,7 @@ class TwoChannelController:
         self._air_bounds = FlowBounds(
             cfg.air.model, cfg.period_s, env.air_gain_factors, env.air_delay_margin_s
         )
-        # the demand step's feed-forward (lag channel, ``ChannelConfig.setpoint_ff``): z = the state the
-        # channel model still has to travel to the steady state of the fed-forward moves (x_ss - x), so
-        # C z is the flow of those moves the prediction does not show yet
-        self._ff_z: dict[str, np.ndarray | None] = {"fuel": None, "air": None}
-        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
-        self._ff_step = {"fuel": 0.0, "air": 0.0}  # this tick's fed-forward step, V (as applied)
-        self._ff_planned = {"fuel": 0.0, "air": 0.0}
-        # the gain margin of the fed-forward moves held out of the law's reference until the reading can
-        # show them (_ff_law_ref): {"held": flow, "age": ticks, "release": ticks, "y0", "ymd0"} or None
-        self._ff_hold: dict[str, dict[str, float] | None] = {"fuel": None, "air": None}
-        self._ff_moved = {"fuel": 0.0, "air": 0.0}
+        self._reset_ff()
         self._fuel_hi = 0.0  # upper bound of the actual fuel flow now, L/min
         self._air_lo = 0.0  # lower bound of the actual air flow now, kg/s
         self.initialised = False
@@ -172,11 +162,7 @@ class TwoChannelController:
         self._sp_age_s = 0.0
         self._engaged = False
         self._reset_shift_models()
-        self._ff_z = {"fuel": None, "air": None}
-        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
-        self._ff_step = {"fuel": 0.0, "air": 0.0}
-        self._ff_planned = {"fuel": 0.0, "air": 0.0}
-        self._ff_hold = {"fuel": None, "air": None}
+        self._reset_ff()
         self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
         self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
         self._fuel_hi = self._fuel_bounds.upper
@@ -359,6 +345,20 @@ class TwoChannelController:
     def _ref_prev(self, ch: str, ref: float) -> float:
         prev = self._last_ref[ch]
         return ref if prev is None else prev
+
+    def _reset_ff(self) -> None:
+        """The demand feed-forward's state, empty (construction and every bumpless initialise)."""
+        # the demand step's feed-forward (lag channel, ``ChannelConfig.setpoint_ff``): z = the state the
+        # channel model still has to travel to the steady state of the fed-forward moves (x_ss - x), so
+        # C z is the flow of those moves the prediction does not show yet
+        self._ff_z: dict[str, np.ndarray | None] = {"fuel": None, "air": None}
+        self._ff_inflight = {"fuel": 0.0, "air": 0.0}
+        self._ff_step = {"fuel": 0.0, "air": 0.0}  # this tick's fed-forward step, V (as applied)
+        self._ff_planned = {"fuel": 0.0, "air": 0.0}
+        # the gain margin of the fed-forward moves held out of the law's reference until the reading can
+        # show them (_ff_law_ref): {"held": flow, "age": ticks, "release": ticks, "y0", "ymd0"} or None
+        self._ff_hold: dict[str, dict[str, float] | None] = {"fuel": None, "air": None}
+        self._ff_moved = {"fuel": 0.0, "air": 0.0}  # set by _ff_release every tick before it is read
 
     def _ff_law_ref(
         self, ch: str, obj: ChannelLaw, ref: float, step: float, release: float, dt: float, y: float
