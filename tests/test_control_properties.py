@@ -41,6 +41,8 @@ def test_finite_inputs_give_finite_outputs_within_limits(name, data):
         assert math.isfinite(out.fuel_cmd_v) and math.isfinite(out.air_cmd_v)
         assert 0.0 <= out.fuel_cmd_v <= 10.0 and -10.0 <= out.air_cmd_v <= 10.0
         assert all(math.isfinite(v) for v in out.components.values())
+        # plain floats (a numpy scalar wrote "np.float64(...)" into trend.csv)
+        assert all(type(v) is float for v in out.components.values()), out.components
         if prev is not None:
             # the slew limit bounds every fuel rise; a faster cut only where the rich-command guard asked
             assert out.fuel_cmd_v - prev.fuel_cmd_v <= CFG.fuel.rate_v_per_s + 1e-9

@@ -220,3 +220,11 @@ checks:
     # where half is above the floor, half is the limit
     (res,) = evaluate.evaluate_checks(sc, {"a": fig(3.2, 1.0), "b": fig(8.0, 1.0)})
     assert res["passed"] and res["limit"] == 4.0
+
+
+def test_trend_csv_writes_numpy_scalars_as_numbers_that_read_back(tmp_path):
+    from shsts_rt.hil.outputs import read_trend_csv, write_trend_csv
+
+    p = write_trend_csv(tmp_path / "trend.csv", [{"a": np.float64(0.1), "b": np.float32(2.5), "c": 1.0}])
+    assert "np." not in p.read_text()
+    assert read_trend_csv(p) == [{"a": 0.1, "b": 2.5, "c": 1.0}]

@@ -55,6 +55,13 @@ class ControlOutput:
     components: dict[str, float] = field(default_factory=dict)  # internals for the historian / trend.csv
     limited: tuple[str, ...] = ()  # which limits / envelope selects acted this tick (empty: none)
 
+    def __post_init__(self) -> None:
+        # plain floats, whatever the law computed them with: a numpy scalar is a float whose repr is
+        # "np.float64(...)", which reached trend.csv as text (c_env.fuel_hi, c_env.air_lo, lmpc's)
+        self.components = {k: float(v) for k, v in self.components.items()}
+        self.fuel_cmd_v = float(self.fuel_cmd_v)
+        self.air_cmd_v = float(self.air_cmd_v)
+
 
 class RigController(Protocol):
     name: str

@@ -59,8 +59,10 @@ def _cell(v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
-        # repr() is the shortest string that round-trips: the CSV carries every digit of the run
-        return repr(v) if math.isfinite(v) else ""
+        # repr() is the shortest string that round-trips: the CSV carries every digit of the run. Of a
+        # plain float: numpy's float64 is a float whose repr is "np.float64(...)" (numpy >= 2), which
+        # wrote such text into trend.csv's c_env.fuel_hi / c_env.air_lo columns (read back as strings)
+        return repr(float(v)) if math.isfinite(v) else ""
     try:
         f = float(v)
     except (TypeError, ValueError):
