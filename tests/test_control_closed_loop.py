@@ -155,9 +155,9 @@ FIG6_FUEL0 = 3.4  # hil/scenarios/fig6_matched_responses.yaml: 65 % load, AFR 14
 
 
 def test_fig6_ratio_consistent_step_never_cuts_the_fuel():
-    """Fig. 6: both setpoints 65 -> 100 % together. Air leads: the fuel waits for the measured air and
-    then rises, it never drops below its pre-step flow (the old envelope feed-forward cut it to 57 % of
-    it: a 93 % lean excursion), and the lean excursion is smaller than the PI loops'."""
+    """Fig. 6: both setpoints 65 -> 100 % together. The fuel never drops below its pre-step flow (the old
+    envelope feed-forward cut it to 57 % of it: a 93 % lean excursion), and the lean excursion is smaller
+    than the PI loops'."""
     r = case("fig6_matched_responses")
     pi = case("fig6_matched_responses", controller="pi")
     after = r.t >= 10.0
@@ -169,15 +169,46 @@ def test_fig6_ratio_consistent_step_never_cuts_the_fuel():
     assert r.fig("fuel.overshoot_pct") <= 1.0 and r.fig("air.overshoot_pct") <= 1.0
     assert fuel_act[-1] == pytest.approx(PAPER_FUEL_LPM, rel=0.005)
     assert r.col("actual_air_kg_s")[-1] == pytest.approx(PAPER_AIR_KG_S, rel=0.005)
-    # the envelope did hold the fuel back while the air rose (the case exercises the select), and during
-    # the transient at the target ratio, not at afr_min: not richer than 14.7 (2.53 % rich without it)
+    # the envelope did hold the fuel back while the air rose (the case exercises the select), during the
+    # transient at the target ratio, not at afr_min: within 1 % of 14.7 on the rich side (afr_min allows
+    # 4.8 %; 2.53 % rich without the transient select)
     assert any("env.fuel_rich" in r.limited(k) for k in range(10, 13))
-    tr = (r.t >= 10.0) & (r.t < 30.0)
-    cap_target = r.col("air_kg_s")[tr] / 14.7 * 60 / 0.78
-    assert np.all(r.col("c_env.fuel_sp")[tr] <= cap_target + 1e-9)
-    # within 1 % of the target ratio (afr_min allows 4.8 %): the selects relax from the target to afr_min
-    # as a ramp once the transient is over, and the fuel's last approach may run that little ahead
     assert r.rich_peak_pct(10.0) < 1.0
+
+
+def test_fig6_the_air_leads_and_the_ratio_holds_within_two_percent():
+    """Issue 14: Fig. 6's peak ratio error <= 2 % without a rich tick. In the rising transient the air's
+    command goes first and the fuel follows the air expected one period ahead (``envelope.air_leads``);
+    the fuel after the air *reading* (false) trails the actual air by two ticks: 18.6 % lean."""
+    r = case("control/ablation_fig6_transient", "default")
+    old = case("control/ablation_fig6_transient", "reading_led")
+    assert r.fig("coordination.ratio_error_peak_pct") <= 2.0
+    assert r.fig("coordination.rich_time_s") == 0.0 and r.fig("robustness.rich_ticks_total") == 0.0
+    assert r.fig("coordination.ratio_error_peak_pct") < 0.2 * old.fig("coordination.ratio_error_peak_pct")
+    assert r.fig("coordination.ratio_error_iae") < 0.5 * old.fig("coordination.ratio_error_iae")
+    leads = r.col("c_env.air_leads")
+    assert leads[10] == 1.0 and not np.any(old.col("c_env.air_leads"))
+    assert not np.any(leads[:10])  # at rest before the step
+    # the fuel moved on the step's own tick, before any air reading could show the air's rise: its select
+    # is above what the reading allows at the target ratio (the reading-led run's is not)
+    reading_cap = r.col("air_kg_s")[10] / 14.7 * 60 / 0.78
+    assert r.col("c_env.fuel_sp")[10] > 1.05 * reading_cap
+    assert old.col("c_env.fuel_sp")[10] <= reading_cap + 1e-9
+    assert r.col("fuel_cmd_v")[10] > old.col("fuel_cmd_v")[10]
+    # the settling checks of the scenario still hold (the air now keeps its own trajectory)
+    assert r.fig("air.settling_time_s") <= 30.0 and r.fig("fuel.overshoot_pct") <= 1.0
+
+
+def test_the_air_does_not_lead_a_start_from_cold():
+    """The air leads only a change from rest (both bounds within the mixture's head-room): a start from 0
+    keeps the fuel after the air reading. Measured: led from 0 on robustness combined_rich (every plant
+    parameter at its range's edge) the fuel's bound was exceeded at tick 12 and smith_pi ran one tick at
+    AFR 13.94. The same programme's 65 -> 100 % step at 60 s, from rest, is led."""
+    r = case("robustness/combined_rich", controller="smith_pi")
+    leads = r.col("c_env.air_leads")
+    assert not np.any(leads[r.t < 60.0])
+    assert leads[r.t == 60.0][0] == 1.0
+    assert r.fig("robustness.rich_ticks") == 0.0
 
 
 def test_transient_select_is_only_ever_leaner():

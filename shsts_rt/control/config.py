@@ -301,6 +301,10 @@ class EnvelopeConfig:
     ``transient_at_target``: for 20 s after a setpoint change (``coordinator.hold_after_change_s``) the
     selects and the command guard use min(AFR setpoint, the setpoint pair's own AFR) instead of afr_min
     when that is leaner (Fig. 6 ran 2.5 % rich of 14.7 without it; TwoChannelController._transient_afr_min).
+    ``air_leads``: in such a transient with the air's reference rising, from a rig at rest, the air's
+    command goes first and the fuel follows the air expected one period ahead under it (its select the
+    air's estimate, its guard the air's lower bound) instead of the air reading; false: the fuel always
+    first, after the air reading (Fig. 6 ran 18.6 % lean that way, 0.9 % with it; TwoChannelController.step).
     """
 
     afr_min: float = field(default=14.0, metadata=rng(gt=0))
@@ -311,6 +315,7 @@ class EnvelopeConfig:
     transient_at_target: bool = (
         True  # setpoint transients cross-limit at the target ratio (TwoChannelController)
     )
+    air_leads: bool = True  # a rising transient: the air's command first, the fuel after its bound
     # the plants the guard and the air floor must hold for (predictor.FlowBounds): gain factors of the
     # channel model's gain and the dead-time margin either side of the model's (a rig is never its model)
     fuel_gain_factors: tuple[float, float] = (0.7, 1.5)

@@ -634,6 +634,10 @@ class FlowBounds:
         delta = self._next_delta(u)
         return self.upper + (self.g_hi * delta if delta > 0 else self.g_lo * delta) + self._bias_hi
 
+    def next_nominal(self, u: float) -> float:
+        """The point estimate (``nominal``) one period ahead under the command u."""
+        return self.nominal + (self.gain_estimate() or self.gain) * self._next_delta(u)
+
     def next_lower(self, u: float) -> float:
         delta = self._next_delta(u)
         return self.lower + (self.g_lo * delta if delta > 0 else self.g_hi * delta) + self._bias_lo

@@ -138,6 +138,8 @@ class TwoChannelController:
         self.initialised = False
         self.coord_on = False
         self._r_min = cfg.envelope.afr_min
+        self._air_leads = False  # this tick's command order (step, 5-7)
+        self._lead_ok = False  # the bounds were tight at the last setpoint change (_at_rest)
 
     # ------------------------------------------------------------------------------------- lifecycle
     def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -161,6 +163,7 @@ class TwoChannelController:
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
         self._engaged = False
+        self._lead_ok = False  # a start's own setpoints are no change from rest
         self._reset_shift_models()
         self._reset_ff()
         self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
@@ -258,6 +261,7 @@ class TwoChannelController:
             self._sp_last = key
             self._sp_age_s = 0.0
             self._engaged = False
+            self._lead_ok = self._at_rest()
         else:
             self._sp_age_s += dt
         if self._sp_age_s < self.cfg.coordinator.hold_after_change_s:
@@ -282,6 +286,21 @@ class TwoChannelController:
             a_dev = abs(self.air.y_hat / ra - 1.0) if hasattr(self.air, "y_hat") else 0.0
             self._engaged = f_dev <= band and a_dev <= band and not self._env_acted
         return self._engaged
+
+    def _at_rest(self) -> bool:
+        """Both flows running and both bounds tight (their width within the mixture's head-room between
+        afr_min and the target ratio): the record has shown the plant, so the air's bound one period
+        ahead may lead the fuel (step, 5-7). Not at a start from cold or mid-transient, where the bounds
+        still hold the prior ranges or a move's spread. Decision, measured: with the air leading a start
+        from 0 on robustness combined_rich (every plant parameter at its range's edge, 2 x noise) the
+        fuel's bound was exceeded at tick 12 and smith_pi ran one tick at AFR 13.94; the air's bound *now*,
+        rising, had hidden that."""
+        env = self.cfg.envelope
+        room = 1.0 - env.afr_min / max(self._sp_last[2] if self._sp_last else env.afr_min, env.afr_min)
+        for b in (self._fuel_bounds, self._air_bounds):
+            if b.nominal < MIN_FLOW or b.upper - b.lower > room * b.nominal:
+                return False
+        return True
 
     def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
         """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
@@ -361,7 +380,15 @@ class TwoChannelController:
         self._ff_moved = {"fuel": 0.0, "air": 0.0}  # set by _ff_release every tick before it is read
 
     def _ff_law_ref(
-        self, ch: str, obj: ChannelLaw, ref: float, step: float, release: float, dt: float, y: float
+        self,
+        ch: str,
+        obj: ChannelLaw,
+        ref: float,
+        step: float,
+        release: float,
+        dt: float,
+        y: float,
+        follow: float = 0.0,
     ) -> tuple[float, float]:
         """The law's reference with the demand feed-forward still in flight taken out (ref - C z), and its
         rate (how fast the prediction moves with the moves fed forward), so the law answers only what the
@@ -373,8 +400,11 @@ class TwoChannelController:
             z = np.zeros(len(pred.Bd))
         z = pred.Ad @ z  # one period of the channel model since the last tick
         before = float(pred.C @ z)
-        if step + release != 0.0:
-            z = z + self._ff_gain(pred) * (step + release)
+        if step + release + follow != 0.0:
+            # follow: the envelope feed-forward's move this tick while the fuel follows the leading air
+            # (step: air_leads), in flight like the demand's (the law does not answer it a second time)
+            # but no part of the demand step's hold (_ff_held) or of what the limits take back (_ff_settle)
+            z = z + self._ff_gain(pred) * (step + release + follow)
         self._ff_z[ch] = z
         self._ff_step[ch] = self._ff_planned[ch] = step + release
         inflight = float(pred.C @ z)
@@ -492,8 +522,10 @@ class TwoChannelController:
         manual: dict[str, float],
         limited: list[str],
         coord_shift: float = 0.0,
+        cap_air: float | None = None,
     ) -> float:
-        """One channel's command: law (+ feed-forward) inside slew, range and the rich-command guard."""
+        """One channel's command: law (+ feed-forward) inside slew, range and the rich-command guard.
+        ``cap_air``: the air flow the fuel's guard takes (default: the air's lower bound now)."""
         ccfg: ChannelConfig = getattr(self.cfg, ch)
         env = self.cfg.envelope
         u_prev = self.u_prev[ch]
@@ -509,12 +541,16 @@ class TwoChannelController:
             # target; the guard is the hard limit, and the head-room between the two absorbs the bounds'
             # transient conservatism, which at the target ratio cut the fuel every few ticks of a load
             # step and limit-cycled the fuel loop, measured)
-            cap = self._fuel_bounds.max_command(fuel_limit_lpm(env, self._air_lo))
+            a_cap = self._air_lo if cap_air is None else cap_air
+            cap = self._fuel_bounds.max_command(fuel_limit_lpm(env, a_cap))
             cap_hi = max(ccfg.u_min_v, min(hi, cap))
             # a cut the rich-command guard asks for is never slowed by the slew limit (fuel leads on a
             # decrease): the lower slew bound yields to the cap
             lo = min(lo, cap_hi)
-        if ch == "air" and env.rich_cmd_guard and "fuel" not in manual:
+        if ch == "air" and env.rich_cmd_guard and "fuel" not in manual and not self._air_leads:
+            # (not while the air leads: the fuel's guard after the air command then holds the mixture
+            # alone; a floor from last tick's fuel command and the fuel's upper bound drove the air up 31 %
+            # when a slow pump's reading widened that bound mid-step, robustness fuel_a1_high, measured)
             # the air's side of the same guard: the air may not fall faster than the fuel (its upper bound
             # one period ahead, after this tick's fuel command) allows at afr_min ("fuel leads on a
             # decrease", on the commands). Decision, measured: without it the air law's rejection of
@@ -554,17 +590,19 @@ class TwoChannelController:
                     assert isinstance(obj.predictor, ModelPredictor)
                     release = self._ff_release(ch, obj.predictor, meas.fuel_lpm)
                 moved = self._base_prev[ch] is None or base_ref != self._base_prev[ch]  # None: the start
-                if sp_ff and moved and ref == base_ref:
+                if sp_ff and moved and (ref == base_ref or self._air_leads):
                     # the demand moved and is this tick's reference (no select or correction holds it): feed
                     # the move forward as its static inverse at the highest gain the bounds admit (never an
                     # overshoot from the feed-forward on any plant of the envelope's range; the law takes
                     # the rest). While a select holds the reference its own feed-forward above governs, as
                     # before (measured: fed forward under the select too, the robustness ramps moved by
-                    # 0.02 V and nothing else)
+                    # 0.02 V and nothing else), except while the fuel follows the leading air: there the
+                    # select's first move is the step's (Fig. 6's first tick: 3.7 % lean without it)
                     bounds = self._fuel_bounds if ch == "fuel" else self._air_bounds
                     g_ff = max(self._gain_est[ch], bounds.g_hi)
                     step = (ref - self._ref_prev(ch, ref)) / g_ff
-                if self._base_prev[ch] is not None and base_ref != self._base_prev[ch]:
+                rebased = self._base_prev[ch] is not None and base_ref != self._base_prev[ch]
+                if rebased:
                     # The operator's demand moved (a setpoint step): the envelope's shift ref - base_ref
                     # jumps by -delta(base_ref) with no change of the limit itself. Fed forward, that jump
                     # cut the fuel by 1.07 V at Fig. 6's ratio-consistent step (fuel 3.4 -> 1.94 L/min,
@@ -580,7 +618,10 @@ class TwoChannelController:
                     # the start or a released margin: the law's output now + the step
                     obj.track(u_prev - self.ff[ch] + step + release)
                 if sp_ff:
-                    law_ref, law_rate = self._ff_law_ref(ch, obj, ref, step, release, dt, meas.fuel_lpm)
+                    follow = ff - self.ff[ch] if self._air_leads and not rebased else 0.0
+                    law_ref, law_rate = self._ff_law_ref(
+                        ch, obj, ref, step, release, dt, meas.fuel_lpm, follow
+                    )
             elif self.feedforward:
                 # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
@@ -682,48 +723,108 @@ class TwoChannelController:
             co.reset()
             self._dev_prev = None
 
-        # 5 envelope on the fuel reference (measured air), 6-7 fuel command
-        f_ref, _, acted = cross_limit(
-            env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, air_sel, afr_min=self._r_min
+        # 5-7 the envelope's selects and the two commands, in the order of the cross-limiting principle:
+        # "fuel leads on a decrease, air leads on an increase". Normally the fuel goes first (its select
+        # takes the air reading, the coordinator's air correction follows the fuel command expected over
+        # the next period, the air's side of the guard follows this tick's fuel command). In a setpoint
+        # transient whose air reference rises (air_leads) the air's command goes first, and the fuel
+        # follows the air expected one period ahead under that command: its select takes the air's point
+        # estimate (at R_min: the nominal plant at the target ratio), its guard the air's lower bound (at
+        # afr_min: every plant of the envelope's ranges), instead of the air reading (a period late) and
+        # the air's bound now; the air's side of the guard rests (the fuel's guard after the air command
+        # holds the mixture alone). Decision, measured (docs/control.md, "Fig. 6: the air leads"): with the
+        # fuel after the air reading the actual fuel trailed the actual air by two ticks and Fig. 6's
+        # matched step ran 18.6 % lean (0.9 % now). The bound is the one the guard trusts already
+        # (FlowBounds), so the mixture is held as before: the fuel one period ahead within what the air one
+        # period ahead burns at afr_min.
+        # (the transient: the coordinator's hold window after a setpoint change, as _transient_afr_min; the
+        # trajectory's rate alone stays above 0 for ~150 ticks of its geometric approach, and an upset long
+        # after a step then met the air-first order: measured, pi's air_delay_2s recovery 20 -> 29 s)
+        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
+        air_leads = (
+            env.rich_cmd_guard
+            and env.air_leads
+            and transient
+            and self._lead_ok
+            and not self.coord_on
+            and not manual
+            and air.traj.rate > 0.0
         )
-        acted_all = [a for a in acted if a.startswith("env.fuel")]
-        u_f = self._command(
-            "fuel", fuel, f_ref, fr, 0.0, f_hat, meas, dt, manual, limited, coord_shift=fr * corr_f
-        )
+        self._air_leads = air_leads
+        lim_f: list[str] = []
+        lim_a: list[str] = []
+        refs = {"fuel": fr, "air": ar}  # each select's reference, for the record
 
-        # the air follows the fuel deviation expected over the next period, after this fuel command
-        if co is not None and self.coord_on:
-            f_next = f_hat + fuel.predictor.next_delta(u_f)
-            # the fuel's *own* expected deviation (without the shift it was told to make to follow the air):
-            # following the total would close a loop air -> fuel -> air that amplifies every air upset
-            corr_a = co.air_correction(
-                f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
+        def fuel_stage(a_sel: float, cap_air: float | None) -> tuple[float, list[str]]:
+            f_ref, _, acted = cross_limit(
+                env, fr * (1.0 + corr_f), ar, meas.fuel_lpm, a_sel, afr_min=self._r_min
             )
+            u = self._command(
+                "fuel",
+                fuel,
+                f_ref,
+                fr,
+                0.0,
+                f_hat,
+                meas,
+                dt,
+                manual,
+                lim_f,
+                coord_shift=fr * corr_f,
+                cap_air=cap_air,
+            )
+            refs["fuel"] = f_ref
+            return u, [a for a in acted if a.startswith("env.fuel")]
+
+        def air_stage(corr_a: float, r_min: float) -> tuple[float, list[str]]:
+            # air floor: from the larger of the measured fuel and the model's estimate of the actual fuel
+            # (the reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner). Not the
+            # upper bound: a floor that moves with the bound's transient conservatism closed a loop air
+            # floor -> air bound -> fuel cap that limit-cycled (measured); the fuel cap already holds the
+            # mixture over the whole plant range, the floor is the second line
+            f_floor = max(meas.fuel_lpm, self._fuel_bounds.nominal)
+            _, a_ref, acted = cross_limit(env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=r_min)
+            rec, rec_rate = self._recovery(sp, a_hat, a_ref, dt, manual)
+            u = self._command(
+                "air",
+                air,
+                a_ref + rec,
+                ar,
+                air.traj.rate + rec_rate,
+                a_hat,
+                meas,
+                dt,
+                manual,
+                lim_a,
+                coord_shift=ar * corr_a,
+            )
+            refs["air"] = a_ref
+            return u, [a for a in acted if a.startswith("env.air")]
+
+        if air_leads:
+            # the coordinator is off in a transient: no air correction. The air's select at afr_min, not at
+            # the transient's R_min: the air leads and the fuel follows it at R_min; an air select at R_min
+            # then followed the fuel back (the fuel's estimate x 14.7 above the air's own trajectory), a
+            # loop that overshot Fig. 6's air 2.6 % and its fuel 4.1 % (measured)
+            u_a, acted_a = air_stage(0.0, env.afr_min)
+            # the select keeps the nominal plant at R_min (the air's point estimate one period ahead), the
+            # guard every plant of the ranges at afr_min (the air's lower bound one period ahead)
+            a_nom = self._air_bounds.next_nominal(u_a)
+            u_f, acted_f = fuel_stage(max(air_sel, a_nom), self._air_bounds.next_lower(u_a))
+        else:
+            u_f, acted_f = fuel_stage(air_sel, None)
+            # the air follows the fuel deviation expected over the next period, after this fuel command
+            if co is not None and self.coord_on:
+                f_next = f_hat + fuel.predictor.next_delta(u_f)
+                # the fuel's *own* expected deviation (without the shift it was told to make to follow the
+                # air): following the total would close a loop air -> fuel -> air that amplifies every upset
+                corr_a = co.air_correction(
+                    f_next / (fr * (1.0 + corr_f)) - 1.0, (a_hat - self._realised["air"]) / ar - 1.0
+                )
+            u_a, acted_a = air_stage(corr_a, self._r_min)
         self.corr = (corr_f, corr_a)
-        # air floor: from the larger of the measured fuel and the model's estimate of the actual fuel (the
-        # reading is 3 s late; taking the larger only ever raises the floor, i.e. leaner). Not the upper
-        # bound: a floor that moves with the bound's transient conservatism closed a loop air floor ->
-        # air bound -> fuel cap that limit-cycled (measured); the fuel cap above already holds the
-        # mixture over the whole plant range, the floor is the second line
-        f_floor = max(meas.fuel_lpm, self._fuel_bounds.nominal)
-        _, a_ref, acted = cross_limit(
-            env, fr, ar * (1.0 + corr_a), f_floor, meas.air_kg_s, afr_min=self._r_min
-        )
-        acted_all += [a for a in acted if a.startswith("env.air")]
-        rec, rec_rate = self._recovery(sp, a_hat, a_ref, dt, manual)
-        u_a = self._command(
-            "air",
-            air,
-            a_ref + rec,
-            ar,
-            air.traj.rate + rec_rate,
-            a_hat,
-            meas,
-            dt,
-            manual,
-            limited,
-            coord_shift=ar * corr_a,
-        )
+        acted_all = acted_f + acted_a
+        limited += lim_f + lim_a  # fuel's limits first, whichever went first
         # second pass of the rich-command guard, now that the air command is known: the fuel over the next
         # period must stay within what the air *expected* over that period burns at afr_min
         if env.rich_cmd_guard and "fuel" not in manual:
@@ -749,8 +850,9 @@ class TwoChannelController:
             comps[f"coord.{k}"] = float(last.get(k, 0.0))
         comps["coord.on"] = 1.0 if self.coord_on else 0.0
         comps["coord.dev_a_lead"] = dev_a_lead
-        comps["env.fuel_sp"] = f_ref
-        comps["env.air_sp"] = a_ref
+        comps["env.fuel_sp"] = refs["fuel"]
+        comps["env.air_sp"] = refs["air"]
+        comps["env.air_leads"] = 1.0 if air_leads else 0.0
         comps["env.fuel_hi"] = self._fuel_hi
         comps["env.fuel_nom"] = self._fuel_bounds.nominal
         comps["env.air_lo"] = self._air_lo

@@ -1,7 +1,7 @@
 # Paper Fig. 6's ratio-consistent step 65 -> 100 % (hil/scenarios/fig6_matched_responses.yaml's timing,
 # which was also control/report.py's): the setpoint-transient select at the target ratio and afr_min,
 # formerly report.py's "Fig 6 variant" and afr_min tables (lean and rich peak of the actual AFR error,
-# rich time, overshoot).
+# rich time, overshoot), and the command order of a rising transient (envelope.air_leads, issue 14).
 figure: "ablation (Fig. 6 transient)"
 title: "both setpoints 65 -> 100 % at 10 s: transient select and afr_min variants"
 duration_s: 100
@@ -18,6 +18,8 @@ runs:
   - {name: no_transient, label: "no transient select at the target (afr_min 14.0 throughout)",
      control: {envelope.transient_at_target: false}}
   - {name: afr_min_target, label: "envelope.afr_min 14.7 (= the target)", control: {envelope.afr_min: 14.7}}
+  - {name: reading_led, label: "the fuel always first, after the air reading (envelope.air_leads false)",
+     control: {envelope.air_leads: false}}
 metrics: {coordination: true}
 plot: {layout: coordination}
 checks:
