@@ -40,7 +40,7 @@ from typing import Literal, Protocol
 import numpy as np
 
 from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, require_finite
-from .config import ChannelConfig, ControlConfig
+from .config import ChannelConfig, ControlConfig, EnvelopeConfig
 from .coupling import FuzzyPiCoordinator
 from .limits import clamp, cross_limit, fuel_limit_lpm, lpm_to_kg_s
 from .nsmpc import NsmpcChannel, ReferenceTrajectory
@@ -60,6 +60,20 @@ GAIN_DEADBAND = 0.03  # relative: ... and a new gain estimate
 FF_OVERSHOOT_BUDGET = 0.01
 RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
+
+
+def bounds_at_rest(
+    env: EnvelopeConfig, sp: tuple[float, float, float] | None, fuel: FlowBounds, air: FlowBounds
+) -> bool:
+    """Both flows running and both bounds tight (their width within the mixture's head-room between
+    afr_min and the AFR setpoint ``sp[2]``): the record has shown the plant, so the air's bound one
+    period ahead may lead the fuel (``envelope.air_leads``; TwoChannelController.step, LinearMpc.step).
+    Not at a start from cold or mid-transient, where the bounds still hold the prior ranges or a move's
+    spread. Decision, measured: with the air leading a start from 0 on robustness combined_rich (every
+    plant parameter at its range's edge, 2 x noise) the fuel's bound was exceeded at tick 12 and smith_pi
+    ran one tick at AFR 13.94; the air's bound *now*, rising, had hidden that."""
+    room = 1.0 - env.afr_min / max(sp[2] if sp else env.afr_min, env.afr_min)
+    return all(b.nominal >= MIN_FLOW and b.upper - b.lower <= room * b.nominal for b in (fuel, air))
 
 
 class ChannelLaw(Protocol):
@@ -288,19 +302,7 @@ class TwoChannelController:
         return self._engaged
 
     def _at_rest(self) -> bool:
-        """Both flows running and both bounds tight (their width within the mixture's head-room between
-        afr_min and the target ratio): the record has shown the plant, so the air's bound one period
-        ahead may lead the fuel (step, 5-7). Not at a start from cold or mid-transient, where the bounds
-        still hold the prior ranges or a move's spread. Decision, measured: with the air leading a start
-        from 0 on robustness combined_rich (every plant parameter at its range's edge, 2 x noise) the
-        fuel's bound was exceeded at tick 12 and smith_pi ran one tick at AFR 13.94; the air's bound *now*,
-        rising, had hidden that."""
-        env = self.cfg.envelope
-        room = 1.0 - env.afr_min / max(self._sp_last[2] if self._sp_last else env.afr_min, env.afr_min)
-        for b in (self._fuel_bounds, self._air_bounds):
-            if b.nominal < MIN_FLOW or b.upper - b.lower > room * b.nominal:
-                return False
-        return True
+        return bounds_at_rest(self.cfg.envelope, self._sp_last, self._fuel_bounds, self._air_bounds)
 
     def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
         """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
