@@ -69,19 +69,7 @@ def test_fig6_matched_step_moves_both_flows_together_and_never_rich():
 def test_the_ratio_cost_is_what_holds_the_ratio():
     with_cost = case("fig6_matched_responses", controller="lmpc").lean_peak_pct(10.0)
     without = case("fig6_matched_responses", controller="lmpc", control={"lmpc.q_ratio": 0.0})
-    # identified model, the air leading (envelope.air_leads): 0.04 % against 0.51 %
-    assert without.lean_peak_pct(10.0) > 1.8 * with_cost
-
-
-def test_the_air_leads_the_matched_step_as_for_every_controller():
-    """envelope.air_leads is the envelope's rule, not NSMPC's: lmpc's guard skips its first pass (the air's
-    bound now) and plans the fuel against the air of the same tick while the air leads; the reading-led
-    guard (false) trails the air by a tick: 3.3 % lean against 0.04 %."""
-    led = case("control/ablation_fig6_transient", "default", controller="lmpc")
-    old = case("control/ablation_fig6_transient", "reading_led", controller="lmpc")
-    assert led.col("c_env.air_leads")[10] == 1.0 and not np.any(old.col("c_env.air_leads"))
-    assert led.fig("coordination.ratio_error_peak_pct") < 0.25 * old.fig("coordination.ratio_error_peak_pct")
-    assert led.fig("coordination.rich_time_s") == 0.0 and led.rich_peak_pct(10.0) <= 0.1
+    assert without.lean_peak_pct(10.0) > 1.8 * with_cost  # identified model: 3.3 % against 6.8 %
 
 
 def test_fig7_air_upset_the_fuel_follows_on_the_causality_floor():

@@ -304,7 +304,8 @@ class EnvelopeConfig:
     ``air_leads``: in such a transient with the air's reference rising, from a rig at rest, the air's
     command goes first and the fuel follows the air expected one period ahead under it (its select the
     air's estimate, its guard the air's lower bound) instead of the air reading; false: the fuel always
-    first, after the air reading (Fig. 6 ran 18.6 % lean that way, 0.9 % with it; TwoChannelController.step).
+    first, after the air reading (Fig. 6 ran 18.6 % lean that way, 0.9 % with it; TwoChannelController.step;
+    not lmpc, whose guard keeps the old order: docs/control.md "Fig. 6: the air leads").
     """
 
     afr_min: float = field(default=14.0, metadata=rng(gt=0))

@@ -49,7 +49,7 @@ from .api import ControlOutput, Measurements, Setpoints, check_step_inputs, requ
 from .config import ChannelConfig, ControlConfig, LmpcConfig, ModelConfig
 from .limits import clamp, lpm_to_kg_s
 from .predictor import ModelPredictor, discrete_model
-from .twochannel import MIN_FLOW, RATIO_TOLERANCE, bounds_at_rest  # the same rules as the other controllers
+from .twochannel import MIN_FLOW, RATIO_TOLERANCE  # the same "no ratio" and "at the ratio" rules
 
 MEAS_CLIP = 1.0e4  # L/min or kg/s: the filter never sees more (a float32 register can carry 3e38)
 INSTALL_HINT = "pip install 'shsts-rt[mpc]'"
@@ -305,7 +305,6 @@ class LinearMpc:
         self.last_out = {"fuel": 0.0, "air": 0.0}
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
-        self._lead_ok = False  # the last setpoint change raised the air from rest (envelope.air_leads)
         self._last: dict[str, float] = {}
         self.initialised = False
 
@@ -320,7 +319,6 @@ class LinearMpc:
         self.guard.reset(meas, fuel_cmd_v, air_cmd_v)
         self._sp_last = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         self._sp_age_s = 0.0
-        self._lead_ok = False
         self.initialised = True
 
     def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -335,11 +333,8 @@ class LinearMpc:
         """R_min of this tick, as TwoChannelController._transient_afr_min (one envelope, every controller)."""
         key = (sp.fuel_lpm, sp.air_kg_s, sp.afr)
         if key != self._sp_last:
-            rising = self._sp_last is not None and sp.air_kg_s > self._sp_last[1]
             self._sp_last = key
             self._sp_age_s = 0.0
-            g = self.guard
-            self._lead_ok = rising and g.robust and bounds_at_rest(self.cfg.envelope, key, g._fb, g._ab)
         else:
             self._sp_age_s += dt
         env = self.cfg.envelope
@@ -374,23 +369,17 @@ class LinearMpc:
         self.guard.update(meas, self.u_prev["fuel"], self.u_prev["air"])
         r_min = self._r_min(sp, dt)
         coord = self._at_ratio(sp) and not manual
-        # the air leads a rising setpoint transient from rest, as TwoChannelController (envelope.air_leads):
-        # the guard's first pass (the air's bound now) and the air floor rest, the QP plans the fuel against
-        # the air of the same tick, and the second pass (the air's lower bound one period ahead under the
-        # air command) holds the mixture alone
-        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
-        leads = env.air_leads and env.rich_cmd_guard and self._lead_ok and transient and not manual
 
         # 2 the rich-command guard's first pass: a bound on the first fuel move
         uf0, ua0 = self.u_prev["fuel"], self.u_prev["air"]
         guard = self.guard
         air_lo = guard.air_lo
         cap1 = cf.u_max_v
-        if env.rich_cmd_guard and not leads:
+        if env.rich_cmd_guard:
             cap1 = max(cf.u_min_v, guard.cap_now(uf0, r_min))
 
         # 3 the QP
-        z, iters = self._qp(sp, r_min, coord, manual, cap1, air_lo, 0 if leads else guard.air_lag)
+        z, iters = self._qp(sp, r_min, coord, manual, cap1, air_lo)
         if z is None:
             limited.append("lmpc.qp_fallback")  # hold the commands; the clamps and the guard still act
             z = np.zeros(self.nz)
@@ -428,7 +417,7 @@ class LinearMpc:
                 at_hi = u_a >= hi_a - 1e-7
                 slew = (hi_a < ca.u_max_v) if at_hi else (lo_a > ca.u_min_v)
                 limited.append("air.rate" if slew else "air.range")
-            if env.rich_cmd_guard and "fuel" not in manual and not leads:
+            if env.rich_cmd_guard and "fuel" not in manual:
                 floor = guard.air_floor(u_f)
                 if floor > lo_a:
                     lo_a = min(floor, hi_a)
@@ -460,21 +449,13 @@ class LinearMpc:
             "env.fuel_cap_v": cap1,
             "env.fuel_hi": guard.fuel_hi,
             "env.air_lo": guard.air_lo,
-            "env.air_leads": 1.0 if leads else 0.0,
         }
         comps = {k: (v if math.isfinite(v) else 0.0) for k, v in comps.items()}
         self._last = comps
         return ControlOutput(u_f, u_a, comps, tuple(dict.fromkeys(limited)))
 
     def _qp(
-        self,
-        sp: Setpoints,
-        r_min: float,
-        coord: bool,
-        manual: dict[str, float],
-        cap1: float,
-        air_lo: float,
-        lag: int,
+        self, sp: Setpoints, r_min: float, coord: bool, manual: dict[str, float], cap1: float, air_lo: float
     ) -> tuple[np.ndarray | None, int]:
         lc, cf, ca, dt = self.lc, self.cfg.fuel, self.cfg.air, self.dt
         N, M, nz = self.N, self.M, self.nz
@@ -536,14 +517,11 @@ class LinearMpc:
         es[-1] = 1.0
         rows = [c * self.Tf - self.Ta - es]
         rhs = [-(c * pf - pa)]
-        # (lag 0 while the air leads: the air of the same tick, as the guard's second pass holds it)
         c = self.guard.r_guard(r_min) * self.rho / 60.0
-        if lag == 0:
-            pa_lag, Ta_lag = pa, self.Ta
-        else:
-            pa_lag = np.concatenate([[air_lo], [ya_now] * (lag - 1), pa[:-lag]])
-            Ta_lag = np.zeros_like(self.Ta)
-            Ta_lag[lag:] = self.Ta[:-lag]
+        lag = self.guard.air_lag
+        pa_lag = np.concatenate([[air_lo], [ya_now] * (lag - 1), pa[:-lag]])
+        Ta_lag = np.zeros_like(self.Ta)
+        Ta_lag[lag:] = self.Ta[:-lag]
         rows.append(c * self.Tf - Ta_lag - es)
         rhs.append(-(c * pf - pa_lag))
         A = np.vstack([self.R_range, *rows])

@@ -67,7 +67,7 @@ def bounds_at_rest(
 ) -> bool:
     """Both flows running and both bounds tight (their width within the mixture's head-room between
     afr_min and the AFR setpoint ``sp[2]``): the record has shown the plant, so the air's bound one
-    period ahead may lead the fuel (``envelope.air_leads``; TwoChannelController.step, LinearMpc.step).
+    period ahead may lead the fuel (``envelope.air_leads``, TwoChannelController.step).
     Not at a start from cold or mid-transient, where the bounds still hold the prior ranges or a move's
     spread. Decision, measured: with the air leading a start from 0 on robustness combined_rich (every
     plant parameter at its range's edge, 2 x noise) the fuel's bound was exceeded at tick 12 and smith_pi
