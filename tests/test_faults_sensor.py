@@ -338,3 +338,31 @@ async def test_frozen_air_reading_is_caught_before_the_mixture_is_rich(rel_rig):
                 "rich before the frozen reading was flagged"
             )
         raise AssertionError("the frozen air reading was never flagged in 30 ticks")
+
+
+def _air_quality():
+    from shsts_rt.daemon.quality import ChannelQuality
+
+    # the rig's air check: 0.24 kg/s^2 per V x 0.7 (the least travel any valve of the range gives)
+    return ChannelQuality(
+        "air_flow", "kg/s", -0.05, 3.0, 1.5, 5, 0.2, dead_ticks=3, travel_gain=0.24 * 0.7, travel_min=0.01
+    )
+
+
+@pytest.mark.parametrize("converging", [False, True])
+def test_air_travel_stuck_check_takes_the_input_bias_uncertainty_off(converging):
+    """Three identical air readings while command + learnt bias imply valve travel: stuck, unless the bias
+    itself was still moving (an observer converging after an upset: the travel it implies is that
+    uncertain). Measured before: the converging case went to hold and resumed a tick rich (AFR 13.88)."""
+    q = _air_quality()
+    reasons = []
+    for k in range(10):
+        # the command balances a -0.1 V upset; the observer's bias reaches -0.07 (converging) or sits at
+        # -0.07 all along; the valve input command + bias is 0.03 V either way
+        bias = -0.07 + (0.006 * (9 - k) if converging else 0.0)
+        y = 0.9958 if k >= 7 else 0.99 + 0.001 * k
+        reasons.append(q.check(y, 0.1 + bias, 1.0, bias))
+    if converging:
+        assert reasons[-1] is None
+    else:
+        assert reasons[-1] is not None and "stuck" in reasons[-1]

@@ -77,12 +77,18 @@ class ChannelQuality:
     ticks_since_good: int = 0
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
     history: deque[tuple[float, float]] = field(default_factory=deque)  # (value, command) pairs
+    # the input bias the command of each history entry includes (the air observer's b_u; 0: none)
+    bias_history: deque[float] = field(default_factory=deque)
 
-    def check(self, y: float, cmd_v: float | None, period_s: float) -> str | None:
-        """Return None if GOOD, else the reason (one short phrase)."""
+    def check(self, y: float, cmd_v: float | None, period_s: float, bias_v: float = 0.0) -> str | None:
+        """Return None if GOOD, else the reason (one short phrase). ``bias_v``: the learnt input bias
+        ``cmd_v`` already includes (integrating channel), whose recent movement is its uncertainty."""
         self.history.append((y, math.nan if cmd_v is None else cmd_v))
+        self.bias_history.append(bias_v)
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
+        while len(self.bias_history) > len(self.history):
+            self.bias_history.popleft()
         reason = self._reason(y, period_s)
         if reason is None:
             self.last_good = y
@@ -145,6 +151,15 @@ class ChannelQuality:
             # two identical readings of a live, noisy, quantised transmitter happen by chance (measured:
             # about one tick in 20 at the rig's noise and 0.1 g/s quantum); three in a row do not
             return None
+        # the input bias is an estimate: while it still moves (the observer converging after an upset),
+        # the command + bias is that uncertain, and so is the travel it implies. Its spread up to the run's
+        # first identical reading is taken off each interval's command. Decision, measured: after a -0.1 V
+        # air upset the observer's bias was still 0.03 V short when three quantised readings came out
+        # identical; "stuck" went to hold, whose 0 V let the upset drift the air down, and the resume ran
+        # a tick at AFR 13.88 (robustness fuel_delay_2s, smith_pi, seed 7; campaign d0037 likewise). A
+        # frozen transmitter under a still bias is caught as before.
+        bias = list(self.bias_history)[: len(hist) - n + 1]
+        unc = max(bias) - min(bias) if bias else 0.0
         travel = 0.0
         for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
             j = i - self.dead_ticks
@@ -155,7 +170,7 @@ class ChannelQuality:
                 return None
             if y <= self.closed_below and u < 0:
                 continue  # a shut valve cannot close further: identical readings are expected
-            travel += abs(u)
+            travel += max(0.0, abs(u) - unc)
         travel *= self.travel_gain * period_s
         if travel >= self.travel_min:
             self.stuck_at = y
@@ -277,12 +292,14 @@ class InputQuality:
         fuel = self.fuel.check(inputs.get("fuel_flow", math.nan), fuel_cmd, period_s)
         m_air = self.monitors.get("air")
         air_valve = air_cmd
+        air_bias = 0.0
         if air_cmd is not None and m_air is not None and m_air.started:
             # the valve moves with the command *plus* the input disturbance the observer has learnt: a
             # steady -0.1 V that balances a +0.1 V disturbance holds the valve still (Fig. 7, measured:
             # flagged as stuck with the bare command)
-            air_valve = air_cmd + m_air.b_u
-        air = self.air.check(inputs.get("air_flow", math.nan), air_valve, period_s)
+            air_bias = m_air.b_u
+            air_valve = air_cmd + air_bias
+        air = self.air.check(inputs.get("air_flow", math.nan), air_valve, period_s, air_bias)
         fresh = self.cycle_unchanged == 0  # a new PLC sample: the models advance one period
         status = int(inputs.get("plc_status", 0) or 0)
         if status & (STATUS_WATCHDOG_TRIPPED | STATUS_LOCAL_MANUAL):
