@@ -16,7 +16,9 @@ One tick of :class:`TwoChannelController` (all controllers share it; only the ch
    (the air follows the fuel deviation expected over the next period). On the fuel the same static
    inverse follows the envelope's select while it moves with the measured air, but not the jump of
    ref - r a setpoint step causes (re-based, see ``_command``: it cut the fuel at Fig. 6's step)
-7. limits: slew, range, rich-command guard; each that acts is named in ``limited``
+7. limits: slew, range, rich-command guard; each that acts is named in ``limited``. Steps 5-7 run fuel
+   first, except in a rising setpoint transient from rest (``envelope.air_leads``): there the air's
+   command goes first and the fuel follows the air expected one period ahead under it (see ``step``)
 8. the channels are told the applied commands (anti-windup, bumpless)
 
 Coordinated mode (decision; the paper does not say how two operator setpoints and a ratio combine): the
