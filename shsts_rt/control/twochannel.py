@@ -155,7 +155,7 @@ class TwoChannelController:
         self.coord_on = False
         self._r_min = cfg.envelope.afr_min
         self._air_leads = False  # this tick's command order (step, 5-7)
-        self._lead_ok = False  # the bounds were tight at the last setpoint change (_at_rest)
+        self._lead_ok = False  # the bounds were tight at the last setpoint change (bounds_at_rest)
 
     # ------------------------------------------------------------------------------------- lifecycle
     def initialise(self, sp: Setpoints, meas: Measurements, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -277,10 +277,10 @@ class TwoChannelController:
             self._sp_last = key
             self._sp_age_s = 0.0
             self._engaged = False
-            self._lead_ok = self._at_rest()
+            self._lead_ok = bounds_at_rest(self.cfg.envelope, key, self._fuel_bounds, self._air_bounds)
         else:
             self._sp_age_s += dt
-        if self._sp_age_s < self.cfg.coordinator.hold_after_change_s:
+        if self._transient:
             return False  # a setpoint transient is the envelope's business
         if self.coordinator is None or fd < MIN_FLOW or ad < MIN_FLOW:
             return False
@@ -303,8 +303,11 @@ class TwoChannelController:
             self._engaged = f_dev <= band and a_dev <= band and not self._env_acted
         return self._engaged
 
-    def _at_rest(self) -> bool:
-        return bounds_at_rest(self.cfg.envelope, self._sp_last, self._fuel_bounds, self._air_bounds)
+    @property
+    def _transient(self) -> bool:
+        """A setpoint transient: within ``coordinator.hold_after_change_s`` of the last setpoint change or
+        the start (the coordinator off, the selects at the target ratio, the air leading a rise)."""
+        return self._sp_age_s < self.cfg.coordinator.hold_after_change_s
 
     def _transient_afr_min(self, sp: Setpoints, fd: float, ad: float) -> float:
         """R_min of this tick's selects and command guard: ``envelope.afr_min``, except during a setpoint
@@ -321,8 +324,13 @@ class TwoChannelController:
         pair's own AFR bounds it so a lean AFR target with a richer (still >= afr_min) pair cannot hold
         the fuel below its setpoint for ever; only ever leaner than afr_min."""
         env = self.cfg.envelope
-        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
-        if not env.transient_at_target or self.coord_on or not transient or fd < MIN_FLOW or ad < MIN_FLOW:
+        if (
+            not env.transient_at_target
+            or self.coord_on
+            or not self._transient
+            or fd < MIN_FLOW
+            or ad < MIN_FLOW
+        ):
             return env.afr_min
         pair = ad / lpm_to_kg_s(fd, env.fuel_density_kg_per_l)
         return max(env.afr_min, min(sp.afr, pair))
@@ -340,14 +348,13 @@ class TwoChannelController:
         full law and the selects bring it back. Returns (0, 0) when off."""
         ccfg = self.cfg.air
         tau = ccfg.ref_tau_s
-        steady = self._sp_age_s >= self.cfg.coordinator.hold_after_change_s
         if (
             not ccfg.disturbance_recovery
             or tau <= 0
             or ccfg.model.kind != "integrating"
             or not isinstance(self.air, NsmpcChannel)
             or not isinstance(self.air.predictor, ModelPredictor)
-            or not steady
+            or self._transient
             or manual
         ):
             self._rec = 0.0
@@ -744,11 +751,10 @@ class TwoChannelController:
         # (the transient: the coordinator's hold window after a setpoint change, as _transient_afr_min; the
         # trajectory's rate alone stays above 0 for ~150 ticks of its geometric approach, and an upset long
         # after a step then met the air-first order: measured, pi's air_delay_2s recovery 20 -> 29 s)
-        transient = self._sp_age_s < self.cfg.coordinator.hold_after_change_s
         air_leads = (
             env.rich_cmd_guard
             and env.air_leads
-            and transient
+            and self._transient
             and self._lead_ok
             and not self.coord_on
             and not manual

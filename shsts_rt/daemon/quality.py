@@ -87,8 +87,7 @@ class ChannelQuality:
         self.bias_history.append(bias_v)
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
-        while len(self.bias_history) > len(self.history):
-            self.bias_history.popleft()
+            self.bias_history.popleft()  # one entry per history entry
         reason = self._reason(y, period_s)
         if reason is None:
             self.last_good = y
