@@ -89,12 +89,14 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         bad = [r for r in recs if r["q_fuel"] == "BAD"]
         assert bad, "NaN was never flagged"
         first_bad = recs.index(bad[0])
-        # fuel held exactly; air 0 V: the integrating air valve holds its *position* at 0 V (gap 1)
-        held = recs[first_bad - 1]["fuel_cmd_v"], 0.0
+        # fuel held exactly; air: the command that holds the integrating valve's *position* (gap 1): 0 V, or
+        # the balance of the input bias the air observer has learnt, never below 0 V (lastline._hold_air)
         holds = recs[first_bad : first_bad + hold_ticks]
         assert [r["state"] for r in holds] == ["hold"] * hold_ticks
         for r in holds:  # outputs held, heartbeat still moving
+            held = recs[first_bad - 1]["fuel_cmd_v"], max(0.0, -r["resid_air_bias_v"])
             assert (r["fuel_cmd_v"], r["air_cmd_v"]) == held
+            assert abs(r["air_cmd_v"]) < 1e-3  # no input disturbance here: the balance is 0 V
             assert r["written"]
         safe = recs[first_bad + hold_ticks :]
         assert safe and all(r["state"] == "safe" for r in safe)

@@ -128,8 +128,9 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
     if fp0 is not None:
         assert all(ticks[i][2] == fp0 for i in run), "controller state changed while an input was BAD"
     held = [ticks[i][0] for i in run[: fb.hold_ticks]]
-    # fuel: the last command exactly; air (an integrating valve): the last command, or 0 V = "valve holds"
-    # (see test_hold_does_not_keep_the_integrating_air_valve_moving)
+    # fuel: the last command exactly; air (an integrating valve): the command that holds the valve still,
+    # 0 V or the balance of the input bias the air observer has learnt, never below 0 V (lastline._hold_air;
+    # test_hold_does_not_keep_the_integrating_air_valve_moving, test_hold_keeps_the_air_valve_still_...)
     # (or lower, where the hold's cross-limit acted: never above what the last GOOD air burns at afr_min)
     capped = [any("hold_fuel_rich" in h["limited"] for h in held[: i + 1]) for i in range(len(held))]
     assert all(
@@ -137,7 +138,9 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
         or (capped[i] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
         for i, r in enumerate(held)
     )
-    assert all(r["air_cmd_v"] in (last_good["air_cmd_v"], 0.0) for r in held)
+    assert all(r["air_cmd_v"] == max(0.0, -r["resid_air_bias_v"]) for r in held), [
+        (r["air_cmd_v"], r["resid_air_bias_v"]) for r in held
+    ]
     assert all(r["written"] for r in held)  # held, and the heartbeat still moves
     for i in run[fb.hold_ticks :]:
         r = ticks[i][0]
@@ -319,6 +322,36 @@ async def test_hold_does_not_keep_the_integrating_air_valve_moving(rel_rig):
         fuel, air = rig.core.plant.actual()
         assert abs(air - start_air) < 0.05 * start_air, (start_air, air)
         assert air / (fuel * 0.78 / 60) >= 14.0
+
+
+@pytest.mark.parametrize("offset_v", [-0.1, 0.1])
+async def test_hold_keeps_the_air_valve_still_under_a_learnt_input_disturbance(rel_rig, offset_v):
+    """A servo-amplifier offset (Fig. 7's 0.1 V, either sign) the loop has balanced for two minutes, then a
+    NaN fuel reading: the hold. At 0 V a -0.1 V offset closed the valve 2.5 % of the flow per tick and the
+    held fuel ran at AFR 13.75 < afr_min on the third held tick (measured before lastline._hold_air);
+    the balance holds the air still. A +0.1 V offset at 0 V opens the valve: lean, and the hold stays at
+    0 V (never below it)."""
+    from shsts_rt.sim.plant import load_plant_config
+    from shsts_rt.sim.plant.config import Disturbance
+
+    plant_cfg = load_plant_config().with_disturbances([Disturbance("air", 0.0, offset_v)])
+    async with rel_rig(plant_cfg=plant_cfg) as (rig, _, log):
+        settled = await rig.run(120)
+        assert settled[-1]["air_cmd_v"] == pytest.approx(-offset_v, abs=0.01)  # the loop balances it
+        start_air = rig.core.plant.actual()[1]
+        rig.core.faults.fuel = "nan"
+        recs = await rig.run(1 + rig.cfg.fallback.hold_ticks)
+        holds = [r for r in recs if r["state"] == "hold"]
+        assert len(holds) == rig.cfg.fallback.hold_ticks
+        fuel, air = rig.core.plant.actual()
+        afr_min = rig.cfg.control.envelope.afr_min
+        assert air / (fuel * 0.78 / 60) >= afr_min, (air, fuel)
+        if offset_v < 0:
+            assert all(r["air_cmd_v"] == pytest.approx(-offset_v, abs=0.01) for r in holds)
+            assert abs(air - start_air) < 0.005 * start_air, (start_air, air)
+        else:
+            assert all(r["air_cmd_v"] == 0.0 for r in holds)
+            assert air > start_air  # the valve opens: lean
 
 
 async def test_frozen_air_reading_is_caught_before_the_mixture_is_rich(rel_rig):

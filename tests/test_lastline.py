@@ -9,6 +9,7 @@ the envelope's upper gain factor 1.5 (the hold's cap: air 1.12 kg/s burns 6 L/mi
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -90,6 +91,22 @@ def test_controller_output(previous, wanted, meas, expected, tags):
 def test_hold(cfg, previous, good_air, learnt, expected, tags):
     cmd, got = last_line(HOLD, previous, cfg, last_good_air_kg_s=good_air, fuel_gain_learnt=learnt)
     assert cmd == pytest.approx(expected) and got == tags
+
+
+@pytest.mark.parametrize(
+    ("balance", "expected"),
+    [
+        (None, 0.0),  # no air model learnt: 0 V, the PLC's own fallback
+        (0.1, 0.1),  # a -0.1 V servo offset balanced by +0.1 V: 0 V would close the valve onto held fuel
+        (-0.1, 0.0),  # a +0.1 V offset: 0 V lets the valve open (lean); never below 0 V
+        (0.0, 0.0),
+        (math.nan, 0.0),
+        (25.0, 10.0),  # clamped to the register range
+    ],
+)
+def test_hold_air_holds_the_valve_still_never_below_0_v(balance, expected):
+    (fuel, air), tags = last_line(HOLD, (3.0, -2.0), CFG, last_good_air_kg_s=1.12, air_balance_v=balance)
+    assert (fuel, air) == pytest.approx((3.0, expected)) and tags == []
 
 
 @pytest.mark.parametrize("previous", [(0.0, 0.0), (5.0, -3.0), (10.0, 10.0)])

@@ -6,7 +6,8 @@ Each tick the loop condenses what it saw into a :class:`Verdict` and calls :meth
 * ``outputs="none"``: nothing is written (``start``: the actuators' commands are not known yet);
 * ``"control"``: the controller steps (``normal``); ``ramp`` is True on the tick fuel is re-admitted
   after a safe state (the loop then raises the fuel reference at a bounded rate from the measured flow);
-* ``"hold"``: the controller is frozen, fuel held (capped by the last good air), air 0 V;
+* ``"hold"``: the controller is frozen, fuel held (capped by the last good air), air valve held still
+  (0 V, or the learnt balance of an input disturbance that would close it at 0 V: lastline.py);
 * ``"safe"``: the configured safe commands (fuel 0 V, air 0 V), whatever the controller would say.
 
 States and transitions (reliability-and-safety.md §1: a fuel cut is a flame-out, re-admitting fuel a

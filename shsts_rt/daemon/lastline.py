@@ -9,8 +9,10 @@ Requests (what the fallback decided the outputs are, :mod:`shsts_rt.daemon.fallb
   and is never slowed), the measured-AFR guard (measured AFR below ``limits.afr_guard`` with more than
   ``limits.guard_min_fuel_kg_s`` of fuel: fuel may not rise, air may not fall), then the register range
   (the PLC would reject the whole FC16, heartbeat included);
-* :data:`HOLD` (``hold``, gap 1 of docs/reliability.md): air 0 V (the servo-valve cylinder integrates its
-  input, eq 11, so 0 V is what holds the valve *position*, the PLC's own fallback); fuel the last
+* :data:`HOLD` (``hold``, gap 1 of docs/reliability.md): air the command that holds the valve *position*
+  (the servo-valve cylinder integrates its input, eq 11): 0 V, the PLC's own fallback, or where the air
+  observer has learnt an input disturbance that would close the valve at 0 V, the command that balances
+  it (``air_balance_v``, never below 0 V: see :func:`_hold_air`); fuel the last
   command, but never above what the last GOOD measured air burns at the envelope's afr_min, the held
   command's flow estimated with the highest static gain the envelope allows for
   (``control.fuel.model.gain`` x ``control.envelope.fuel_gain_factors[1]``), or the pump gain the
@@ -98,18 +100,21 @@ def last_line(
     meas: Measurements | None = None,
     last_good_air_kg_s: float | None = None,
     fuel_gain_learnt: float | None = None,
+    air_balance_v: float | None = None,
 ) -> tuple[tuple[float, float], list[str]]:
     """The commands to write (fuel V, air V) and the tags of the limits that acted.
 
     ``previous``: the commands the actuators have (last written or adopted). A controller output needs
     ``meas`` (the tick's GOOD measurements, for the AFR guard); a hold uses ``last_good_air_kg_s`` and
-    ``fuel_gain_learnt`` (the controller's estimate of the pump gain, L/min per V) for its fuel cap."""
+    ``fuel_gain_learnt`` (the controller's estimate of the pump gain, L/min per V) for its fuel cap, and
+    ``air_balance_v`` (the air command that holds the valve still under the learnt input disturbance,
+    quality.InputQuality.air_balance_v; None: 0 V) for its air command."""
     if isinstance(request, ControlOutput):
         if meas is None:
             raise ValueError("a controller output needs the tick's measurements for the AFR guard")
         return _limit(request, previous, meas, cfg)
     if request == HOLD:
-        return _hold(previous, cfg, last_good_air_kg_s, fuel_gain_learnt)
+        return _hold(previous, cfg, last_good_air_kg_s, fuel_gain_learnt, air_balance_v)
     if request == SAFE:
         return (cfg.safe_fuel_cmd_v, cfg.safe_air_cmd_v), []
     raise ValueError(f"unknown last-line request {request!r} (a ControlOutput, 'hold' or 'safe')")
@@ -157,10 +162,11 @@ def _hold(
     cfg: LastLineConfig,
     last_good_air_kg_s: float | None,
     fuel_gain_learnt: float | None,
+    air_balance_v: float | None = None,
 ) -> tuple[tuple[float, float], list[str]]:
     limited: list[str] = []
     fuel, _ = previous
-    air = 0.0
+    air = _hold_air(air_balance_v)
     env = cfg.envelope
     if env is not None and last_good_air_kg_s is not None:
         # the fuel flow the held command gives at the highest gain the envelope allows for (not the fuel
@@ -176,3 +182,16 @@ def _hold(
             fuel = max(cap, cfg.safe_fuel_cmd_v)
             limited.append(HOLD_FUEL_RICH)
     return (clamp(fuel, *cfg.fuel_range_v), clamp(air, *cfg.air_range_v)), limited
+
+
+def _hold_air(balance_v: float | None) -> float:
+    """The hold's air command: max(0 V, the balance). Decision, measured (tests/test_faults_sensor.py
+    ``test_hold_keeps_the_air_valve_still_under_a_learnt_input_disturbance``): at 0 V a servo-amplifier
+    offset of -0.1 V, which the loop had balanced with +0.1 V, closed the valve by 2.5 % of the flow per
+    tick, and the held fuel ran at AFR 13.75 (below afr_min 14.0) on the third held tick; with the balance
+    the air stays within 0.1 %. Never below 0 V: a balance below 0 V holds a valve that 0 V lets *open*
+    (lean, the safe side), and a balance learnt wrong (a sensor fault's first ticks) can then only open
+    the valve, never close it onto held fuel."""
+    if balance_v is None or not math.isfinite(balance_v):
+        return 0.0
+    return max(0.0, float(balance_v))

@@ -35,7 +35,8 @@ write refused, a foreign writer, a fuel cut by the PLC); the ``Decision`` says w
 * ``start``: nothing is written, because nothing is known about the actuators.
 * ``normal``: the controller steps every tick.
 * ``hold``: the controller is not called (adaptation and predictor history frozen, api.py), fuel held
-  (capped by the last GOOD air), air 0 V, for ``fallback.hold_ticks``; recovers by itself (bumpless).
+  (capped by the last GOOD air), air 0 V or the learnt balance of an input disturbance that would close
+  the valve at 0 V (lastline.py), for ``fallback.hold_ticks``; recovers by itself (bumpless).
 * ``safe``: the configured safe commands (default fuel 0 V, air 0 V, the same as the PLC's own forced
   fallback, so the two never disagree). A PLC watchdog trip, a foreign writer or a fuel cut by the PLC
   (a PLC restart that lost its registers) go here at once.
@@ -481,6 +482,7 @@ class ControlLoop:
             cfg,
             last_good_air_kg_s=self._last_good.get("air"),
             fuel_gain_learnt=self.fuel_gain_learnt,
+            air_balance_v=self.quality.air_balance_v(),
         )
 
     # -- 6 write -----------------------------------------------------------------------------------------

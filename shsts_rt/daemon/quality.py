@@ -387,6 +387,16 @@ class InputQuality:
                 )
         return out
 
+    def air_balance_v(self) -> float | None:
+        """The air command that holds the integrating valve still under the input disturbance the air
+        observer has learnt (-b_u: the valve moves with u + b_u), or None without a started air model
+        (``residual_check`` off, or not yet learnt). Frozen while the air reading is BAD (the bias is);
+        the hold's air command (daemon/lastline.py)."""
+        m = self.monitors.get("air")
+        if m is None or not m.started or m.kind != "integrating":
+            return None
+        return -m.b_u
+
     def residuals(self) -> dict[str, float]:
         """The monitors' present residuals and input biases (for the tick record)."""
         out: dict[str, float] = {}
