@@ -78,11 +78,14 @@ def test_fig7_air_upset_fuel_follows():
     pi = case("fig7_air_disturbance", "coordinated", "pi")
     # the fuel follows the air up
     assert co.peak_dev_pct("fuel", PAPER_FUEL_LPM, 50.0) > 3.0 and co.peak_dev_pct("air", 1.0, 50.0) > 3.0
-    # coordination about halves the ratio IAE: 21.1 against 41.4 % s. The factor was 0.5 until the air's
+    # coordination cuts the ratio IAE by 40 %: 24.1 against 41.4 % s. The factor was 0.5 until the air's
     # upset recovery (issue 14): it shortens the uncoordinated upset too (66.1 -> 41.4 % s) and the
-    # coordinated one a little (21.8 -> 21.1), so coordination's share fell from 0.33 to 0.51
-    assert co.fig("coordination.ratio_error_iae") < 0.55 * unc.fig("coordination.ratio_error_iae")
-    assert co.fig("coordination.ratio_error_iae") < 21.5  # and the coordinated loop itself improved
+    # coordinated one a little (21.8 -> 21.1), so coordination's share fell from 0.33 to 0.51; then 0.58
+    # with follow_net_of_select (21.1 -> 24.1 % s: the air select lifted the air's reference by up to 1.4 %
+    # at 54-59 s, and the fuel no longer follows the up to 0.4 % of it the air realised, for ~20 s: the
+    # price of not locking a hot pump's fuel at +15 % for a minute, test_the_fuel_does_not_follow_...)
+    assert co.fig("coordination.ratio_error_iae") < 0.6 * unc.fig("coordination.ratio_error_iae")
+    assert co.fig("coordination.ratio_error_iae") < 24.5
     assert co.fig("coordination.rich_time_s") == 0.0
     # Peak: halving our own uncoordinated NSMPC is physically impossible here; the coordinated peak sits
     # on the causality floor (the scenario's check takes it as limit_floor)
@@ -416,3 +419,41 @@ def test_fig7_with_the_recovery_stays_on_the_causality_floor_and_never_rich():
     assert co.fig("coordination.ratio_error_peak_pct") <= off.fig("coordination.ratio_error_peak_pct") + 1e-6
     assert co.fig("coordination.ratio_error_iae") < off.fig("coordination.ratio_error_iae")
     assert co.fig("air.disturbance_recovery_s") < off.fig("air.disturbance_recovery_s")  # 9 s against 15 s
+
+
+# a hot pump with a late fuel reading and a hot air valve (campaign draw d0069 of
+# hil/campaigns/robustness.yaml): after the simultaneous rich upset at 220 s the air select lifted the air to
+# what the coordinator's raised fuel burns, the coordinator followed that air, and the pair held the fuel
+# at its +15 % correction bound for a minute (twochannel.follow_net_of_select)
+HOT_LATE = {
+    "fuel.gain_scale": 1.42,
+    "fuel.delay_s": 3.86,
+    "air.gain_scale": 1.29,
+    "air.delay_s": 1.6,
+    "sensors.fuel_sigma_lpm": 0.0045,
+    "sensors.air_sigma_kg_s": 0.0012,
+}
+
+
+@pytest.mark.parametrize("net", [True, False])
+def test_the_fuel_does_not_follow_the_air_the_select_raised_for_it(net):
+    import dataclasses
+
+    from hilcases import scenario
+
+    from shsts_rt.hil import runner
+
+    sc = scenario("robustness/nominal", {"coordinator.follow_net_of_select": net})
+    sc = dataclasses.replace(sc, plant={**sc.plant, **HOT_LATE})
+    res = runner.run_scenario(sc, "nsmpc", inprocess=True)
+    rows = res.runs[0].rows
+    t = np.array([r["t_s"] for r in rows])
+    fuel = np.array([r["actual_fuel_lpm"] for r in rows])
+    high = t[(t >= 235) & (fuel > 1.05 * PAPER_FUEL_LPM)]  # the fuel 5 % above its setpoint after the upset
+    # measured: 4 ticks (243-246 s), within 0.1 % from 260 s; the ablation 30 ticks, 12.6 % off after 260 s
+    if net:
+        assert res.passed, [c for c in res.checks if not c["passed"]]
+        assert high.size <= 6, high
+        assert np.all(np.abs(fuel[t >= 260] / PAPER_FUEL_LPM - 1.0) < 0.02)
+    else:  # the ablation: the loop fuel -> select -> air -> fuel holds the fuel up
+        assert high.size >= 15, high

@@ -260,6 +260,11 @@ class CoordinatorConfig:
     follow: Literal["own", "total"] = (
         "own"  # what the fuel follows: the air's own upset or its total deviation
     )
+    # "own" net of the air select's lift: the air the select raised to what the fuel needs (F R_min) is the
+    # fuel's doing, not an upset of the air, and followed it closed a loop fuel -> select -> air -> fuel of
+    # gain R_min / target (0.95) that held a hot pump's fuel +15 % for a minute after a rich upset
+    # (TwoChannelController.step; docs/control.md "The select's lift is not the air's upset")
+    follow_net_of_select: bool = True
     self_weight: float = field(default=0.0, metadata=rng(ge=0, le=1))  # weight of own_i in the P terms
     lead_s: float = field(default=0.0, metadata=rng(ge=0, le=10))  # extrapolate the deviations this far
     max_corr: float = field(default=0.15, metadata=rng(ge=0, le=1))  # |correction| / setpoint bound

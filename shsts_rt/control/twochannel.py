@@ -120,6 +120,7 @@ class TwoChannelController:
         self.ff = {"fuel": 0.0, "air": 0.0}  # feed-forward share of the last command, V
         self._env_acted = False
         self._dev_prev: tuple[float, float] | None = None
+        self._air_lift = 0.0
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
         self._last_ref: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's reference
@@ -172,6 +173,7 @@ class TwoChannelController:
         self.ff = {"fuel": 0.0, "air": 0.0}
         self._env_acted = False
         self._dev_prev = None
+        self._air_lift = 0.0  # the air select's lift as the air realises it (step, follow_net_of_select)
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev = {"fuel": None, "air": None}
         self._last_ref = {"fuel": meas.fuel_lpm, "air": meas.air_kg_s}  # the flows the commands hold
@@ -721,6 +723,10 @@ class TwoChannelController:
                 # the air's own upset: its deviation minus what the coordinator's shifts have moved so far
                 # (a model of the channel driven by the coordination feed-forward alone)
                 dev_a = (a_hat - self._realised["air"]) / ar - 1.0
+                if self.cfg.coordinator.follow_net_of_select:
+                    # ... and net of what the air select's lift has moved so far (air_stage): the select
+                    # raised the air to what the fuel burns, the fuel's doing (follow_net_of_select)
+                    dev_a -= self._air_lift / ar
             # lead: this tick's fuel command acts over the next period while the air keeps moving, so the
             # fuel follows the air deviation extrapolated lead_s ahead from the prediction's last change
             dev_a_lead = dev_a
@@ -733,6 +739,7 @@ class TwoChannelController:
         elif co is not None:
             co.reset()
             self._dev_prev = None
+            self._air_lift = 0.0  # engaged again only once both flows are near their references
 
         # 5-7 the envelope's selects and the two commands, in the order of the cross-limiting principle:
         # "fuel leads on a decrease, air leads on an increase". Normally the fuel goes first (its select
@@ -809,6 +816,17 @@ class TwoChannelController:
                 coord_shift=ar * corr_a,
             )
             refs["air"] = a_ref
+            if self.coord_on:
+                # the select's lift above the coordinated reference, as the air realises it: the law closes
+                # a reference step along its sliding surface s = c e + de = 0, i.e. with time constant 1/c
+                # (10 s). The lift itself taken off at once oscillated (the air had not risen yet, the fuel
+                # followed it down, the lift went; measured on campaign draw d0069); 3 and 6 s did as well
+                # as 10 s on the four draws it mended. Only while coordinated, from 0 at each engagement
+                # (both flows are then within engage_band of their references): carried over from the
+                # start-up's selects it biased the followed air low and the fuel oscillated 1.08 % after
+                # the start (robustness combined_rich seed 4, measured; docs/control.md)
+                lift = max(0.0, a_ref - ar * (1.0 + corr_a))
+                self._air_lift += (1.0 - math.exp(-dt * self.cfg.air.rbf.c)) * (lift - self._air_lift)
             return u, [a for a in acted if a.startswith("env.air")]
 
         if air_leads:
@@ -860,6 +878,7 @@ class TwoChannelController:
             comps[f"coord.{k}"] = float(last.get(k, 0.0))
         comps["coord.on"] = 1.0 if self.coord_on else 0.0
         comps["coord.dev_a_lead"] = dev_a_lead
+        comps["coord.air_lift"] = self._air_lift
         comps["env.fuel_sp"] = refs["fuel"]
         comps["env.air_sp"] = refs["air"]
         comps["env.air_leads"] = 1.0 if air_leads else 0.0
