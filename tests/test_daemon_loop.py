@@ -13,6 +13,7 @@ import pytest
 
 from shsts_rt.control import build_controller
 from shsts_rt.daemon.config import SetpointsFile, load_daemon_config
+from shsts_rt.daemon.lastline import hold_air_v
 from shsts_rt.sim.rig import build_rig as _rig
 
 CONTROLLER = "nsmpc"  # the shipped default: every integration test runs the real NSMPC
@@ -90,13 +91,13 @@ async def test_nan_flowmeter_hold_then_safe_then_bumpless_recovery(tmp_path):
         assert bad, "NaN was never flagged"
         first_bad = recs.index(bad[0])
         # fuel held exactly; air: the command that holds the integrating valve's *position* (gap 1): 0 V, or
-        # the balance of the input bias the air observer has learnt, never below 0 V (lastline._hold_air)
+        # the balance of the input bias the air observer has learnt, never below 0 V (lastline.hold_air_v)
         holds = recs[first_bad : first_bad + hold_ticks]
         assert [r["state"] for r in holds] == ["hold"] * hold_ticks
         for r in holds:  # outputs held, heartbeat still moving
-            held = recs[first_bad - 1]["fuel_cmd_v"], max(0.0, -r["resid_air_bias_v"])
+            held = recs[first_bad - 1]["fuel_cmd_v"], hold_air_v(-r["resid_air_bias_v"])
             assert (r["fuel_cmd_v"], r["air_cmd_v"]) == held
-            assert abs(r["air_cmd_v"]) < 1e-3  # no input disturbance here: the balance is 0 V
+            assert r["air_cmd_v"] == 0.0  # no input disturbance here: the balance rounds to 0 V
             assert r["written"]
         safe = recs[first_bad + hold_ticks :]
         assert safe and all(r["state"] == "safe" for r in safe)

@@ -27,6 +27,7 @@ from conftest import REL_FUEL_068
 
 from shsts_rt.control import build_controller
 from shsts_rt.daemon.config import load_daemon_config
+from shsts_rt.daemon.lastline import hold_air_v
 
 RATIO_AIR = 0.78 / 60 * 14.7  # kg/s of air per L/min of fuel at AFR 14.7
 
@@ -129,7 +130,7 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
         assert all(ticks[i][2] == fp0 for i in run), "controller state changed while an input was BAD"
     held = [ticks[i][0] for i in run[: fb.hold_ticks]]
     # fuel: the last command exactly; air (an integrating valve): the command that holds the valve still,
-    # 0 V or the balance of the input bias the air observer has learnt, never below 0 V (lastline._hold_air;
+    # 0 V or the balance of the input bias the air observer has learnt, never below 0 V (lastline.hold_air_v;
     # test_hold_does_not_keep_the_integrating_air_valve_moving, test_hold_keeps_the_air_valve_still_...)
     # (or lower, where the hold's cross-limit acted: never above what the last GOOD air burns at afr_min)
     capped = [any("hold_fuel_rich" in h["limited"] for h in held[: i + 1]) for i in range(len(held))]
@@ -138,7 +139,7 @@ def _check_reaction_and_no_poisoning(rig, ticks, ch, last_good):
         or (capped[i] and r["fuel_cmd_v"] < last_good["fuel_cmd_v"])
         for i, r in enumerate(held)
     )
-    assert all(r["air_cmd_v"] == max(0.0, -r["resid_air_bias_v"]) for r in held), [
+    assert all(r["air_cmd_v"] == hold_air_v(-r["resid_air_bias_v"]) for r in held), [
         (r["air_cmd_v"], r["resid_air_bias_v"]) for r in held
     ]
     assert all(r["written"] for r in held)  # held, and the heartbeat still moves
@@ -328,7 +329,7 @@ async def test_hold_does_not_keep_the_integrating_air_valve_moving(rel_rig):
 async def test_hold_keeps_the_air_valve_still_under_a_learnt_input_disturbance(rel_rig, offset_v):
     """A servo-amplifier offset (Fig. 7's 0.1 V, either sign) the loop has balanced for two minutes, then a
     NaN fuel reading: the hold. At 0 V a -0.1 V offset closed the valve 2.5 % of the flow per tick and the
-    held fuel ran at AFR 13.75 < afr_min on the third held tick (measured before lastline._hold_air);
+    held fuel ran at AFR 13.75 < afr_min on the third held tick (measured before lastline.hold_air_v);
     the balance holds the air still. A +0.1 V offset at 0 V opens the valve: lean, and the hold stays at
     0 V (never below it)."""
     from shsts_rt.sim.plant import load_plant_config

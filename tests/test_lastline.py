@@ -100,6 +100,7 @@ def test_hold(cfg, previous, good_air, learnt, expected, tags):
         (0.1, 0.1),  # a -0.1 V servo offset balanced by +0.1 V: 0 V would close the valve onto held fuel
         (-0.1, 0.0),  # a +0.1 V offset: 0 V lets the valve open (lean); never below 0 V
         (0.0, 0.0),
+        (0.005, 0.0),  # below HOLD_BALANCE_MIN_V: the observer's own wander, 0 V as before
         (math.nan, 0.0),
         (25.0, 10.0),  # clamped to the register range
     ],

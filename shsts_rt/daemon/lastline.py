@@ -12,7 +12,7 @@ Requests (what the fallback decided the outputs are, :mod:`shsts_rt.daemon.fallb
 * :data:`HOLD` (``hold``, gap 1 of docs/reliability.md): air the command that holds the valve *position*
   (the servo-valve cylinder integrates its input, eq 11): 0 V, the PLC's own fallback, or where the air
   observer has learnt an input disturbance that would close the valve at 0 V, the command that balances
-  it (``air_balance_v``, never below 0 V: see :func:`_hold_air`); fuel the last
+  it (``air_balance_v``, never below 0 V: see :func:`hold_air_v`); fuel the last
   command, but never above what the last GOOD measured air burns at the envelope's afr_min, the held
   command's flow estimated with the highest static gain the envelope allows for
   (``control.fuel.model.gain`` x ``control.envelope.fuel_gain_factors[1]``), or the pump gain the
@@ -166,7 +166,7 @@ def _hold(
 ) -> tuple[tuple[float, float], list[str]]:
     limited: list[str] = []
     fuel, _ = previous
-    air = _hold_air(air_balance_v)
+    air = hold_air_v(air_balance_v)
     env = cfg.envelope
     if env is not None and last_good_air_kg_s is not None:
         # the fuel flow the held command gives at the highest gain the envelope allows for (not the fuel
@@ -184,14 +184,21 @@ def _hold(
     return (clamp(fuel, *cfg.fuel_range_v), clamp(air, *cfg.air_range_v)), limited
 
 
-def _hold_air(balance_v: float | None) -> float:
-    """The hold's air command: max(0 V, the balance). Decision, measured (tests/test_faults_sensor.py
+# a learnt balance below this holds at 0 V: over a 3-tick hold it drifts the air by < 0.5 % of the flow
+# (0.01 V x k' 0.148 kg/s per V s x 3 s), and it is within the observer's own wander on a quiet rig (a hold
+# with the balance 0.0019 V instead of 0 V re-routed lmpc's chaotic air_delay_2s seed 7, rich ticks 4 -> 7)
+HOLD_BALANCE_MIN_V: Final = 0.01
+
+
+def hold_air_v(balance_v: float | None) -> float:
+    """The hold's air command: the balance when it is at least HOLD_BALANCE_MIN_V, else 0 V. Decision,
+    measured (tests/test_faults_sensor.py
     ``test_hold_keeps_the_air_valve_still_under_a_learnt_input_disturbance``): at 0 V a servo-amplifier
     offset of -0.1 V, which the loop had balanced with +0.1 V, closed the valve by 2.5 % of the flow per
     tick, and the held fuel ran at AFR 13.75 (below afr_min 14.0) on the third held tick; with the balance
     the air stays within 0.1 %. Never below 0 V: a balance below 0 V holds a valve that 0 V lets *open*
     (lean, the safe side), and a balance learnt wrong (a sensor fault's first ticks) can then only open
     the valve, never close it onto held fuel."""
-    if balance_v is None or not math.isfinite(balance_v):
+    if balance_v is None or not math.isfinite(balance_v) or balance_v < HOLD_BALANCE_MIN_V:
         return 0.0
-    return max(0.0, float(balance_v))
+    return float(balance_v)
