@@ -99,3 +99,32 @@ async def test_fuel_residual_alarm_stays_while_the_offset_persists_and_relearns_
         first = states.index("normal")
         assert all(s == "normal" for s in states[first:]), states
         print(f"fuel offset removed: back to normal after {first} ticks")
+
+
+def test_a_steady_quantised_fuel_reading_on_a_cold_pump_is_not_taken_for_a_frozen_transmitter():
+    """A 0.75 x pump (inside the envelope's 0.7-1.5 x): after the ramps the residual sits at -0.30 L/min,
+    beyond its limit (the model's gain error over the move: soft evidence), and the quantised reading of
+    the steady flow repeats 5.218 L/min three times at still commands. The fast stuck check took that for
+    a frozen transmitter and held the loop (robustness campaign, draw seed 7, draw 177; measured). A
+    reading is frozen only against a model that moved meanwhile (quality.ResidualMonitor.model_moved)."""
+    import dataclasses
+
+    from hilcases import scenario
+
+    from shsts_rt.hil import runner
+
+    sc = scenario("robustness/nominal")
+    cold = {
+        "fuel.gain_scale": 0.755,
+        "fuel.a1_scale": 1.036,
+        "fuel.delay_s": 3.018,
+        "air.gain_scale": 0.717,
+        "air.delay_s": 1.372,
+        "sensors.fuel_sigma_lpm": 0.00415,
+        "sensors.air_sigma_kg_s": 0.00111,
+    }
+    res = runner.run_scenario(dataclasses.replace(sc, plant={**sc.plant, **cold}), "nsmpc", inprocess=True)
+    states = [r["state"] for r in res.runs[0].rows]
+    assert states.count("hold") == 0 and states.count("safe") == 0, [
+        (r["t_s"], r["alarms"]) for r in res.runs[0].rows if r["state"] != "normal"
+    ][:3]

@@ -332,6 +332,12 @@ class InputQuality:
                     # model's 3 s went to hold at every start from rest)
                     and q.identical_run() >= 3 + self._margin_ticks[ch]
                     and m.over >= 1 + self._margin_ticks[ch]
+                    # ... while the model of its commands moved: a steady flow read bit-identically
+                    # (quantised) is no evidence of a frozen transmitter, and on a rig whose gain differs
+                    # from the model's the residual sits beyond its limit after a move (model error, soft)
+                    # (measured: a 0.75 x pump, 5.218 L/min read three times at still commands, the residual
+                    # -0.30 L/min from the ramp before: a false hold; campaign draw seed 7, draw 177)
+                    and m.model_moved(q.identical_run()) > DRIFT_STEP_FRACTION * m.residual_max
                 ):
                     q.stuck_at = q.history[-1][0]
                     msg = (
@@ -498,6 +504,7 @@ class ResidualMonitor:
         self.growing = 0
         self.alarm_ticks = 0
         self.cmds: deque[float] = deque(maxlen=self.d + persist + 3)
+        self.ym_seen: deque[float] = deque(maxlen=self.d + persist + 3)
         self.was_still = False
         self.excursion = False  # the residual is beyond its limit since ...
         self.excursion_hard = False  # ... a start no model error of the moves explained
@@ -552,6 +559,7 @@ class ResidualMonitor:
         self.growing = 0
         self.alarm = None
         self.cmds.clear()
+        self.ym_seen.clear()
         self.was_still = False
         self.excursion = self.excursion_hard = False
         self.u_ref, self.travel = u, 0.0
@@ -569,6 +577,8 @@ class ResidualMonitor:
             self.b_u += de / self.gain
         for i in range(len(self.ym)):
             self.ym[i] += de
+        for i in range(len(self.ym_seen)):  # a learnt level is no move of the model
+            self.ym_seen[i] += de
 
     def update(self, y: float, u: float, adapt: bool, settle: bool = True) -> str | None:
         """One fresh sample y (with u the command applied over the period that produced it); the reason
@@ -582,6 +592,7 @@ class ResidualMonitor:
         # the model follows the applied command whatever the reading is
         self.x = self.Ad @ self.x + self.Bd * (u + self.b_u)
         self.ym.append(float(self.C @ self.x))
+        self.ym_seen.append(self.ym[0])  # the model output each reading is compared with (model_moved)
         self.cmds.append(u)
         self.travel += abs(u + self.b_u) * self.dt
         if not math.isfinite(y):  # the finite check reports it; no residual from this sample
@@ -691,6 +702,11 @@ class ResidualMonitor:
                 MODEL_UNCERTAINTY * self.travel + max(abs(x + self.b_u) for x in c[-2:]) * self.dt
             )
         return MODEL_UNCERTAINTY * self.gain * activity
+
+    def model_moved(self, n: int) -> float:
+        """How far the model output the readings were compared with moved over the last n samples."""
+        seen = list(self.ym_seen)[-max(1, n) :]
+        return max(seen) - min(seen) if seen else 0.0
 
     def commands_still(self) -> bool:
         """The applied commands did not move over the dead time, the lags and the persistence window."""
