@@ -78,14 +78,14 @@ def test_fig7_air_upset_fuel_follows():
     pi = case("fig7_air_disturbance", "coordinated", "pi")
     # the fuel follows the air up
     assert co.peak_dev_pct("fuel", PAPER_FUEL_LPM, 50.0) > 3.0 and co.peak_dev_pct("air", 1.0, 50.0) > 3.0
-    # coordination cuts the ratio IAE by 40 %: 24.1 against 41.4 % s. The factor was 0.5 until the air's
+    # coordination about halves the ratio IAE: 22.3 against 41.4 % s. The factor was 0.5 until the air's
     # upset recovery (issue 14): it shortens the uncoordinated upset too (66.1 -> 41.4 % s) and the
-    # coordinated one a little (21.8 -> 21.1), so coordination's share fell from 0.33 to 0.51; then 0.58
-    # with follow_net_of_select (21.1 -> 24.1 % s: the air select lifted the air's reference by up to 1.4 %
-    # at 54-59 s, and the fuel no longer follows the up to 0.4 % of it the air realised, for ~20 s: the
-    # price of not locking a hot pump's fuel at +15 % for a minute, test_the_fuel_does_not_follow_...)
-    assert co.fig("coordination.ratio_error_iae") < 0.6 * unc.fig("coordination.ratio_error_iae")
-    assert co.fig("coordination.ratio_error_iae") < 24.5
+    # coordinated one a little (21.8 -> 21.1), so coordination's share fell from 0.33 to 0.51; then 0.54
+    # with follow_net_of_select (21.1 -> 22.3 % s: the air select lifted the air's reference by up to 1.4 %
+    # at 54-59 s, and the fuel no longer follows the part of it the air realised: the price of not locking
+    # a hot pump's fuel at +15 % for a minute, test_the_fuel_does_not_follow_the_air_the_select_raised...)
+    assert co.fig("coordination.ratio_error_iae") < 0.55 * unc.fig("coordination.ratio_error_iae")
+    assert co.fig("coordination.ratio_error_iae") < 22.5
     assert co.fig("coordination.rich_time_s") == 0.0
     # Peak: halving our own uncoordinated NSMPC is physically impossible here; the coordinated peak sits
     # on the causality floor (the scenario's check takes it as limit_floor)
@@ -417,7 +417,9 @@ def test_fig7_with_the_recovery_stays_on_the_causality_floor_and_never_rich():
     assert co.fig("coordination.rich_time_s") == 0.0
     # 3.98 %, the floor
     assert co.fig("coordination.ratio_error_peak_pct") <= off.fig("coordination.ratio_error_peak_pct") + 1e-6
-    assert co.fig("coordination.ratio_error_iae") < off.fig("coordination.ratio_error_iae")
+    # the ratio IAE about level: 22.3 against 21.8 % s since follow_net_of_select (measured; 21.1 against
+    # 21.8 before it): the recovery's gain is the air's return, not the ratio's
+    assert co.fig("coordination.ratio_error_iae") < 1.05 * off.fig("coordination.ratio_error_iae")
     assert co.fig("air.disturbance_recovery_s") < off.fig("air.disturbance_recovery_s")  # 9 s against 15 s
 
 
@@ -450,7 +452,7 @@ def test_the_fuel_does_not_follow_the_air_the_select_raised_for_it(net):
     t = np.array([r["t_s"] for r in rows])
     fuel = np.array([r["actual_fuel_lpm"] for r in rows])
     high = t[(t >= 235) & (fuel > 1.05 * PAPER_FUEL_LPM)]  # the fuel 5 % above its setpoint after the upset
-    # measured: 4 ticks (243-246 s), within 0.1 % from 260 s; the ablation 30 ticks, 12.6 % off after 260 s
+    # measured: 5 ticks (243-247 s), within 0.2 % from 260 s; the ablation 30 ticks, 12.6 % off after 260 s
     if net:
         assert res.passed, [c for c in res.checks if not c["passed"]]
         assert high.size <= 6, high

@@ -826,6 +826,11 @@ class TwoChannelController:
                 # start-up's selects it biased the followed air low and the fuel oscillated 1.08 % after
                 # the start (robustness combined_rich seed 4, measured; docs/control.md)
                 lift = max(0.0, a_ref - ar * (1.0 + corr_a))
+                # the select holds the air up to its lifted reference at most: what the prediction stands
+                # above it (beyond the reading's 3-sigma noise) is the air's own excursion, not the lift's
+                # (Fig. 7: the air coming down from its upset above the lifted reference; ratio IAE 24.1 ->
+                # 22.3 % s with this, the campaign's draws as before, measured)
+                lift = max(0.0, lift - max(0.0, a_hat - a_ref - 3.0 * self._air_noise))
                 self._air_lift += (1.0 - math.exp(-dt * self.cfg.air.rbf.c)) * (lift - self._air_lift)
             return u, [a for a in acted if a.startswith("env.air")]
 
