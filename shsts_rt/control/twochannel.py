@@ -64,17 +64,15 @@ RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
 
 
-def bounds_at_rest(
-    env: EnvelopeConfig, sp: tuple[float, float, float] | None, fuel: FlowBounds, air: FlowBounds
-) -> bool:
+def bounds_at_rest(env: EnvelopeConfig, afr_sp: float, fuel: FlowBounds, air: FlowBounds) -> bool:
     """Both flows running and both bounds tight (their width within the mixture's head-room between
-    afr_min and the AFR setpoint ``sp[2]``): the record has shown the plant, so the air's bound one
+    afr_min and the AFR setpoint ``afr_sp``): the record has shown the plant, so the air's bound one
     period ahead may lead the fuel (``envelope.air_leads``, TwoChannelController.step).
     Not at a start from cold or mid-transient, where the bounds still hold the prior ranges or a move's
     spread. Decision, measured: with the air leading a start from 0 on robustness combined_rich (every
     plant parameter at its range's edge, 2 x noise) the fuel's bound was exceeded at tick 12 and smith_pi
     ran one tick at AFR 13.94; the air's bound *now*, rising, had hidden that."""
-    room = 1.0 - env.afr_min / max(sp[2] if sp else env.afr_min, env.afr_min)
+    room = 1.0 - env.afr_min / max(afr_sp, env.afr_min)
     return all(b.nominal >= MIN_FLOW and b.upper - b.lower <= room * b.nominal for b in (fuel, air))
 
 
@@ -279,7 +277,7 @@ class TwoChannelController:
             self._sp_last = key
             self._sp_age_s = 0.0
             self._engaged = False
-            self._lead_ok = bounds_at_rest(self.cfg.envelope, key, self._fuel_bounds, self._air_bounds)
+            self._lead_ok = bounds_at_rest(self.cfg.envelope, sp.afr, self._fuel_bounds, self._air_bounds)
         else:
             self._sp_age_s += dt
         if self._transient:

@@ -76,18 +76,15 @@ class ChannelQuality:
     last_good: float | None = None
     ticks_since_good: int = 0
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
-    history: deque[tuple[float, float]] = field(default_factory=deque)  # (value, command) pairs
-    # the input bias the command of each history entry includes (the air observer's b_u; 0: none)
-    bias_history: deque[float] = field(default_factory=deque)
+    # (value, command, the input bias the command includes: the air observer's b_u, 0 for none) triples
+    history: deque[tuple[float, float, float]] = field(default_factory=deque)
 
     def check(self, y: float, cmd_v: float | None, period_s: float, bias_v: float = 0.0) -> str | None:
         """Return None if GOOD, else the reason (one short phrase). ``bias_v``: the learnt input bias
         ``cmd_v`` already includes (integrating channel), whose recent movement is its uncertainty."""
-        self.history.append((y, math.nan if cmd_v is None else cmd_v))
-        self.bias_history.append(bias_v)
+        self.history.append((y, math.nan if cmd_v is None else cmd_v, bias_v))
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
-            self.bias_history.popleft()  # one entry per history entry
         reason = self._reason(y, period_s)
         if reason is None:
             self.last_good = y
@@ -117,8 +114,8 @@ class ChannelQuality:
         if len(self.history) >= self.stuck_ticks + self.dead_ticks:
             # the commands old enough that their effect must show in the latest stuck_ticks readings
             hist = list(self.history)
-            values = [v for v, _ in hist[self.dead_ticks :]]
-            cmds = [c for _, c in hist[: self.stuck_ticks]]
+            values = [h[0] for h in hist[self.dead_ticks :]]
+            cmds = [h[1] for h in hist[: self.stuck_ticks]]
             if all(v == values[0] for v in values) and all(math.isfinite(c) for c in cmds):
                 moved = sum(abs(b - a) for a, b in zip(cmds, cmds[1:], strict=False))
                 if moved >= self.stuck_min_cmd_change_v:
@@ -143,9 +140,7 @@ class ChannelQuality:
         time). A live valve moved by that much changes the reading; a frozen transmitter does not. Needs no
         varying command: a small constant closing command still moves the valve (gap 2)."""
         hist = list(self.history)
-        n = 1
-        while n < len(hist) and hist[-1 - n][0] == y:
-            n += 1
+        n = self.identical_run()
         if n < 3:
             # two identical readings of a live, noisy, quantised transmitter happen by chance (measured:
             # about one tick in 20 at the rig's noise and 0.1 g/s quantum); three in a row do not
@@ -157,7 +152,7 @@ class ChannelQuality:
         # identical; "stuck" went to hold, whose 0 V let the upset drift the air down, and the resume ran
         # a tick at AFR 13.88 (robustness fuel_delay_2s, smith_pi, seed 7; campaign d0037 likewise). A
         # frozen transmitter under a still bias is caught as before.
-        bias = list(self.bias_history)[: len(hist) - n + 1]
+        bias = [h[2] for h in hist[: len(hist) - n + 1]]
         unc = max(bias) - min(bias) if bias else 0.0
         travel = 0.0
         for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
@@ -490,7 +485,9 @@ class ResidualMonitor:
         self.warmup_ticks = self.d + 3
         self.started = False
         self.x = np.zeros(len(self.Bd))
-        self.ym: deque[float] = deque(maxlen=self.d + 1)
+        # the model output, newest last: ym[-1 - d] is the one this tick's reading is compared with, and the
+        # older entries are the compared ones of the last d + persist + 3 ticks (model_moved)
+        self.ym: deque[float] = deque(maxlen=2 * self.d + persist + 3)
         self.b_u = 0.0
         self.e = 0.0
         self.age = 0
@@ -504,7 +501,6 @@ class ResidualMonitor:
         self.growing = 0
         self.alarm_ticks = 0
         self.cmds: deque[float] = deque(maxlen=self.d + persist + 3)
-        self.ym_seen: deque[float] = deque(maxlen=self.d + persist + 3)
         self.was_still = False
         self.excursion = False  # the residual is beyond its limit since ...
         self.excursion_hard = False  # ... a start no model error of the moves explained
@@ -559,7 +555,6 @@ class ResidualMonitor:
         self.growing = 0
         self.alarm = None
         self.cmds.clear()
-        self.ym_seen.clear()
         self.was_still = False
         self.excursion = self.excursion_hard = False
         self.u_ref, self.travel = u, 0.0
@@ -577,8 +572,6 @@ class ResidualMonitor:
             self.b_u += de / self.gain
         for i in range(len(self.ym)):
             self.ym[i] += de
-        for i in range(len(self.ym_seen)):  # a learnt level is no move of the model
-            self.ym_seen[i] += de
 
     def update(self, y: float, u: float, adapt: bool, settle: bool = True) -> str | None:
         """One fresh sample y (with u the command applied over the period that produced it); the reason
@@ -592,13 +585,12 @@ class ResidualMonitor:
         # the model follows the applied command whatever the reading is
         self.x = self.Ad @ self.x + self.Bd * (u + self.b_u)
         self.ym.append(float(self.C @ self.x))
-        self.ym_seen.append(self.ym[0])  # the model output each reading is compared with (model_moved)
         self.cmds.append(u)
         self.travel += abs(u + self.b_u) * self.dt
         if not math.isfinite(y):  # the finite check reports it; no residual from this sample
             self.prev_ok = False
             return None
-        e = y - self.ym[0]
+        e = y - self.ym[-1 - self.d]
         self.age += 1
         if self.age <= self.warmup_ticks:  # the response to commands from before the start is unknown
             if adapt:  # pulled only onto otherwise GOOD samples (a spike must not set the level)
@@ -705,7 +697,7 @@ class ResidualMonitor:
 
     def model_moved(self, n: int) -> float:
         """How far the model output the readings were compared with moved over the last n samples."""
-        seen = list(self.ym_seen)[-max(1, n) :]
+        seen = list(self.ym)[: len(self.ym) - self.d][-max(1, n) :]
         return max(seen) - min(seen) if seen else 0.0
 
     def commands_still(self) -> bool:
