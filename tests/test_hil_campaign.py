@@ -503,3 +503,24 @@ def test_the_default_campaign_spec_is_valid_and_covers_the_issue_ranges():
         "sensors.air_sigma_kg_s",
     }
     assert c.spec.min_pass_rate == {"nsmpc": 0.97}
+
+
+def test_seed_per_draw_gives_every_draw_its_own_noise_and_every_controller_the_same(tiny, tmp_path):
+    tiny.write_text(SPEC + "seed_per_draw: true\n")
+    c = campaign.load_campaign(tiny)
+    seeds = {(t["draw"], t["controller"]): t["seed"] for t in campaign.campaign_tasks(c)}
+    assert seeds == {(0, "nsmpc"): 300000, (0, "pi"): 300000, (1, "nsmpc"): 300001, (1, "pi"): 300001}
+    out = tmp_path / "camp"
+    campaign.run_campaign(c, out, plots_on=False)
+    runs = json.loads((out / "campaign.json").read_text())["runs"]
+    assert {r["seed"] for r in runs} == {300000, 300001}
+    assert "per draw: noise seed s × 100000 + draw" in (out / "campaign.md").read_text()
+    # the seed reaches the run's scenario (its noise seed)
+    assert [campaign.scenario_for(t).seed for t in campaign.campaign_tasks(c)[::2]] == [300000, 300001]
+
+
+def test_seed_per_draw_refuses_more_draws_than_the_stride(tiny, tmp_path, capsys):
+    tiny.write_text(SPEC.replace("draws: 2", "draws: 100001") + "seed_per_draw: true\n")
+    with pytest.raises(Exception) as e:
+        campaign.load_campaign(tiny)
+    assert "draws" in str(e.value) and "seed_per_draw" in str(e.value)

@@ -16,6 +16,8 @@ Spec (YAML, validated with :mod:`shsts_rt.configutil`: every problem listed with
     draw_seed: 2026                   # the draws' random stream: draw i is the same in a 50- or 200-draw
                                       # campaign (numpy Generator seeded [draw_seed, i, crc32(key)])
     seeds: [1]                        # plant noise seeds (the scenario's `seed` is replaced)
+    seed_per_draw: false              # true: draw i runs seed s as noise seed s * 100000 + i (its own
+                                      # noise), not the one realisation every draw shares
     ranges:                           # uniform draws, low <= high
       fuel.gain_scale: {low: 0.7, high: 1.5}          # a plant parameter (dotted, config/plant.yaml)
       noise_scale: {low: 1.0, high: 2.0,              # a factor on plant parameters (their value in the
@@ -82,6 +84,9 @@ class ParamRange:
         return [("high", f"must be >= low ({self.low:g})")] if self.high < self.low else []
 
 
+SEED_STRIDE = 100_000  # seed_per_draw: draw i of seed s runs noise seed s * SEED_STRIDE + i
+
+
 @dataclass(frozen=True)
 class CampaignSpec:
     scenarios: tuple[str, ...]
@@ -89,6 +94,11 @@ class CampaignSpec:
     draws: int = field(default=200, metadata=rng(ge=1, le=1_000_000))
     seeds: tuple[int, ...] = (1,)
     draw_seed: int = field(default=0, metadata=rng(ge=0))
+    # Decision, measured (docs/control.md "The noise seed is common to every draw"): with one seed every
+    # plant sees the same normalised noise sequence, so the noise at the rich upset's critical ticks is one
+    # sample for the whole campaign (robustness.yaml, PI rich-tick failures: 8 of 200 with seed 1, 27 with
+    # seed 2); per draw, each plant gets its own
+    seed_per_draw: bool = False
     ranges: dict[str, ParamRange] = field(default_factory=dict)
     min_pass_rate: dict[str, float] = field(default_factory=dict)
     name: str = ""
@@ -103,6 +113,8 @@ class CampaignSpec:
             for i, v in enumerate(values):
                 if values.index(v) != i:
                     out.append((f"{key}[{i}]", f"duplicate entry {v!r}"))
+        if self.seed_per_draw and self.draws > SEED_STRIDE:
+            out.append(("draws", f"must be <= {SEED_STRIDE} with seed_per_draw (one noise seed per draw)"))
         for c, rate in self.min_pass_rate.items():
             if c not in self.controllers:
                 out.append((f"min_pass_rate.{c}", "is not one of the campaign's controllers"))
@@ -289,6 +301,11 @@ def make_task(
     }
 
 
+def noise_seed(spec: CampaignSpec, seed: int, draw: int) -> int:
+    """The run's noise seed: the spec's seed, or with ``seed_per_draw`` one of its own per draw."""
+    return seed * SEED_STRIDE + draw if spec.seed_per_draw else seed
+
+
 def campaign_tasks(c: Campaign) -> list[dict[str, Any]]:
     spec = c.spec
     tasks = []
@@ -298,7 +315,8 @@ def campaign_tasks(c: Campaign) -> list[dict[str, Any]]:
             ov = plant_overrides(spec, sc, params)
             for ctl in spec.controllers:
                 for seed in spec.seeds:
-                    tasks.append(make_task(sc, ctl, seed, draw=i, params=params, overrides=ov))
+                    s = noise_seed(spec, seed, i)
+                    tasks.append(make_task(sc, ctl, s, draw=i, params=params, overrides=ov))
     return tasks
 
 
@@ -637,7 +655,9 @@ def campaign_markdown(doc: Mapping[str, Any], png: Path | None) -> str:
         f"{spec['draws']} plant draws (draw seed {spec['draw_seed']}) × scenarios "
         f"{', '.join('`' + s + '`' for s in spec['scenarios'])} "
         f"× controllers {', '.join(spec['controllers'])} "
-        f"× seeds {', '.join(str(s) for s in spec['seeds'])}: {tm['runs_total']} runs, in-process lockstep. "
+        f"× seeds {', '.join(str(s) for s in spec['seeds'])}"
+        f"{f' (per draw: noise seed s × {SEED_STRIDE} + draw)' if spec.get('seed_per_draw') else ''}"
+        f": {tm['runs_total']} runs, in-process lockstep. "
         "Every figure below is computed from the runs' records (`campaign.json`, `runs/*.json`).",
         "",
         "Ranges (uniform):",
