@@ -252,7 +252,7 @@ class CoordinatorConfig:
     deadband: float = field(default=0.0, metadata=rng(ge=0, le=0.5))  # relative deviation not followed
     # ... and at least this many of the followed reading's estimated relative noise sigmas (coupling._db;
     # 6, was 4: the robustness campaign's fuel-sigma check failed in 17 of 200 draws at 4, measured)
-    deadband_sigmas: float = field(default=6.0, metadata=rng(ge=0, le=20))
+    deadband_sigmas: float = field(default=9.0, metadata=rng(ge=0, le=20))
     follow_filter: float = field(default=0.0, metadata=rng(ge=0, lt=1))  # EWMA factor on the followed air dev
     hold_after_change_s: float = field(
         default=20.0, metadata=rng(ge=0, le=3600)

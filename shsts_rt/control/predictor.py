@@ -39,6 +39,15 @@ from scipy.linalg import expm, solve_toeplitz
 from .config import ModelConfig
 
 
+def noise_gate(prev: float, x: float, noise: float, sigmas: float, gain: float) -> float:
+    """Amplitude-selective smoothing: a move of x from the last output beyond ``sigmas`` x ``noise`` (an
+    upset's onset) is taken at once, a smaller one (the noise) is smoothed with ``gain`` per tick. With no
+    noise estimate (``noise`` <= 0) every move is taken at once."""
+    if noise <= 0.0 or abs(x - prev) > sigmas * noise:
+        return x
+    return prev + gain * (x - prev)
+
+
 # ------------------------------------------------------------------------------------ Levinson-Durbin
 def autocorrelation(y: np.ndarray, maxlag: int, demean: bool = False) -> np.ndarray:
     """Biased autocorrelation r(0..maxlag) = (1/N) sum y(t) y(t+lag) (the Yule-Walker estimator)."""
@@ -363,6 +372,7 @@ class FlowBounds:
     REL_MARGIN = 0.005  # relative widening of both bounds: lag and noise-level errors of the model
     BIAS_FILTER = 0.6  # EWMA factor of the integrating channel's unexplained rate (as the predictor's trend)
     BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
+    BIAS_STEP = 4.0  # the guard's rate: a change beyond this many sigmas of a reading increment at once
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
@@ -394,6 +404,7 @@ class FlowBounds:
         )
         self.d_nom = int(round(d))
         self.margin = noise_k * model.noise_sigma
+        self.noise_sigma = 0.0  # the reading's present noise sigma (the rig loop's estimate; 0: none)
         # residual energy a true hypothesis collects from the reading's noise alone (increments: 2 sigma^2)
         self.noise_energy = 2.0 * max(model.noise_sigma, 1e-6) ** 2 / (1.0 - self.LAMBDA)
         self.noise_floor = 9.0 * self.noise_energy  # 3 sigma
@@ -404,6 +415,8 @@ class FlowBounds:
         self._bias_lo = self._bias_hi = 0.0
         n = self.d_hi - self.d_lo + 1
         self._bias_rates = np.zeros(n)
+        self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
+        self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
         self._sx12 = np.zeros(max(0, n - 1))
         self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
         self._n_info = 0.0
@@ -439,8 +452,10 @@ class FlowBounds:
                 self.g_ranges = [(min(lo, hi), max(lo, hi))] * len(self.g_ranges)
                 self.g_lo, self.g_hi = min(lo, hi), max(lo, hi)
         self._bias_rates = np.zeros(len(self._bias_rates))
+        self._bias_fast = np.zeros(len(self._bias_rates))
+        self._bias_guard = 0.0
         self.upper = y + self.margin
-        self.lower = y - self.margin
+        self.lower = self.guard_lower = y - self.margin
         self.nominal = y
 
     def update(self, y: float, u_prev: float) -> tuple[float, float]:
@@ -451,7 +466,7 @@ class FlowBounds:
         self._m.append(float(self.C @ self.x))
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
         self._fit(y, m)
-        hi = lo = None
+        hi = lo = lo_g = None
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             if d not in self.kept:
                 continue
@@ -464,14 +479,16 @@ class FlowBounds:
             # (the rate is what the hypothesis' gain range cannot explain, so a gain error is not
             # counted twice)
             b = self._bias_rates[i] * d
+            b_fast = min(b, self._bias_fast[i] * d)
             up += b
-            dn += b
             hi = up if hi is None else max(hi, up)
-            lo = dn if lo is None else min(lo, dn)
-        assert hi is not None and lo is not None  # the best hypothesis is always kept
+            lo = dn + b if lo is None else min(lo, dn + b)
+            lo_g = dn + b_fast if lo_g is None else min(lo_g, dn + b_fast)
+        assert hi is not None and lo is not None and lo_g is not None  # the best hypothesis is kept
         margin = self.margin + self.REL_MARGIN * abs(y)
         self.upper = y + hi + margin
         self.lower = y + lo - margin
+        self.guard_lower = y + lo_g - margin
         # the point estimate: the record's gain and dead time where it has shown them, else the model's
         g = self.gain_estimate() or self.gain
         d = self.kept[0] if self.excited and len(self.kept) == 1 else self.d_nom
@@ -488,6 +505,8 @@ class FlowBounds:
             # rate if that dead time is the true one (under a wrong one it is the timing error, which is
             # why each hypothesis keeps its own: the bounds take the extremes over them), smoothed
             sigma = max(self.margin / 2.0, 1e-9)
+            # a reading increment's noise sigma, from the rig loop's estimate (0 without one)
+            inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma) if self.noise_sigma > 0 else 0.0
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -501,9 +520,20 @@ class FlowBounds:
                     lo_i, hi_i = sorted((g_a * dm, g_b * dm))
                     target, a = dy - min(max(dy, lo_i), hi_i), self.BIAS_HOLD
                 self._bias_rates[i] = a * self._bias_rates[i] + (1.0 - a) * target
+                # the fuel guard's rate: the same, except that an upset's onset (a change beyond BIAS_STEP
+                # sigmas of the increment's noise while the model is still) is taken at once (the air
+                # floor keeps the rate above: taken at once there it drove the air 15-20 % over after the
+                # rich upset, measured). Without a noise estimate it is the rate above.
+                if inc_sigma <= 0.0:
+                    self._bias_fast[i] = self._bias_rates[i]
+                elif a == self.BIAS_FILTER:
+                    self._bias_fast[i] = noise_gate(self._bias_fast[i], target, inc_sigma, self.BIAS_STEP, 1 - a)
+                else:
+                    self._bias_fast[i] = a * self._bias_fast[i] + (1.0 - a) * target
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
+            self._bias_guard = min(self._bias_lo, float(min(self._bias_fast[i] for i in kept)))
         lam = self.LAMBDA
         dms = []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
@@ -638,9 +668,14 @@ class FlowBounds:
         """The point estimate (``nominal``) one period ahead under the command u."""
         return self.nominal + (self.gain_estimate() or self.gain) * self._next_delta(u)
 
-    def next_lower(self, u: float) -> float:
+    def next_lower(self, u: float, guard: bool = False) -> float:
+        """The lower bound one period ahead under u; ``guard``: with the fuel guard's rate (an upset's
+        onset taken at once), never above the other."""
         delta = self._next_delta(u)
-        return self.lower + (self.g_lo * delta if delta > 0 else self.g_hi * delta) + self._bias_lo
+        move = self.g_lo * delta if delta > 0 else self.g_hi * delta
+        if guard:
+            return self.guard_lower + move + self._bias_guard
+        return self.lower + move + self._bias_lo
 
     def max_command(self, limit: float) -> float:
         """Highest command whose flow one period ahead stays <= ``limit`` for every kept hypothesis (a

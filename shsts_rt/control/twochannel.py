@@ -185,7 +185,7 @@ class TwoChannelController:
         self._fuel_bounds.reset(meas.fuel_lpm, fuel_cmd_v)
         self._air_bounds.reset(meas.air_kg_s, air_cmd_v)
         self._fuel_hi = self._fuel_bounds.upper
-        self._air_lo = self._air_bounds.lower
+        self._air_lo = self._air_bounds.guard_lower
         self.initialised = True
 
     def track(self, fuel_cmd_v: float, air_cmd_v: float) -> None:
@@ -691,7 +691,9 @@ class TwoChannelController:
         # 2 predict (with the command applied over the last period)
         f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
         self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
-        self._air_lo = self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])[0]
+        self._air_bounds.noise_sigma = self._air_noise
+        self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])
+        self._air_lo = self._air_bounds.guard_lower  # the fuel guard's: an upset's onset at once
         self._adapt_delays()
         self._track_noise()
         # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
@@ -841,7 +843,7 @@ class TwoChannelController:
             # the select keeps the nominal plant at R_min (the air's point estimate one period ahead), the
             # guard every plant of the ranges at afr_min (the air's lower bound one period ahead)
             a_nom = self._air_bounds.next_nominal(u_a)
-            u_f, acted_f = fuel_stage(max(air_sel, a_nom), self._air_bounds.next_lower(u_a))
+            u_f, acted_f = fuel_stage(max(air_sel, a_nom), self._air_bounds.next_lower(u_a, guard=True))
         else:
             u_f, acted_f = fuel_stage(air_sel, None)
             # the air follows the fuel deviation expected over the next period, after this fuel command
@@ -859,7 +861,7 @@ class TwoChannelController:
         # second pass of the rich-command guard, now that the air command is known: the fuel over the next
         # period must stay within what the air *expected* over that period burns at afr_min
         if env.rich_cmd_guard and "fuel" not in manual:
-            a_next = self._air_bounds.next_lower(u_a)
+            a_next = self._air_bounds.next_lower(u_a, guard=True)
             cap2 = self._fuel_bounds.max_command(fuel_limit_lpm(env, a_next))
             lo_f = self.cfg.fuel.u_min_v  # as in the first pass: the slew limit never slows this cut
             if u_f > max(lo_f, cap2):
