@@ -81,3 +81,45 @@ def test_air_lower_bound_holds_while_the_air_is_closed_down(gain_scale, delay):
     for k in range(1, len(commands)):
         lo, _ = b.update(reading[k], commands[k - 1])
         assert lo <= actual[k] + 1e-9, (k, lo, actual[k])
+
+
+def _air_upset(noise_sigma: float, estimate: float, seed: int = 3):
+    """An air channel at rest (0.9 kg/s, command 0 V) whose valve takes a -0.1 V input disturbance at
+    tick 30, the command held (the model still), the reading 2 ticks late and noisy; the bounds with the
+    rig loop's noise estimate ``estimate``. Returns (actual, guard_lower, lower) per tick."""
+    model = AirModelConfig(noise_sigma=noise_sigma)
+    rng = np.random.default_rng(seed)
+    inputs = [0.0] * 30 + [-0.1] * 12
+    actual, reading = _plant(model, 1.0, 2, inputs)
+    actual = [a + 0.9 for a in actual]
+    reading = [r + 0.9 + rng.normal(0.0, noise_sigma) for r in reading]
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    b.reset(reading[0], 0.0)
+    b.noise_sigma = estimate
+    out = []
+    for k in range(1, len(inputs)):
+        b.update(reading[k], 0.0)  # the command never moved: the disturbance is the valve's
+        out.append((actual[k], b.guard_lower, b.lower))
+    return out
+
+
+def test_the_fuel_guards_air_bound_takes_an_upsets_onset_at_once():
+    """The reading first shows the upset at tick 33 (the flow then is already fixed by earlier commands);
+    the air floor's rate follows it at the trend's filter (0.6), the fuel guard's takes it at once, so
+    from the next tick, the first a fuel command can act on, the guard's bound holds the actual air and
+    the other does not (measured here: it is above the actual air at ticks 34, 35 and 37; on the
+    robustness rich upset that lag let one tick run at AFR 13.998)."""
+    out = _air_upset(0.0008, 0.0008)
+    onset = [k for k, (a, g, lo) in enumerate(out) if g < lo - 1e-6]
+    assert onset and out[onset[0]][0] < 0.9 - 0.05, onset  # they part when the reading shows the fall
+    for _a, g, lo in out:
+        assert g <= lo + 1e-12  # never above the other (only ever tightens the fuel)
+    after = out[onset[0] + 1 :]
+    assert all(g <= a for a, g, lo in after), after
+    assert any(lo > a for a, g, lo in after)  # the slow rate's bound misses the fall
+
+
+def test_without_a_noise_estimate_the_guards_air_bound_is_the_other():
+    """lmpc and a start without a noise estimate: no onset gate, the two bounds are one."""
+    for _a, g, lo in _air_upset(0.0008, 0.0):
+        assert g == pytest.approx(lo, abs=1e-12)

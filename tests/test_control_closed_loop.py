@@ -84,8 +84,10 @@ def test_fig7_air_upset_fuel_follows():
     # with follow_net_of_select (21.1 -> 22.3 % s: the air select lifted the air's reference by up to 1.4 %
     # at 54-59 s, and the fuel no longer follows the part of it the air realised: the price of not locking
     # a hot pump's fuel at +15 % for a minute, test_the_fuel_does_not_follow_the_air_the_select_raised...)
-    assert co.fig("coordination.ratio_error_iae") < 0.55 * unc.fig("coordination.ratio_error_iae")
-    assert co.fig("coordination.ratio_error_iae") < 22.5
+    # 0.56 (23.0 % s) since the coordinator's dead band is 9 sigma of the estimated reading noise (6 before):
+    # the noise-free reading's estimate is not 0 (the model's kinks), so the band widened a little here too
+    assert co.fig("coordination.ratio_error_iae") < 0.57 * unc.fig("coordination.ratio_error_iae")
+    assert co.fig("coordination.ratio_error_iae") < 23.5
     assert co.fig("coordination.rich_time_s") == 0.0
     # Peak: halving our own uncoordinated NSMPC is physically impossible here; the coordinated peak sits
     # on the causality floor (the scenario's check takes it as limit_floor)
@@ -437,25 +439,26 @@ HOT_LATE = {
 }
 
 
-@pytest.mark.parametrize("net", [True, False])
-def test_the_fuel_does_not_follow_the_air_the_select_raised_for_it(net):
+def test_the_fuel_does_not_follow_the_air_the_select_raised_for_it():
     import dataclasses
 
     from hilcases import scenario
 
     from shsts_rt.hil import runner
 
-    sc = scenario("robustness/nominal", {"coordinator.follow_net_of_select": net})
+    # The ablation (follow_net_of_select off) locked this plant's fuel for 30 ticks until the fuel guard
+    # took the upset's onset at once (session 2026-12-22, third): since then it does not lock here either
+    # (0 ticks > 5 %, also at the old 6-sigma dead band), so the plant no longer tells the rule apart and
+    # the test keeps the product's side (docs/control.md)
+    sc = scenario("robustness/nominal")
     sc = dataclasses.replace(sc, plant={**sc.plant, **HOT_LATE})
     res = runner.run_scenario(sc, "nsmpc", inprocess=True)
     rows = res.runs[0].rows
     t = np.array([r["t_s"] for r in rows])
     fuel = np.array([r["actual_fuel_lpm"] for r in rows])
     high = t[(t >= 235) & (fuel > 1.05 * PAPER_FUEL_LPM)]  # the fuel 5 % above its setpoint after the upset
-    # measured: 5 ticks (243-247 s), within 0.2 % from 260 s; the ablation 30 ticks, 12.6 % off after 260 s
-    if net:
-        assert res.passed, [c for c in res.checks if not c["passed"]]
-        assert high.size <= 6, high
-        assert np.all(np.abs(fuel[t >= 260] / PAPER_FUEL_LPM - 1.0) < 0.02)
-    else:  # the ablation: the loop fuel -> select -> air -> fuel holds the fuel up
-        assert high.size >= 15, high
+    # measured: 4 ticks (244-247 s), within 0.43 % from 260 s (5 ticks and 0.2 % before the guard's onset
+    # rate); the ablation had 30 ticks, 12.6 % off after 260 s
+    assert res.passed, [c for c in res.checks if not c["passed"]]
+    assert high.size <= 6, high
+    assert np.all(np.abs(fuel[t >= 260] / PAPER_FUEL_LPM - 1.0) < 0.02)

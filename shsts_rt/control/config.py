@@ -252,7 +252,14 @@ class CoordinatorConfig:
     deadband: float = field(default=0.0, metadata=rng(ge=0, le=0.5))  # relative deviation not followed
     # ... and at least this many of the followed reading's estimated relative noise sigmas (coupling._db;
     # 6, was 4: the robustness campaign's fuel-sigma check failed in 17 of 200 draws at 4, measured)
+    # 9 since 2026-12-22 (third session): the followed deviation is the *predicted* air, whose noise is
+    # 1.4-1.8 x the reading's (the predictor's trend extrapolation), so 9 reading sigmas are ~6 of it;
+    # at 6 the fuel followed single-tick dips of the noisy prediction (independent-noise campaign: 13 of
+    # 200 draws failed the fuel-sigma check, 0 at 9)
     deadband_sigmas: float = field(default=9.0, metadata=rng(ge=0, le=20))
+    # ... and the air's following of the fuel's expected deviation: that one is not extrapolated (Fig. 8's
+    # air does not follow its fuel upset at all at 9)
+    fuel_deadband_sigmas: float = field(default=6.0, metadata=rng(ge=0, le=20))
     follow_filter: float = field(default=0.0, metadata=rng(ge=0, lt=1))  # EWMA factor on the followed air dev
     hold_after_change_s: float = field(
         default=20.0, metadata=rng(ge=0, le=3600)

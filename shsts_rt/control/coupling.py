@@ -106,7 +106,7 @@ class FuzzyPiCoordinator:
         self._noise = max(0.0, rel_sigma)
         self._fuel_noise = max(0.0, fuel_rel_sigma)
 
-    def _db(self, x: float, noise: float | None = None) -> float:
+    def _db(self, x: float, noise: float | None = None, sigmas: float | None = None) -> float:
         """Soft dead band on the followed air deviation: within +-max(deadband, deadband_sigmas x the air
         reading's estimated relative noise) the fuel does not follow. Decision, measured: a fixed band
         either let the air reading's noise into the fuel (actual fuel sigma 0.0074 L/min against the PI
@@ -114,7 +114,7 @@ class FuzzyPiCoordinator:
         (Fig. 7 missed its causality floor at band 0.004); a band from the noise the reading shows does
         neither."""
         n = getattr(self, "_noise", 0.0) if noise is None else noise
-        d = max(self.cfg.deadband, self.cfg.deadband_sigmas * n)
+        d = max(self.cfg.deadband, (self.cfg.deadband_sigmas if sigmas is None else sigmas) * n)
         return 0.0 if abs(x) <= d else x - math.copysign(d, x)
 
     def fuel_correction(self, dev_a: float, own_f: float) -> float:
@@ -151,7 +151,7 @@ class FuzzyPiCoordinator:
         c = self.cfg
         # the fuel's expected deviation beyond its own reading's noise band (the air followed the fuel
         # reading's noise otherwise: half the robustness draws' excess fuel sigma came back that way)
-        dev_f_next = self._db(dev_f_next, getattr(self, "_fuel_noise", 0.0))
+        dev_f_next = self._db(dev_f_next, getattr(self, "_fuel_noise", 0.0), self.cfg.fuel_deadband_sigmas)
         corr = max(
             -c.max_corr, min(c.max_corr, kp_a * (dev_f_next - c.self_weight * own_a) - ki_a * self.integral)
         )

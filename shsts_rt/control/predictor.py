@@ -527,7 +527,8 @@ class FlowBounds:
                 if inc_sigma <= 0.0:
                     self._bias_fast[i] = self._bias_rates[i]
                 elif a == self.BIAS_FILTER:
-                    self._bias_fast[i] = noise_gate(self._bias_fast[i], target, inc_sigma, self.BIAS_STEP, 1 - a)
+                    fast = self._bias_fast[i]
+                    self._bias_fast[i] = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
                 else:
                     self._bias_fast[i] = a * self._bias_fast[i] + (1.0 - a) * target
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
