@@ -38,6 +38,7 @@ import math
 
 from .config import CoordinatorConfig
 from .fuzzy import mamdani
+from .predictor import noise_gate
 
 INTEGRAL_LEAK_S = 30.0  # s: the synchronisation error's integral forgets with this time constant
 NOISE_STEP = 3.0  # sigmas: a change of the followed air deviation beyond this is an upset, followed at once
@@ -125,11 +126,9 @@ class FuzzyPiCoordinator:
         # noise-free reading (Figs 7, 8) nothing changes
         noise = getattr(self, "_noise", 0.0)
         prev = self._dev_a_s
-        if prev is None or noise <= 0 or abs(dev_a - prev) > NOISE_STEP * noise:
-            self._dev_a_s = dev_a
-        else:
-            self._dev_a_s = prev + SMALL_STEP_GAIN * (dev_a - prev)
-        dev_a = self._dev_a_s
+        if prev is not None:
+            dev_a = noise_gate(prev, dev_a, noise, NOISE_STEP, SMALL_STEP_GAIN)
+        self._dev_a_s = dev_a
         if self.cfg.follow_filter > 0:  # EWMA against the air reading's noise (the fuel would follow it)
             a = self.cfg.follow_filter
             self._dev_a_f = dev_a if self._dev_a_f is None else a * self._dev_a_f + (1 - a) * dev_a
