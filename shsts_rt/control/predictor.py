@@ -510,7 +510,8 @@ class FlowBounds:
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
-                if (g_b - g_a) * abs(dm) <= 3.0 * sigma:
+                still = (g_b - g_a) * abs(dm) <= 3.0 * sigma
+                if still:
                     # the model barely moved: the reading's increment is the disturbance's, whatever the
                     # gain (identifiable), learnt at the predictor's trend rate
                     target, a = dy - 0.5 * (g_a + g_b) * dm, self.BIAS_FILTER
@@ -524,13 +525,14 @@ class FlowBounds:
                 # sigmas of the increment's noise while the model is still) is taken at once (the air
                 # floor keeps the rate above: taken at once there it drove the air 15-20 % over after the
                 # rich upset, measured). Without a noise estimate it is the rate above.
+                fast = self._bias_fast[i]
                 if inc_sigma <= 0.0:
-                    self._bias_fast[i] = self._bias_rates[i]
-                elif a == self.BIAS_FILTER:
-                    fast = self._bias_fast[i]
-                    self._bias_fast[i] = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
+                    fast = self._bias_rates[i]
+                elif still:
+                    fast = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
                 else:
-                    self._bias_fast[i] = a * self._bias_fast[i] + (1.0 - a) * target
+                    fast = a * fast + (1.0 - a) * target
+                self._bias_fast[i] = fast
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
