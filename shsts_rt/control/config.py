@@ -186,6 +186,10 @@ class ChannelConfig:
     # static inverse at the highest gain the envelope's bounds admit, and the law's reference takes out
     # the part of it still in flight (TwoChannelController._command); False: the law alone answers a step
     setpoint_ff: bool = True
+    # with setpoint_ff: the demand step's first period carries a lead pulse that brings the delay-free
+    # model to the step's steady state in one period (the lag's one-period deadbeat), taken back on the
+    # next tick; inside the slew, range and rich-command guard limits (TwoChannelController._command)
+    setpoint_lead: bool = True
     # integrating channel (the air), NSMPC: when an upset has carried the predicted flow above its reference
     # in steady state, the law's reference restarts from the prediction and returns along the channel's
     # own reference trajectory (ref_tau_s) with its velocity feed-forward, as predictive control's

@@ -60,6 +60,7 @@ GAIN_DEADBAND = 0.03  # relative: ... and a new gain estimate
 # the overshoot (share of a fed-forward demand step) the law may spend on the bounds' hottest pump by
 # closing the gain margin before the reading shows the step: issue 14's Fig. 3 tolerance (<= 1 %)
 FF_OVERSHOOT_BUDGET = 0.01
+FF_LEAD_MAX = 0.25  # the lead pulse's cap, per unit of the step (_ff_lead)
 RMIN_RELAX_PER_S = 0.02  # AFR units per second: 14.7 -> 14.0 in 35 s
 RATIO_TOLERANCE = 0.10  # |sp_air / (sp_fuel_kg * AFR) - 1| below which the coordinated mode is on
 
@@ -122,7 +123,7 @@ class TwoChannelController:
         self._shift_prev = {"fuel": 0.0, "air": 0.0}
         self._base_prev: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's base_ref
         self._last_ref: dict[str, float | None] = {"fuel": None, "air": None}  # last tick's reference
-        self._u_before = {"fuel": 0.0, "air": 0.0}  # the command before this tick
+        self._u_before = {"fuel": 0.0, "air": 0.0}  # the command's level before this tick (no lead pulse)
         self._rec = 0.0  # the air law's recovery offset above its reference, kg/s (_recovery)
         self._sp_last: tuple[float, float, float] | None = None
         self._sp_age_s = 0.0
@@ -389,6 +390,7 @@ class TwoChannelController:
         # show them (_ff_law_ref): {"held": flow, "age": ticks, "release": ticks, "y0", "ymd0"} or None
         self._ff_hold: dict[str, dict[str, float] | None] = {"fuel": None, "air": None}
         self._ff_moved = {"fuel": 0.0, "air": 0.0}  # set by _ff_release every tick before it is read
+        self._ff_pulse = {"fuel": 0.0, "air": 0.0}  # the lead pulse in the last period's command, V
 
     def _ff_law_ref(
         self,
@@ -409,7 +411,9 @@ class TwoChannelController:
         z = self._ff_z[ch]
         if z is None:
             z = np.zeros(len(pred.Bd))
-        z = pred.Ad @ z  # one period of the channel model since the last tick
+        # one period of the channel model since the last tick; the last command's lead pulse (above the
+        # level the moves hold) took its Bd share of the way: w = G u - x, w' = Ad w - Bd pulse
+        z = pred.Ad @ z - pred.Bd * self._ff_pulse[ch]
         before = float(pred.C @ z)
         if step + release + follow != 0.0:
             # follow: the envelope feed-forward's move this tick while the fuel follows the leading air
@@ -436,7 +440,7 @@ class TwoChannelController:
         self._ff_moved[ch] = 0.0  # how far a new gain moved this tick's prediction (the law got the old)
         if hold is not None:
             hold["age"] += 1
-            u = self.u_prev[ch]  # the command over the last period
+            u = self.u_prev[ch] - self._ff_pulse[ch]  # the command's level over the last period
             if hold["age"] == 1:
                 hold["u1"] = u  # the command the step left (the law's part of the margin included)
             hold["u_dev"] = max(hold.get("u_dev", 0.0), abs(u - hold["u1"]))
@@ -496,6 +500,18 @@ class TwoChannelController:
         return self._ff_moved[ch] + (0.0 if hold is None else hold["held"])
 
     @staticmethod
+    def _ff_lead(pred: ModelPredictor) -> float:
+        """The lead pulse per volt of a step: one period of (1 + lead) u brings the delay-free channel
+        model from rest to the steady state of u (C G = (1 + lead) C Bd; exact for a first-order lag, the
+        fuel pump's 0.36 s pole with the 9 ms one beside it). Capped at FF_LEAD_MAX: on a pump faster than
+        the model the pulse overshoots the moves' level by up to the lead for one period."""
+        y1 = float(pred.C @ pred.Bd)
+        y_ss = float(pred.C @ TwoChannelController._ff_gain(pred))
+        if y1 <= 0.0 or y_ss <= y1:
+            return 0.0
+        return min(y_ss / y1 - 1.0, FF_LEAD_MAX)
+
+    @staticmethod
     def _ff_gain(pred: ModelPredictor) -> np.ndarray:
         """(I - Ad)^-1 Bd: the steady state one volt of the channel model settles to."""
         n = len(pred.Bd)
@@ -540,7 +556,8 @@ class TwoChannelController:
         ccfg: ChannelConfig = getattr(self.cfg, ch)
         env = self.cfg.envelope
         u_prev = self.u_prev[ch]
-        self._u_before[ch] = u_prev
+        u_level_prev = u_prev - self._ff_pulse[ch]  # the law's level: the last lead pulse taken back
+        self._u_before[ch] = u_level_prev
         lo = max(ccfg.u_min_v, u_prev - ccfg.rate_v_per_s * dt)
         hi = min(ccfg.u_max_v, u_prev + ccfg.rate_v_per_s * dt)
         cap_hi = hi
@@ -587,12 +604,14 @@ class TwoChannelController:
             self._ff_z[ch] = None
             self._ff_inflight[ch] = 0.0
             self._ff_hold[ch] = None
+            self._ff_pulse[ch] = 0.0
             obj.control(ref, dt, lo, cap_hi, adapt=False, ref_rate=rate_ref)
             limited.append(f"{ch}.manual")
         else:
             ff = 0.0
             law_ref = ref
             law_rate = rate_ref
+            pulse = 0.0
             if self.feedforward and ccfg.model.kind == "lag":
                 ff = (ref - base_ref) / self._gain_est[ch]  # static inverse of the coordinator/envelope shift
                 step = 0.0
@@ -624,15 +643,20 @@ class TwoChannelController:
                     # bias), so re-basing here loses nothing later. With a fuel reference trajectory
                     # (ref_tau_s > 0) base_ref moves every tick of a transient and the envelope's
                     # feed-forward then rests until it settles (the rich-command guard still acts).
-                    obj.track(u_prev - ff + step + release)
+                    obj.track(u_level_prev - ff + step + release)
                 elif step != 0.0 or release != 0.0:
                     # the start or a released margin: the law's output now + the step
-                    obj.track(u_prev - self.ff[ch] + step + release)
+                    obj.track(u_level_prev - self.ff[ch] + step + release)
                 if sp_ff:
                     follow = ff - self.ff[ch] if self._air_leads and not rebased else 0.0
                     law_ref, law_rate = self._ff_law_ref(
                         ch, obj, ref, step, release, dt, meas.fuel_lpm, follow
                     )
+                    if ccfg.setpoint_lead and step != 0.0 and ref == base_ref and not self._air_leads:
+                        # the plain demand step (no select, correction or leading air): the lag's
+                        # one-period deadbeat on top, taken back on the next tick (_ff_lead)
+                        assert isinstance(obj.predictor, ModelPredictor)
+                        pulse = self._ff_lead(obj.predictor) * step
             elif self.feedforward:
                 # integrating: the velocity the reference trajectory asks for, plus the one-period velocity
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
@@ -660,7 +684,11 @@ class TwoChannelController:
                     else f"{ch}.range"
                 )
             u = clamp(u, lo, cap_hi)
-            self._ff_settle(ch, obj, u - u_prev)
+            self._ff_settle(ch, obj, u - u_level_prev)
+            u_level = u
+            if pulse != 0.0:  # within the same limits: the guard's cap holds for the pulse too
+                u = clamp(u + pulse, lo, cap_hi)
+            self._ff_pulse[ch] = u - u_level
             self.ff[ch] = ff
             # the coordination part of the feed-forward drives the shift model (see _realised)
             ff_coord = ff - (
@@ -671,7 +699,7 @@ class TwoChannelController:
             Ad, Bd, C = self._shift_model[ch]
             self._shift_x[ch] = Ad @ self._shift_x[ch] + Bd * ff_coord
             self._realised[ch] = float(C @ self._shift_x[ch]) * self._shift_gain[ch]
-        obj.track(u - self.ff[ch])
+        obj.track(u - self._ff_pulse[ch] - self.ff[ch])
         self.u_prev[ch] = u
         self.last_out[ch] = u
         self._base_prev[ch] = base_ref
@@ -865,10 +893,13 @@ class TwoChannelController:
             cap2 = self._fuel_bounds.max_command(fuel_limit_lpm(env, a_next))
             lo_f = self.cfg.fuel.u_min_v  # as in the first pass: the slew limit never slows this cut
             if u_f > max(lo_f, cap2):
+                # the cut takes the lead pulse first, then the level the law tracks
+                level = min(u_f - self._ff_pulse["fuel"], max(lo_f, cap2))
                 u_f = max(lo_f, cap2)
+                self._ff_pulse["fuel"] = u_f - level
                 limited.append("env.fuel_cmd")
-                fuel.track(u_f - self.ff["fuel"])
-                self._ff_settle("fuel", fuel, u_f - self._u_before["fuel"])
+                fuel.track(level - self.ff["fuel"])
+                self._ff_settle("fuel", fuel, level - self._u_before["fuel"])
                 self.u_prev["fuel"] = self.last_out["fuel"] = u_f
         limited[:0] = acted_all
         self._env_acted = bool(acted_all)
