@@ -111,6 +111,40 @@ def test_integrating_predictor_with_trend_has_no_offset_under_input_disturbance(
     assert abs(preds0[-1] - ys[-1]) > 0.01  # the plain Smith predictor keeps an offset on an integrator
 
 
+def test_the_air_trend_within_its_noise_is_shrunk_and_a_disturbance_ramp_passes_whole():
+    model = AirModelConfig()
+    n = 80
+    sigma = 0.0008  # the air reading's default noise, kg/s
+    # a steady input disturbance, compensated: the residual ramps k' x 0.1 per tick for good; the ramp is
+    # 11 x the shrinkage's band (4 sigma_t), so it passes but for (1/11)^4 (a soft dead band would leave
+    # its whole band, 2.3 g/s, in the prediction for good)
+    dist = np.where(np.arange(n) >= 10, 0.1, 0.0)
+    u = np.where(np.arange(n) >= 20, -0.1, 0.0)
+    ys, meas = _delayed_plant(model, 1.0, 1, u, dist=dist)
+    p = ModelPredictor(model, 1.0, trend_gain=1.0, trend_filter=0.6, trend_noise_sigmas=4.0)
+    p.noise_sigma = sigma
+    p.reset(meas[0], 0.0)
+    preds = np.array([p.update(meas[k], u[k - 1] if k else 0.0) for k in range(n)])
+    assert abs(preds[-1] - ys[-1]) < 1e-5
+    # white reading noise on a still flow: the trend's part of the prediction shrinks (the raw trend's
+    # share is what made the prediction 1.4-1.8 x as noisy as the reading)
+    rng = np.random.default_rng(5)
+    noisy = 1.0 + sigma * rng.standard_normal(400)
+
+    def spread(k_sigmas: float) -> float:
+        q = ModelPredictor(model, 1.0, trend_gain=1.0, trend_filter=0.6, trend_noise_sigmas=k_sigmas)
+        q.noise_sigma = sigma
+        q.reset(1.0, 0.0)
+        return float(np.std([q.update(y, 0.0) for y in noisy][20:]))
+
+    assert spread(4.0) < 0.8 * spread(0.0)
+    assert spread(4.0) < 1.1 * sigma  # about the reading's own noise
+    # without a noise estimate (lmpc, a noise-free reading before any residual): the trend as it is
+    q = ModelPredictor(model, 1.0, trend_gain=1.0, trend_filter=0.6, trend_noise_sigmas=4.0)
+    q._trend = 1e-4
+    assert q._trend_eff() == 1e-4
+
+
 def test_fit_on_a_step_response_without_demeaning_gives_the_papers_pattern():
     """The paper's {a_i} sum to -1 (unit DC gain): what Yule-Walker on a raw step response gives."""
     k = np.arange(80.0)

@@ -99,6 +99,9 @@ class PredictorConfig:
     trend_gain: float = field(default=0.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.5, metadata=rng(ge=0, lt=1))
     resid_tau_s: float = field(default=0.0, metadata=rng(ge=0, le=600))
+    # the trend is shrunk towards 0 where it is within this many sigmas of the noise it picks up from the
+    # reading (ModelPredictor._trend_eff); 0: off
+    trend_noise_sigmas: float = field(default=0.0, metadata=rng(ge=0, le=20))
 
     def check(self) -> list[tuple[str, str]]:
         if not 1 <= len(self.ar_coeffs) <= 32:
@@ -119,6 +122,10 @@ class FuelPredictorConfig(PredictorConfig):
 class AirPredictorConfig(PredictorConfig):
     trend_gain: float = field(default=1.0, metadata=rng(ge=0, le=2))
     trend_filter: float = field(default=0.6, metadata=rng(ge=0, lt=1))
+    # 4 sigma: the project's line between noise and a move (the guard's onset rate, the coordinator's
+    # NOISE_STEP). Measured (Fig. 11, seeds 1-30, pass count; Fig. 7 ratio IAE % s): off 20, 23.04; 3 26,
+    # 23.04; 4 26, 23.04 (docs/control.md "The air trend within its noise")
+    trend_noise_sigmas: float = field(default=4.0, metadata=rng(ge=0, le=20))
     # a short robustness filter (0.35 s): with the dead-time estimate (nsmpc._adapt_delays) doing the
     # main work against a 2 s air reading, longer filters only slowed the rejection of an air upset
     # (Fig. 7 in-process: ratio-error integral 0.33 / 0.41 / 0.55 of uncoordinated at 0.25 / 0.35 / 0.5 s)

@@ -59,6 +59,7 @@ class PredictedChannel:
             p.trend_gain,
             p.trend_filter,
             p.resid_tau_s,
+            p.trend_noise_sigmas,
         )
         self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0

@@ -193,8 +193,10 @@ class ModelPredictor:
         trend_gain: float = 0.0,
         trend_filter: float = 0.5,
         resid_tau_s: float = 0.0,
+        trend_noise_sigmas: float = 0.0,
     ):
         self.model = model
+        self.trend_noise_sigmas = trend_noise_sigmas
         # robustness filter on the model error (filtered Smith predictor, Normey-Rico & Camacho): the
         # residual y - y_m(k-d) reaches the prediction through a first-order low-pass of this time
         # constant, so a dead-time or gain error of the model (and the flowmeter noise) is corrected
@@ -209,6 +211,7 @@ class ModelPredictor:
         self.x = np.zeros(len(self.Bd))
         self.d_max = self.d + MAX_DELAY_ADAPT
         self.d_frac = 0.0  # the dead time's part beyond d ticks (set_delay)
+        self.noise_sigma = 0.0  # the reading's noise sigma (the rig loop's estimate, TwoChannelController)
         self._ym: deque[float] = deque(maxlen=self.d_max + 1)
         self._resid = 0.0
         self._trend = 0.0
@@ -260,7 +263,27 @@ class ModelPredictor:
         # ((1 - alpha) / alpha samples on a ramp): a steady input disturbance on the integrating channel
         # then leaves no offset in the prediction (measured: 0.15 % left with the lag uncompensated)
         lag = (1.0 - self.resid_alpha) / self.resid_alpha
-        return ym_now + self._resid_f + self.trend_gain * self._trend * (self.d + self.d_frac + lag)
+        return ym_now + self._resid_f + self.trend_gain * self._trend_eff() * (self.d + self.d_frac + lag)
+
+    def _trend_eff(self) -> float:
+        """The trend the prediction extrapolates, shrunk towards 0 where it is within the noise its own
+        EWMA of white reading noise has (sigma_t = sigma sqrt(2 (1 - a) / (1 + a)) per tick):
+        t^5 / (t^4 + b^4), b = k sigma_t, k = ``trend_noise_sigmas``. The noise the trend picks up in steady
+        state does not reach the law (the prediction was 1.4-1.8 x as noisy as the reading, the
+        extrapolation's share). A ramp beyond the band passes but for (b / t)^4 of itself: 0.1 V on the air
+        valve at the default noise ramps the residual 11 b per tick, 0.007 % lost. Decisions, measured
+        (docs/control.md "The air trend within its noise"): not a soft dead band (t - b beyond b), which
+        would leave its whole band in the prediction of a steady disturbance for good (2.3 g/s); not
+        t^3 / (t^2 + b^2), whose slope exceeds 1 (up to 1.125) over 1-5 b, where a hot valve's upset ramp
+        sits, and which sustained an air-fuel limit cycle on three campaign draws. 0 or no noise estimate:
+        the trend as it is."""
+        t = self._trend
+        if self.trend_noise_sigmas <= 0.0 or self.noise_sigma <= 0.0:
+            return t
+        a = self.trend_filter
+        band = self.trend_noise_sigmas * self.noise_sigma * math.sqrt(2.0 * (1.0 - a) / (1.0 + a))
+        t4 = t**4
+        return t * t4 / (t4 + band**4) if t != 0.0 else 0.0
 
     def _ym_delayed(self) -> float:
         """y_m(k - d), d possibly between two ticks (the reading interpolates linearly between them)."""
@@ -301,7 +324,7 @@ class ModelPredictor:
         return (
             float(self.C @ (self.Ad @ self.x + self.Bd * u_in))
             - float(self.C @ self.x)
-            + self.trend_gain * self._trend
+            + self.trend_gain * self._trend_eff()
         )
 
     def components(self) -> dict[str, float]:
@@ -317,9 +340,10 @@ def make_predictor(
     trend_gain: float,
     trend_filter: float,
     resid_tau_s: float = 0.0,
+    trend_noise_sigmas: float = 0.0,
 ) -> ArPredictor | ModelPredictor | NoPredictor:
     if kind == "model":
-        return ModelPredictor(model, dt, trend_gain, trend_filter, resid_tau_s)
+        return ModelPredictor(model, dt, trend_gain, trend_filter, resid_tau_s, trend_noise_sigmas)
     if kind == "levinson":
         return ArPredictor(ar_coeffs, horizon)
     if kind == "none":
@@ -409,7 +433,7 @@ class FlowBounds:
         self.noise_energy = 2.0 * max(model.noise_sigma, 1e-6) ** 2 / (1.0 - self.LAMBDA)
         self.noise_floor = 9.0 * self.noise_energy  # 3 sigma
         self.x = np.zeros(len(self.Bd))
-        self._m: deque[float] = deque(maxlen=self.d_hi + 2)
+        self._m: deque[float] = deque(maxlen=self.d_hi + 3)
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -420,6 +444,7 @@ class FlowBounds:
         self._sx12 = np.zeros(max(0, n - 1))
         self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
         self._n_info = 0.0
+        self._since_info = math.inf  # ticks since the last informative one (a move the fits can tell by)
         self._g_static: float | None = None
         self._sxx = np.zeros(n)
         self._sxy = np.zeros(n)
@@ -438,7 +463,7 @@ class FlowBounds:
         self._u_ss = u if self.kind == "integrating" else 0.0
         self.x = np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u)
         self._m.clear()
-        self._m.extend([float(self.C @ self.x)] * (self.d_hi + 2))
+        self._m.extend([float(self.C @ self.x)] * (self.d_hi + 3))
         self._y_prev = y
         self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
         if self.kind == "lag" and self._g_static is None and u >= self.MIN_LEVEL:
@@ -584,6 +609,14 @@ class FlowBounds:
         dm_nom = m[-1 - self.d_nom] - m[-2 - self.d_nom]
         informative = self.gain**2 * dm_nom * dm_nom > 25.0 * max(self.margin / 2.0, 1e-6) ** 2
         self._n_info = lam * self._n_info + (1.0 if informative else 0.0)
+        # a move the dead-time fits can tell by: on the integrating channel a change of the model's
+        # increment (a command held off the rest command ramps the model by a constant, which the reading
+        # cannot tell from a steady input disturbance's ramp: after an upset the law holds exactly that)
+        move = dm_nom
+        if self.kind == "integrating":
+            move = dm_nom - (m[-2 - self.d_nom] - m[-3 - self.d_nom])
+        moved = self.gain**2 * move * move > 25.0 * max(self.margin / 2.0, 1e-6) ** 2
+        self._since_info = 0.0 if moved else self._since_info + 1.0
         excited = self.excited or (
             self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
             and self._n_info >= self.MIN_INFORMATIVE
@@ -609,15 +642,24 @@ class FlowBounds:
             else:
                 ranges.append(self.g_ranges[i])
         self.kept, self.g_ranges = kept, ranges
+        was_excited = self.excited
         self.excited = excited
-        self.best_delay = self.d_lo + int(np.argmin(resid))
-        # the dead time the record shows, in ticks (fractional between two ticks), or None
+        # the dead time the record shows, in ticks (fractional between two ticks), or None. It moves only
+        # while the last informative move is still showing under some hypothesis (d_hi - d_lo + 2 ticks):
+        # long after it, the decayed sums hold the noise and a steady input disturbance's constant
+        # increments, and the best fit wandered (measured: an air dead time of 1.03 s estimated at 1.98 s
+        # 70 s after the last move, the prediction jumped 1.5 % and the coordinator's fuel blipped 0.6 %)
+        stale = was_excited and excited and self._since_info > self.d_hi - self.d_lo + 2
         if not excited:
+            self.best_delay = self.d_lo + int(np.argmin(resid))
             self.delay_estimate = None
+        elif stale:
+            pass  # the last informative move's estimate stands
         elif frac is not None:
             self.delay_estimate = self.d_lo + frac[0] + frac[2]
             self.best_delay = self.d_lo + frac[0] + (1 if frac[2] >= 0.5 else 0)
         else:
+            self.best_delay = self.d_lo + int(np.argmin(resid))
             self.delay_estimate = float(self.best_delay) if len(kept) == 1 else None
         used = [ranges[d - self.d_lo] for d in kept]
         self.g_lo = min(r[0] for r in used)

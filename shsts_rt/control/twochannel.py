@@ -727,6 +727,8 @@ class TwoChannelController:
         # the envelope's selects: the smaller of the air reading and its lower bound (a falling air is
         # seen before the late reading shows it; only ever tightens the fuel select)
         air_sel = min(meas.air_kg_s, self._air_bounds.nominal)
+        if isinstance(air.predictor, ModelPredictor):
+            air.predictor.noise_sigma = self._air_noise
         a_hat = air.predict(meas.air_kg_s, self.u_prev["air"])
 
         # 3 demands and reference trajectories
