@@ -694,8 +694,9 @@ class FlowBounds:
         coordination move of the fuel (measured: Fig. 7's ratio error 41 % against its 4 % floor)."""
         if self.kind != "lag":
             return None
-        level = m[-1]  # still over the whole history kept (the longest dead time + 2 ticks)
-        if level >= self.MIN_LEVEL and max(m) - min(m) <= 0.01 * level + 1e-3:
+        level = m[-1]  # still over the longest dead time + 2 ticks (the history keeps one tick more)
+        still = m[-(self.d_hi + 2) :]
+        if level >= self.MIN_LEVEL and max(still) - min(still) <= 0.01 * level + 1e-3:
             g = y / level
             if 0.5 * self.prior_lo <= g <= 2.0 * self.prior_hi:
                 self._g_static = g if self._g_static is None else self._g_static + 0.3 * (g - self._g_static)
