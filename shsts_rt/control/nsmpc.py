@@ -46,7 +46,15 @@ class PredictedChannel:
     """What every channel law shares (NSMPC here, the PI baselines in baselines.py): the dead-time
     predictor, the reference trajectory, the prediction y_hat and the last command u."""
 
-    def __init__(self, name: str, cfg: ChannelConfig, dt: float, predictor: str, ref_tau_s: float) -> None:
+    def __init__(
+        self,
+        name: str,
+        cfg: ChannelConfig,
+        dt: float,
+        predictor: str,
+        ref_tau_s: float,
+        trend_noise_sigmas: float = 0.0,
+    ) -> None:
         self.name = name
         self.cfg = cfg
         p = cfg.predictor
@@ -59,7 +67,7 @@ class PredictedChannel:
             p.trend_gain,
             p.trend_filter,
             p.resid_tau_s,
-            p.trend_noise_sigmas,
+            trend_noise_sigmas,
         )
         self.traj = ReferenceTrajectory(ref_tau_s)
         self.y_hat = 0.0
@@ -83,7 +91,12 @@ class NsmpcChannel(PredictedChannel):
     """Predictor + RBF sliding-mode law for one channel (eqs 14-28)."""
 
     def __init__(self, name: str, cfg: ChannelConfig, dt: float, predictor: str | None = None) -> None:
-        super().__init__(name, cfg, dt, predictor or cfg.predictor.kind, cfg.ref_tau_s)
+        # the trend's shrinkage within its noise is the NSMPC channel's (ModelPredictor._trend_eff); the PI
+        # baselines keep the predictor they were measured with: on smith_pi's faster air loop it turned a
+        # campaign draw into a 115 % air overshoot (robustness-seed7 d0160, measured)
+        super().__init__(
+            name, cfg, dt, predictor or cfg.predictor.kind, cfg.ref_tau_s, cfg.predictor.trend_noise_sigmas
+        )
         self.law = RbfSlidingMode(cfg.rbf)
         self.y_hat_prev: float | None = None
         self.gain_ratio = 1.0  # the record's plant gain / the model's (TwoChannelController._adapt_delays)

@@ -553,7 +553,11 @@ class FlowBounds:
                 fast = self._bias_fast[i]
                 if inc_sigma <= 0.0:
                     fast = self._bias_rates[i]
-                elif still:
+                elif still and 0.5 * (g_a + g_b) * abs(dm) <= 3.0 * sigma:
+                    # ... and only while the model's own move is within the reading's noise: with a narrow
+                    # fitted range `still` holds under a moving command too, and a loop's own swing (the
+                    # gain or timing error of a large dm) was taken at once as an onset and cut the fuel
+                    # every few ticks (smith_pi, robustness d0190: a limit cycle, air overshoot 23 %)
                     fast = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
                 else:
                     fast = a * fast + (1.0 - a) * target
