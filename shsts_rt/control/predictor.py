@@ -611,7 +611,8 @@ class FlowBounds:
         # several informative ticks (one big move fits anything); once trusted, the fits stay trusted
         # (the plant does not change while the commands are still, and the sums decay together)
         dm_nom = m[-1 - self.d_nom] - m[-2 - self.d_nom]
-        informative = self.gain**2 * dm_nom * dm_nom > 25.0 * max(self.margin / 2.0, 1e-6) ** 2
+        tells = 25.0 * max(self.margin / 2.0, 1e-6) ** 2  # a model move 5 sigma beyond the noise, squared
+        informative = self.gain**2 * dm_nom * dm_nom > tells
         self._n_info = lam * self._n_info + (1.0 if informative else 0.0)
         # a move the dead-time fits can tell by: on the integrating channel a change of the model's
         # increment (a command held off the rest command ramps the model by a constant, which the reading
@@ -619,8 +620,7 @@ class FlowBounds:
         move = dm_nom
         if self.kind == "integrating":
             move = dm_nom - (m[-2 - self.d_nom] - m[-3 - self.d_nom])
-        moved = self.gain**2 * move * move > 25.0 * max(self.margin / 2.0, 1e-6) ** 2
-        self._since_info = 0.0 if moved else self._since_info + 1.0
+        self._since_info = 0.0 if self.gain**2 * move * move > tells else self._since_info + 1.0
         excited = self.excited or (
             self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
             and self._n_info >= self.MIN_INFORMATIVE
@@ -654,17 +654,15 @@ class FlowBounds:
         # increments, and the best fit wandered (measured: an air dead time of 1.03 s estimated at 1.98 s
         # 70 s after the last move, the prediction jumped 1.5 % and the coordinator's fuel blipped 0.6 %)
         stale = was_excited and excited and self._since_info > self.d_hi - self.d_lo + 2
-        if not excited:
+        if not stale:  # (stale: the last informative move's estimate stands)
             self.best_delay = self.d_lo + int(np.argmin(resid))
-            self.delay_estimate = None
-        elif stale:
-            pass  # the last informative move's estimate stands
-        elif frac is not None:
-            self.delay_estimate = self.d_lo + frac[0] + frac[2]
-            self.best_delay = self.d_lo + frac[0] + (1 if frac[2] >= 0.5 else 0)
-        else:
-            self.best_delay = self.d_lo + int(np.argmin(resid))
-            self.delay_estimate = float(self.best_delay) if len(kept) == 1 else None
+            if not excited:
+                self.delay_estimate = None
+            elif frac is not None:
+                self.delay_estimate = self.d_lo + frac[0] + frac[2]
+                self.best_delay = self.d_lo + frac[0] + (1 if frac[2] >= 0.5 else 0)
+            else:
+                self.delay_estimate = float(self.best_delay) if len(kept) == 1 else None
         used = [ranges[d - self.d_lo] for d in kept]
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
