@@ -144,8 +144,12 @@ def test_envelope_caps_a_rich_fuel_demand_and_flags_it(cfg):
     assert np.all(r["components"]["env.fuel_sp"] <= r["air_meas"] / 14.0 * 60 / 0.78 + 1e-12)
     assert any("env.fuel_rich" in lim for lim in r["limited"])
     assert M.rich_time_s(r["fuel_act"], r["air_act"], 14.0 * 0.999) == 0.0
-    # settles just under the cap: the guard's bounds keep the noise and model margins (FlowBounds)
-    assert cap * 0.97 <= r["fuel_act"][-1] <= cap
+    # settles just under the cap: the guard's bounds keep the noise and model margins (FlowBounds) ...
+    assert cap * 0.96 <= r["fuel_act"][-1] <= cap
+    # ... and stays there: before the bounds took a pair's dead time between two ticks as one hypothesis
+    # (FlowBounds._pair), its refuted shorter member cut the unidentified fuel 4.86 <-> 5.37 L/min
+    last = r["fuel_act"][-20:]
+    assert float(np.ptp(last)) <= 0.005 * cap
 
 
 def test_air_leads_on_increase():

@@ -249,25 +249,37 @@ def test_an_unscheduled_link_fault_fails_the_run(tmp_path, monkeypatch):
 
 
 def test_alarm_events_come_out_in_the_same_order_whatever_the_hash_seed(tmp_path):
-    """Two alarms raised in one tick (air_bad and fallback_hold on air_delay_2s with lmpc at tick 263) are
-    logged in the tick's stage order, not a set's hash order: a set of strings iterates differently per
-    process (PYTHONHASHSEED), and two bench runs of the same code listed the events in different orders."""
+    """Two alarms raised in one tick (air_bad and fallback_hold: a -0.6 V air upset at rest is beyond any
+    model error, the reading BAD at tick 24) are logged in the tick's stage order, not a set's hash order:
+    a set of strings iterates differently per process (PYTHONHASHSEED), and two bench runs of the same
+    code listed the events in different orders. (The case was lmpc's hold on air_delay_2s at tick 263
+    until the air's noise check stopped reading an upset's ramp as noise.)"""
     import os
     import subprocess
     import sys
 
+    sc = tmp_path / "upset.yaml"
+    sc.write_text(
+        """
+duration_s: 40
+initial: {fuel_lpm: 5.230769, air_kg_s: 1.0}
+setpoints: [{t_s: 0, fuel_lpm: 5.230769, air_kg_s: 1.0, afr: 14.7}]
+disturbances: [{channel: air, t_s: 20, offset_v: -0.6}]
+checks: [{metric: fuel.iae, max: 1000}]
+"""
+    )
     events = []
     for seed in ("1", "2", "3"):
         out = tmp_path / f"h{seed}"
         subprocess.run(
-            [sys.executable, "-m", "shsts_rt", "hil", "run", "hil/scenarios/robustness/air_delay_2s.yaml",
-             "--controller", "lmpc", "--inprocess", "--no-plots", "--out", str(out)],
+            [sys.executable, "-m", "shsts_rt", "hil", "run", str(sc), "--controller", "nsmpc", "--inprocess",
+             "--no-plots", "--out", str(out)],
             cwd=Path(__file__).resolve().parents[1], env={**os.environ, "PYTHONHASHSEED": seed},
             capture_output=True, text=True, check=False,
         )  # fmt: skip
         doc = json.loads((out / "metrics.json").read_text())
         evs = [(e.get("tick"), e.get("event"), e.get("alarm")) for e in doc["runs"]["main"]["events"]]
         events.append(evs)
-    same_tick = [e for e in events[0] if e[1] == "alarm raised" and e[0] == 263]
+    same_tick = [e for e in events[0] if e[1] == "alarm raised" and e[0] == 24]
     assert len(same_tick) >= 2  # the case this test is about: more than one alarm raised in one tick
     assert events[0] == events[1] == events[2]

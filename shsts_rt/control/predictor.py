@@ -398,6 +398,7 @@ class FlowBounds:
     BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     BIAS_STEP = 4.0  # the guard's rate: a change beyond this many sigmas of a reading increment at once
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
+    PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
 
@@ -451,6 +452,10 @@ class FlowBounds:
         self._syy = np.zeros(n)
         self.upper = self.lower = self.nominal = 0.0
         self.kept: list[int] = list(range(self.d_lo, self.d_hi + 1))
+        # the pair fit the record prefers, (index of its shorter dead time, fraction f), or None, and the
+        # pair's members kept only as its members (each alone is refuted by the record)
+        self._pair: tuple[int, float] | None = None
+        self._pair_only: frozenset[int] = frozenset()
         self.excited = False
         self.best_delay = self.d_nom
         self.g_ranges: list[tuple[float, float]] = [(self.prior_lo, self.prior_hi)] * n
@@ -492,19 +497,36 @@ class FlowBounds:
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
         self._fit(y, m)
         hi = lo = lo_g = None
+        # per hypothesis still consistent with the record: its gain range, the model's move the reading
+        # has not shown yet, and the input disturbance's share over that time (the guard's fast one last)
+        hyps: list[tuple[float, float, float, float, float]] = []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
-            if d not in self.kept:
+            if d not in self.kept or i in self._pair_only:
                 continue
-            g_lo, g_hi = self.g_ranges[i]
-            delta = m[-1] - m[-1 - d]
+            b = self._bias_rates[i] * d
+            hyps.append((*self.g_ranges[i], m[-1] - m[-1 - d], b, min(b, self._bias_fast[i] * d)))
+        if self._pair is not None:
+            # a dead time between two ticks, d + f: the reading interpolates, y = (1 - f) F(k - d) +
+            # f F(k - d - 1), so the flow now is y + g ((1 - f) (m(k) - m(k - d)) + f (m(k) - m(k - d - 1))),
+            # taken at f +- PAIR_FRAC_MARGIN (linear in f: the extremes are at the ends). Decision,
+            # measured: with the pair's refuted shorter member as a hypothesis of its own, a 2.92 s fuel
+            # dead time gave an upper bound at the old flow (5.14 L/min against 3.84) the tick the reading
+            # began to show a 100 -> 70 % step, the air floor drove the air back up and the guard cut
+            # the fuel 16 % (campaign draw seed 32, d0012)
+            i0, f = self._pair
+            d0 = self.d_lo + i0
+            for fe in (max(0.0, f - self.PAIR_FRAC_MARGIN), min(1.0, f + self.PAIR_FRAC_MARGIN)):
+                delta = (1.0 - fe) * (m[-1] - m[-1 - d0]) + fe * (m[-1] - m[-2 - d0])
+                b = (1.0 - fe) * self._bias_rates[i0] * d0 + fe * self._bias_rates[i0 + 1] * (d0 + 1)
+                bf = (1.0 - fe) * self._bias_fast[i0] * d0 + fe * self._bias_fast[i0 + 1] * (d0 + 1)
+                hyps.append((*self.g_ranges[i0], delta, b, min(b, bf)))
+        for g_lo, g_hi, delta, b, b_fast in hyps:
             up = g_hi * delta if delta > 0 else g_lo * delta
             dn = g_lo * delta if delta > 0 else g_hi * delta
             # integrating channel: an input disturbance moves the flow at the rate the reading shows
             # beyond the model's increments, and goes on over the d ticks the reading has not shown yet.
             # (the rate is what the hypothesis' gain range cannot explain, so a gain error is not
             # counted twice)
-            b = self._bias_rates[i] * d
-            b_fast = min(b, self._bias_fast[i] * d)
             up += b
             hi = up if hi is None else max(hi, up)
             lo = dn + b if lo is None else min(lo, dn + b)
@@ -532,6 +554,16 @@ class FlowBounds:
             sigma = max(self.margin / 2.0, 1e-9)
             # a reading increment's noise sigma, from the rig loop's estimate (0 without one)
             inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma) if self.noise_sigma > 0 else 0.0
+            # the model at rest under every kept dead time: only then is a reading's move no response to
+            # the commands under any hypothesis still consistent with the record (an upset's onset). Under
+            # one hypothesis alone it is not: a reading falling one tick after a commanded air decrease is
+            # "still" under the longest dead time, whose onset rate taken at once dropped the guard's
+            # bound 0.07 kg/s below the air floor's and cut the fuel 48 % under its setpoint on a 100 ->
+            # 70 % load step (campaign draw seed 32, d0036: fuel 3.66 -> 1.9 L/min, measured)
+            at_rest = all(
+                0.5 * sum(self.g_ranges[d - self.d_lo]) * abs(m[-1 - d] - m[-2 - d]) <= 3.0 * sigma
+                for d in self.kept
+            )
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -553,8 +585,9 @@ class FlowBounds:
                 fast = self._bias_fast[i]
                 if inc_sigma <= 0.0:
                     fast = self._bias_rates[i]
-                elif still and 0.5 * (g_a + g_b) * abs(dm) <= 3.0 * sigma:
-                    # ... and only while the model's own move is within the reading's noise: with a narrow
+                elif still and at_rest:
+                    # ... and only while the model's own move is within the reading's noise under every kept
+                    # dead time (at_rest): with a narrow
                     # fitted range `still` holds under a moving command too, and a loop's own swing (the
                     # gain or timing error of a large dm) was taken at once as an onset and cut the fuel
                     # every few ticks (smith_pi, robustness d0190: a limit cycle, air overshoot 23 %)
@@ -646,6 +679,10 @@ class FlowBounds:
             else:
                 ranges.append(self.g_ranges[i])
         self.kept, self.g_ranges = kept, ranges
+        self._pair, self._pair_only = None, frozenset()
+        if excited and frac is not None:
+            self._pair = (frac[0], frac[2])
+            self._pair_only = frozenset(i for i in (frac[0], frac[0] + 1) if resid[i] > limit)
         was_excited = self.excited
         self.excited = excited
         # the dead time the record shows, in ticks (fractional between two ticks), or None. It moves only

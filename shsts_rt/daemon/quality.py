@@ -443,7 +443,16 @@ class ResidualMonitor:
       (an offset, or a drift once it has grown past the threshold);
     * **noise**: RMS of the residual's first differences over ``noise_window_ticks`` above
       ``*_noise_max`` (the model explains commanded moves, so what is left is the instrument's noise,
-      sigma 0.003 L/min / 0.8 g/s on the rig, far below the limits).
+      sigma 0.003 L/min / 0.8 g/s on the rig, far below the limits); on the integrating channel the
+      second differences / sqrt(3): for white noise the same figure (both sqrt(2) sigma), so the limit
+      means what it meant, but a ramp of the residual has none. Decision, measured: on the first
+      differences an input disturbance on the air channel (the residual ramps at k' T du per tick until
+      the observer learns it) read as a noisy transmitter: a -0.15 V air upset on a 1.28 x valve put the
+      loop in hold, the hold's air command lost the upset's compensation and the safe state followed
+      (campaign draw seed 31, d0003; -0.1 V on a 1.3 x valve ramps 0.034 kg/s per tick against the 0.03
+      limit). The lag channel keeps the first differences: a model error there is a step or a pulse of
+      the residual, never a ramp, and a +-0.5 L/min fuel offset is caught by this check a tick before
+      the residual's persistence (tests/test_faults_residual.py).
 
     Decisions: the bias is frozen while the channel is BAD (a fault must not be learned); for the first
     d + 3 ticks after a (re)start nothing is alarmed and the model is pulled onto the reading (the plant's
@@ -492,7 +501,7 @@ class ResidualMonitor:
         self.e = 0.0
         self.age = 0
         self.over = 0
-        self.steps: deque[float] = deque(maxlen=window)
+        self.steps: deque[float] = deque(maxlen=window + 1)  # the residual's first differences
         self.alarm: str | None = None
         self.prev_ok = False
         self.noisy = False
@@ -510,17 +519,25 @@ class ResidualMonitor:
         self.advisory: str | None = None
 
     def _noise(self) -> str | None:
-        """Variance check with hysteresis: raised when the RMS of the residual steps over the window
-        exceeds the limit; once raised, released when the last two steps are both within the limit (the
-        window is then cleared, so a noisy transmitter is alarmed again after a full window)."""
+        """Variance check with hysteresis: raised when the RMS of the residual's first differences (on
+        the integrating channel its second differences / sqrt(3)) over the window exceeds the limit; once
+        raised, released when the last two of either the first or the second differences are within the
+        limit (a ramp has small second differences, a reading back at its level after a jump small first
+        ones; white noise neither); the window is then cleared, so a noisy transmitter is alarmed again
+        after a full window."""
+        steps = list(self.steps)
+        if self.kind == "integrating":
+            d2 = [(b - a) / math.sqrt(3.0) for a, b in zip(steps, steps[1:], strict=False)]
+        else:
+            d2 = steps[-self.window :]
         if self.noisy:
-            last = list(self.steps)[-2:]
-            if len(last) == 2 and all(abs(s) <= self.noise_max for s in last):
+            lim = self.noise_max
+            if any(len(x) == 2 and all(abs(s) <= lim for s in x) for x in (steps[-2:], d2[-2:])):
                 self.noisy = False
                 self.steps.clear()
                 return None
-        elif len(self.steps) == self.window:
-            rms = math.sqrt(sum(s * s for s in self.steps) / self.window)
+        elif len(d2) == self.window:
+            rms = math.sqrt(sum(s * s for s in d2) / self.window)
             self.noisy = rms > self.noise_max
             self.noise_rms = rms
         if self.noisy:
