@@ -489,10 +489,11 @@ def test_robustness_scenarios_share_the_programme_and_checks_and_differ_by_the_p
     assert len(plants) == len(scs)  # one variation (or combination) each
 
 
-def test_the_default_campaign_spec_is_valid_and_covers_the_issue_ranges():
-    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "robustness.yaml")
+@pytest.mark.parametrize("spec", sorted(p.name for p in campaign.DEFAULT_CAMPAIGN_DIR.glob("*.yaml")))
+def test_every_committed_campaign_spec_is_valid_and_covers_the_issue_ranges(spec):
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / spec)
     r = c.spec.ranges
-    assert c.spec.draws == 200 and "nsmpc" in c.spec.controllers and "pi" in c.spec.controllers
+    assert c.spec.draws >= 100 and "nsmpc" in c.spec.controllers
     assert (r["fuel.gain_scale"].low, r["fuel.gain_scale"].high) == (0.7, 1.5)
     assert (r["air.gain_scale"].low, r["air.gain_scale"].high) == (0.7, 1.3)
     assert (r["fuel.a1_scale"].low, r["fuel.a1_scale"].high) == (0.7, 1.3)
@@ -502,7 +503,27 @@ def test_the_default_campaign_spec_is_valid_and_covers_the_issue_ranges():
         "sensors.fuel_sigma_lpm",
         "sensors.air_sigma_kg_s",
     }
-    assert c.spec.min_pass_rate == {"nsmpc": 0.97}
+    if spec == "robustness.yaml":
+        assert c.spec.draws == 200 and "pi" in c.spec.controllers
+        assert c.spec.min_pass_rate == {"nsmpc": 0.97}
+
+
+def test_the_out_of_sample_programmes_keep_the_robustness_checks_on_programmes_of_their_own():
+    from shsts_rt.hil.scenario import DEFAULT_SCENARIO_DIR, scenario_paths
+
+    ref = load_scenario(DEFAULT_SCENARIO_DIR / "robustness" / "nominal.yaml")
+    scs = [load_scenario(p) for p in scenario_paths(DEFAULT_SCENARIO_DIR / "programmes")]
+    assert len(scs) >= 2
+    for sc in scs:
+        assert (sc.checks, sc.runs, sc.initial, sc.plant) == (ref.checks, ref.runs, ref.initial, ref.plant)
+        assert sc.setpoints != ref.setpoints and sc.disturbances != ref.disturbances, sc.name
+        assert sc.metrics.step_t_s is not None and bench.is_noisy(sc) and not sc.faults
+        steps = [
+            b.fuel_lpm - a.fuel_lpm
+            for a, b in zip(sc.setpoints, sc.setpoints[1:])
+            if a.fuel_lpm and b.fuel_lpm
+        ]
+        assert min(steps) < 0 < max(steps)  # load goes down as well as up
 
 
 def test_seed_per_draw_gives_every_draw_its_own_noise_and_every_controller_the_same(tiny, tmp_path):
