@@ -398,6 +398,7 @@ class FlowBounds:
     BIAS_HOLD = 0.97  # ... and while the model's own moves make it unidentifiable
     BIAS_STEP = 4.0  # the guard's rate: a change beyond this many sigmas of a reading increment at once
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
+    GROWTH_CONFIRM = 1.0  # an onset's growth counts if the tick before moved the same way by these sigmas
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
@@ -441,6 +442,8 @@ class FlowBounds:
         n = self.d_hi - self.d_lo + 1
         self._bias_rates = np.zeros(n)
         self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
+        self._bias_growth = np.zeros(n)  # ... and the last such change while it grew the rate (an onset)
+        self._target_prev = np.zeros(n)  # the last tick's unexplained increment while at rest (else 0)
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
         self._sx12 = np.zeros(max(0, n - 1))
         self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
@@ -483,6 +486,8 @@ class FlowBounds:
                 self.g_lo, self.g_hi = min(lo, hi), max(lo, hi)
         self._bias_rates = np.zeros(len(self._bias_rates))
         self._bias_fast = np.zeros(len(self._bias_rates))
+        self._bias_growth = np.zeros(len(self._bias_rates))
+        self._target_prev = np.zeros(len(self._bias_rates))
         self._bias_guard = 0.0
         self.upper = y + self.margin
         self.lower = self.guard_lower = y - self.margin
@@ -504,7 +509,7 @@ class FlowBounds:
             if d not in self.kept or i in self._pair_only:
                 continue
             b = self._bias_rates[i] * d
-            hyps.append((*self.g_ranges[i], m[-1] - m[-1 - d], b, min(b, self._bias_fast[i] * d)))
+            hyps.append((*self.g_ranges[i], m[-1] - m[-1 - d], b, min(b, self._guard_rate(i) * d)))
         if self._pair is not None:
             # a dead time between two ticks, d + f: the reading interpolates, y = (1 - f) F(k - d) +
             # f F(k - d - 1), so the flow now is y + g ((1 - f) (m(k) - m(k - d)) + f (m(k) - m(k - d - 1))),
@@ -518,7 +523,7 @@ class FlowBounds:
             for fe in (max(0.0, f - self.PAIR_FRAC_MARGIN), min(1.0, f + self.PAIR_FRAC_MARGIN)):
                 delta = (1.0 - fe) * (m[-1] - m[-1 - d0]) + fe * (m[-1] - m[-2 - d0])
                 b = (1.0 - fe) * self._bias_rates[i0] * d0 + fe * self._bias_rates[i0 + 1] * (d0 + 1)
-                bf = (1.0 - fe) * self._bias_fast[i0] * d0 + fe * self._bias_fast[i0 + 1] * (d0 + 1)
+                bf = (1.0 - fe) * self._guard_rate(i0) * d0 + fe * self._guard_rate(i0 + 1) * (d0 + 1)
                 hyps.append((*self.g_ranges[i0], delta, b, min(b, bf)))
         for g_lo, g_hi, delta, b, b_fast in hyps:
             up = g_hi * delta if delta > 0 else g_lo * delta
@@ -594,11 +599,23 @@ class FlowBounds:
                     fast = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
                 else:
                     fast = a * fast + (1.0 - a) * target
+                # an onset the gate took at once, confirmed by the tick before moving the same way by
+                # GROWTH_CONFIRM sigmas (the ramp's first, partial increment): its growth counts one
+                # tick more in the guard's rate (_guard_rate). Unconfirmed, a single noise spike past
+                # the gate at rest would be doubled: it cut the fuel 9 % at a steady 50 % load
+                # (programmes campaign, ramp_step_down d0015, 48 s; 2 % with the rate alone)
+                growth = fast - self._bias_fast[i]
+                onset = inc_sigma > 0.0 and still and at_rest
+                jumped = onset and abs(target - self._bias_fast[i]) > self.BIAS_STEP * inc_sigma
+                prev_t = self._target_prev[i]
+                confirmed = prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma
+                self._bias_growth[i] = growth if jumped and confirmed and growth * fast > 0.0 else 0.0
+                self._target_prev[i] = target if onset else 0.0
                 self._bias_fast[i] = fast
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
-            self._bias_guard = min(self._bias_lo, float(min(self._bias_fast[i] for i in kept)))
+            self._bias_guard = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
         lam = self.LAMBDA
         dms = []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
@@ -703,6 +720,16 @@ class FlowBounds:
         used = [ranges[d - self.d_lo] for d in kept]
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
+
+    def _guard_rate(self, i: int) -> float:
+        """The fuel guard's input-disturbance rate under hypothesis i: the fast rate, and on the tick a
+        confirmed onset grows it, one more tick of that growth. Decision, measured: the first increments
+        an upset shows are short of its rate (it began between two readings, and the servo's lag), so
+        the rate taken at once left the air's guard bound 0.024 kg/s above the actual air one period
+        ahead and the fuel ran a tick at AFR 13.87 after a -0.1 V air upset on a 1.76 s reading delay
+        (hil/campaigns/programmes.yaml, step_down_up d0008, 204 s; 33 of its 100 draws failed so, all
+        with an air delay above 1.45 s, 14 with this)."""
+        return float(self._bias_fast[i] + self._bias_growth[i])
 
     def gain_estimate(self) -> float | None:
         """The plant's gain as the record shows it (the best hypothesis' fit once trusted, else the lag
