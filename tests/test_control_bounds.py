@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,56 @@ def test_without_a_noise_estimate_the_guards_air_bound_is_the_other():
     """lmpc and a start without a noise estimate: no onset gate, the two bounds are one."""
     for _a, g, lo in _air_upset(0.0008, 0.0):
         assert g == pytest.approx(lo, abs=1e-12)
+
+
+def _air_onset(seed: int, confirm: float | None = None, spike: float = 0.0, noisy: bool = True):
+    """As _air_upset, but the -0.1 V upset begins within tick 30 (a fifth of it shows in the first
+    increment) or, with ``spike``, no upset and one reading off by ``spike`` at tick 20. Returns per tick
+    (actual now, the guard's bound now, the guard's bound one period ahead, actual one period ahead, the
+    floor's bound now)."""
+    sigma = 0.0008
+    model = AirModelConfig(noise_sigma=sigma)
+    rng = np.random.default_rng(seed)
+    inputs = [0.0] * 40 if spike else [0.0] * 30 + [-0.02] + [-0.1] * 12
+    actual, reading = _plant(model, 1.0, 2, inputs)
+    actual = [a + 0.9 for a in actual]
+    reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
+    reading[20] += spike
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    if confirm is not None:
+        b.GROWTH_CONFIRM = confirm
+    b.reset(reading[0], 0.0)
+    b.noise_sigma = sigma
+    out = []
+    for k in range(1, len(inputs)):
+        b.update(reading[k], 0.0)
+        out.append((actual[k], b.guard_lower, b.next_lower(0.0, guard=True), actual[k + 1], b.lower))
+    return out
+
+
+def _holds_from_the_onset(out) -> bool:
+    """From the tick the gate takes the onset (the guard's bound parts from the floor's) on, the guard's
+    bound holds the actual air now and one period ahead."""
+    onset = next(i for i, o in enumerate(out) if o[1] < o[4] - 1e-6)
+    return all(g <= a + 1e-9 and n <= a1 + 1e-9 for a, g, n, a1, _lo in out[onset:])
+
+
+def test_the_guards_rate_counts_a_confirmed_onsets_growth_one_tick_more():
+    """An upset that begins between two readings shows a fifth of its rate in the first increment the
+    gate takes: the guard's rate taken at once is short and its bound (now, and one period ahead, the
+    fuel command's horizon) stands above the actual air at the onset. With the onset's growth counted
+    once more the bound holds from the onset on 15 of 20 noise seeds (measured), without it on none."""
+    with_growth = sum(_holds_from_the_onset(_air_onset(s)) for s in range(20))
+    without = sum(_holds_from_the_onset(_air_onset(s, confirm=math.inf)) for s in range(20))
+    assert with_growth >= 14 and without <= 1, (with_growth, without)
+
+
+def test_a_lone_spike_at_rest_is_not_grown_into_a_faster_onset():
+    """The growth needs the tick before to have moved the same way (the ramp's partial first increment).
+    A single reading 0.03 kg/s low at rest (7 sigma of an increment, past the gate) is taken as an onset
+    of that rate over the 2-tick reading delay: the bound drops by the spike and two ticks of it (0.804
+    kg/s with the margin); grown once more it would drop two ticks more (0.744)."""
+    out = _air_onset(0, spike=-0.03, noisy=False)
+    lowest = min(g for _a, g, _n, _a1, _lo in out)
+    assert any(g < lo - 0.03 for _a, g, _n, _a1, lo in out)  # the gate took it at once
+    assert lowest > 0.9 - 4 * 0.03, lowest

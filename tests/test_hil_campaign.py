@@ -520,7 +520,7 @@ def test_the_out_of_sample_programmes_keep_the_robustness_checks_on_programmes_o
         assert sc.metrics.step_t_s is not None and bench.is_noisy(sc) and not sc.faults
         steps = [
             b.fuel_lpm - a.fuel_lpm
-            for a, b in zip(sc.setpoints, sc.setpoints[1:])
+            for a, b in zip(sc.setpoints, sc.setpoints[1:], strict=False)
             if a.fuel_lpm and b.fuel_lpm
         ]
         assert min(steps) < 0 < max(steps)  # load goes down as well as up
