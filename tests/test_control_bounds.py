@@ -141,8 +141,8 @@ def _air_onset(seed: int, confirm: float | None = None, spike: float = 0.0, nois
     reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
     reading[20] += spike
     b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
-    if confirm is not None:
-        b.GROWTH_CONFIRM = confirm
+    if confirm is not None:  # the growth's two rules at once (inf: the rate alone)
+        b.GROWTH_CONFIRM = b.GROWTH_ALONE = confirm
     b.reset(reading[0], 0.0)
     b.noise_sigma = sigma
     out = []
@@ -163,18 +163,23 @@ def test_the_guards_rate_counts_a_confirmed_onsets_growth_one_tick_more():
     """An upset that begins between two readings shows a fifth of its rate in the first increment the
     gate takes: the guard's rate taken at once is short and its bound (now, and one period ahead, the
     fuel command's horizon) stands above the actual air at the onset. With the onset's growth counted
-    once more the bound holds from the onset on 15 of 20 noise seeds (measured), without it on none."""
+    once more the bound holds from the onset on 17 of 20 noise seeds (measured), without it on none."""
     with_growth = sum(_holds_from_the_onset(_air_onset(s)) for s in range(20))
     without = sum(_holds_from_the_onset(_air_onset(s, confirm=math.inf)) for s in range(20))
-    assert with_growth >= 14 and without <= 1, (with_growth, without)
+    assert with_growth >= 15 and without <= 1, (with_growth, without)
 
 
 def test_a_lone_spike_at_rest_is_not_grown_into_a_faster_onset():
-    """The growth needs the tick before to have moved the same way (the ramp's partial first increment).
-    A single reading 0.03 kg/s low at rest (7 sigma of an increment, past the gate) is taken as an onset
-    of that rate over the 2-tick reading delay: the bound drops by the spike and two ticks of it (0.804
-    kg/s with the margin); grown once more it would drop two ticks more (0.744)."""
-    out = _air_onset(0, spike=-0.03, noisy=False)
-    lowest = min(g for _a, g, _n, _a1, _lo in out)
-    assert any(g < lo - 0.03 for _a, g, _n, _a1, lo in out)  # the gate took it at once
-    assert lowest > 0.9 - 4 * 0.03, lowest
+    """The growth needs the tick before to have moved the same way (the ramp's partial first increment)
+    or a move beyond GROWTH_ALONE (6) sigmas of an increment (1.13 g/s here). A single reading 6 g/s low
+    at rest (5.3 sigma: past the gate's 4, short of 6) is taken as an onset at once but not grown: the
+    guard's bound bottoms at 0.8759 kg/s (measured), grown it would at 0.8639. At 8 g/s (7 sigma) it is
+    grown: 0.8539 against 0.8699."""
+
+    def lowest(spike):
+        out = _air_onset(0, spike=spike, noisy=False)
+        assert any(g < lo - 0.005 for _a, g, _n, _a1, lo in out)  # the gate took it at once
+        return min(g for _a, g, _n, _a1, _lo in out)
+
+    assert lowest(-0.006) > 0.87
+    assert lowest(-0.008) < 0.86

@@ -399,6 +399,7 @@ class FlowBounds:
     BIAS_STEP = 4.0  # the guard's rate: a change beyond this many sigmas of a reading increment at once
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     GROWTH_CONFIRM = 1.0  # an onset's growth counts if the tick before moved the same way by these sigmas
+    GROWTH_ALONE = 6.0  # ... or if the onset's own move is beyond these sigmas
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
@@ -600,15 +601,20 @@ class FlowBounds:
                 else:
                     fast = a * fast + (1.0 - a) * target
                 # an onset the gate took at once, confirmed by the tick before moving the same way by
-                # GROWTH_CONFIRM sigmas (the ramp's first, partial increment): its growth counts one
+                # GROWTH_CONFIRM sigmas (the ramp's first, partial increment) or by its own size beyond
+                # GROWTH_ALONE sigmas (white noise: about once in 10^9 ticks): its growth counts one
                 # tick more in the guard's rate (_guard_rate). Unconfirmed, a single noise spike past
                 # the gate at rest would be doubled: it cut the fuel 9 % at a steady 50 % load
-                # (programmes campaign, ramp_step_down d0015, 48 s; 2 % with the rate alone)
+                # (programmes campaign, ramp_step_down d0015, 48 s; 2 % with the rate alone). Without
+                # the size rule, a 2 s air reading shows nothing of an upset on the tick before the one
+                # the gate takes (programmes step_down_up: 14 rich-tick runs of 100, 5 with it)
                 growth = fast - self._bias_fast[i]
                 onset = inc_sigma > 0.0 and still and at_rest
                 jumped = onset and abs(target - self._bias_fast[i]) > self.BIAS_STEP * inc_sigma
                 prev_t = self._target_prev[i]
-                confirmed = prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma
+                confirmed = (prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma) or abs(
+                    target - self._bias_fast[i]
+                ) > self.GROWTH_ALONE * inc_sigma
                 self._bias_growth[i] = growth if jumped and confirmed and growth * fast > 0.0 else 0.0
                 self._target_prev[i] = target if onset else 0.0
                 self._bias_fast[i] = fast
@@ -728,7 +734,7 @@ class FlowBounds:
         the rate taken at once left the air's guard bound 0.024 kg/s above the actual air one period
         ahead and the fuel ran a tick at AFR 13.87 after a -0.1 V air upset on a 1.76 s reading delay
         (hil/campaigns/programmes.yaml, step_down_up d0008, 204 s; 33 of its 100 draws failed so, all
-        with an air delay above 1.45 s, 14 with this)."""
+        with an air delay above 1.45 s, 5 with this)."""
         return float(self._bias_fast[i] + self._bias_growth[i])
 
     def gain_estimate(self) -> float | None:
