@@ -80,9 +80,10 @@ def _names(what: str) -> str:
 
             return ", ".join(CONTROLLER_NAMES)
         if what == "scenarios":
-            from .paths import scenario_names
+            from .paths import scenario_folders, scenario_names
 
-            return ", ".join(scenario_names())
+            folders = ", ".join(f"{f}/<name>" for f in scenario_folders())
+            return ", ".join(scenario_names()) + f"; or in a folder: {folders}"
     except Exception:  # help must print even from a broken install
         return "?"
     return "?"

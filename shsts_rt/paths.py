@@ -62,20 +62,29 @@ def scenario_names(folder: Path | None = None) -> list[str]:
     return sorted(p.stem for p in d.glob("*.yaml"))
 
 
-def resolve_scenario(text: str) -> Path:
-    """A scenario given as a path (``my/step.yaml``) or by name (``fig3_fuel_step``, packaged).
+def scenario_folders(folder: Path | None = None) -> list[str]:
+    """The packaged scenario folders beside the paper's (``control``, ``programmes``, ``robustness``)."""
+    d = folder or scenario_dir()
+    return sorted(p.name for p in d.iterdir() if p.is_dir() and any(p.glob("*.yaml")))
 
-    An existing file wins; a name without a folder is looked up among the packaged scenarios. Raises
-    FileNotFoundError with one sentence listing the known names."""
+
+def resolve_scenario(text: str) -> Path:
+    """A scenario given as a path (``my/step.yaml``) or by name (``fig3_fuel_step``, or one of a packaged
+    folder: ``robustness/nominal``, ``programmes/step_down_up``).
+
+    An existing file wins; a relative name of at most one folder is looked up among the packaged
+    scenarios. Raises FileNotFoundError with one sentence listing the known names and folders."""
     p = Path(text)
     if p.is_file():
         return p
-    if p.parent == Path(".") and p.suffix in ("", ".yaml"):
-        packaged = scenario_dir() / (p.stem + ".yaml")
+    if not p.is_absolute() and len(p.parts) <= 2 and ".." not in p.parts and p.suffix in ("", ".yaml"):
+        packaged = scenario_dir() / p.parent / (p.stem + ".yaml")
         if packaged.is_file():
             return packaged
+    folders = ", ".join(f"{f}/<name>" for f in scenario_folders())
     raise FileNotFoundError(
-        f"scenario {text!r} is neither a file nor a packaged scenario (known: {', '.join(scenario_names())})"
+        f"scenario {text!r} is neither a file nor a packaged scenario (known: {', '.join(scenario_names())}; "
+        f"and in folders: {folders})"
     )
 
 
@@ -179,5 +188,6 @@ __all__ = [
     "relative_to_config",
     "resolve_scenario",
     "scenario_dir",
+    "scenario_folders",
     "scenario_names",
 ]

@@ -69,5 +69,13 @@ def test_scenario_by_name_or_path(tmp_path):
     own = tmp_path / "mine.yaml"
     own.write_text("x: 1\n")
     assert paths.resolve_scenario(str(own)) == own
-    with pytest.raises(FileNotFoundError, match="known: .*fig3_fuel_step"):
+    with pytest.raises(FileNotFoundError, match="known: .*fig3_fuel_step.*programmes/<name>"):
         paths.resolve_scenario("fig99")
+    # a packaged folder's scenario by its folder and name (hil run robustness/nominal)
+    d = paths.scenario_dir()
+    assert paths.resolve_scenario("robustness/nominal") == d / "robustness" / "nominal.yaml"
+    assert paths.resolve_scenario("programmes/step_down_up.yaml") == d / "programmes" / "step_down_up.yaml"
+    assert {"control", "programmes", "robustness"} <= set(paths.scenario_folders())
+    for bad in ("../robustness/nominal", "robustness/x/nominal", "robustness/missing"):
+        with pytest.raises(FileNotFoundError, match="neither a file nor a packaged scenario"):
+            paths.resolve_scenario(bad)
