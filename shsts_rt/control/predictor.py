@@ -610,11 +610,11 @@ class FlowBounds:
                 # the gate takes (programmes step_down_up: 14 rich-tick runs of 100, 5 with it)
                 growth = fast - self._bias_fast[i]
                 onset = inc_sigma > 0.0 and still and at_rest
-                jumped = onset and abs(target - self._bias_fast[i]) > self.BIAS_STEP * inc_sigma
+                move = abs(target - self._bias_fast[i])  # the change the gate measures
+                jumped = onset and move > self.BIAS_STEP * inc_sigma
                 prev_t = self._target_prev[i]
-                confirmed = (prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma) or abs(
-                    target - self._bias_fast[i]
-                ) > self.GROWTH_ALONE * inc_sigma
+                led = prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma
+                confirmed = led or move > self.GROWTH_ALONE * inc_sigma
                 self._bias_growth[i] = growth if jumped and confirmed and growth * fast > 0.0 else 0.0
                 self._target_prev[i] = target if onset else 0.0
                 self._bias_fast[i] = fast
