@@ -85,24 +85,35 @@ def test_air_lower_bound_holds_while_the_air_is_closed_down(gain_scale, delay):
         assert lo <= actual[k] + 1e-9, (k, lo, actual[k])
 
 
-def _air_upset(noise_sigma: float, estimate: float, seed: int = 3):
-    """An air channel at rest (0.9 kg/s, command 0 V) whose valve takes a -0.1 V input disturbance at
-    tick 30, the command held (the model still), the reading 2 ticks late and noisy; the bounds with the
-    rig loop's noise estimate ``estimate``. Returns (actual, guard_lower, lower) per tick."""
-    model = AirModelConfig(noise_sigma=noise_sigma)
+def _air_run(inputs, *, sigma, estimate, seed, noisy=True, spike=0.0, confirm=None):
+    """An air channel at rest (0.9 kg/s, command 0 V) whose valve takes the input disturbance ``inputs``
+    (V per tick), the command held (the model still), the reading 2 ticks late, with white noise of
+    ``sigma`` (``noisy``) and ``spike`` added to the reading at tick 20; the bounds with the rig loop's
+    noise estimate ``estimate`` and, with ``confirm``, both of the growth's rules at that many sigmas
+    (inf: the rate alone). Per tick: (actual now, the guard's bound now, the guard's bound one period
+    ahead, actual one period ahead, the floor's bound now)."""
+    model = AirModelConfig(noise_sigma=sigma)
     rng = np.random.default_rng(seed)
-    inputs = [0.0] * 30 + [-0.1] * 12
     actual, reading = _plant(model, 1.0, 2, inputs)
     actual = [a + 0.9 for a in actual]
-    reading = [r + 0.9 + rng.normal(0.0, noise_sigma) for r in reading]
+    reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
+    reading[20] += spike
     b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    if confirm is not None:
+        b.GROWTH_CONFIRM = b.GROWTH_ALONE = confirm
     b.reset(reading[0], 0.0)
     b.noise_sigma = estimate
     out = []
     for k in range(1, len(inputs)):
         b.update(reading[k], 0.0)  # the command never moved: the disturbance is the valve's
-        out.append((actual[k], b.guard_lower, b.lower))
+        out.append((actual[k], b.guard_lower, b.next_lower(0.0, guard=True), actual[k + 1], b.lower))
     return out
+
+
+def _air_upset(noise_sigma: float, estimate: float, seed: int = 3):
+    """A -0.1 V valve upset at tick 30 (_air_run); per tick (actual, guard_lower, lower)."""
+    out = _air_run([0.0] * 30 + [-0.1] * 12, sigma=noise_sigma, estimate=estimate, seed=seed)
+    return [(a, g, lo) for a, g, _n, _a1, lo in out]
 
 
 def test_the_fuel_guards_air_bound_takes_an_upsets_onset_at_once():
@@ -129,27 +140,11 @@ def test_without_a_noise_estimate_the_guards_air_bound_is_the_other():
 
 def _air_onset(seed: int, confirm: float | None = None, spike: float = 0.0, noisy: bool = True):
     """As _air_upset, but the -0.1 V upset begins within tick 30 (a fifth of it shows in the first
-    increment) or, with ``spike``, no upset and one reading off by ``spike`` at tick 20. Returns per tick
-    (actual now, the guard's bound now, the guard's bound one period ahead, actual one period ahead, the
-    floor's bound now)."""
-    sigma = 0.0008
-    model = AirModelConfig(noise_sigma=sigma)
-    rng = np.random.default_rng(seed)
+    increment) or, with ``spike``, no upset and one reading off by ``spike`` at tick 20 (_air_run)."""
     inputs = [0.0] * 40 if spike else [0.0] * 30 + [-0.02] + [-0.1] * 12
-    actual, reading = _plant(model, 1.0, 2, inputs)
-    actual = [a + 0.9 for a in actual]
-    reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
-    reading[20] += spike
-    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
-    if confirm is not None:  # the growth's two rules at once (inf: the rate alone)
-        b.GROWTH_CONFIRM = b.GROWTH_ALONE = confirm
-    b.reset(reading[0], 0.0)
-    b.noise_sigma = sigma
-    out = []
-    for k in range(1, len(inputs)):
-        b.update(reading[k], 0.0)
-        out.append((actual[k], b.guard_lower, b.next_lower(0.0, guard=True), actual[k + 1], b.lower))
-    return out
+    return _air_run(
+        inputs, sigma=0.0008, estimate=0.0008, seed=seed, noisy=noisy, spike=spike, confirm=confirm
+    )
 
 
 def _holds_from_the_onset(out) -> bool:

@@ -441,11 +441,7 @@ class FlowBounds:
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
         n = self.d_hi - self.d_lo + 1
-        self._bias_rates = np.zeros(n)
-        self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
-        self._bias_growth = np.zeros(n)  # ... and the last such change while it grew the rate (an onset)
-        self._target_prev = np.zeros(n)  # the last tick's unexplained increment while at rest (else 0)
-        self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
+        self._clear_rates(n)
         self._sx12 = np.zeros(max(0, n - 1))
         self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
         self._n_info = 0.0
@@ -466,6 +462,14 @@ class FlowBounds:
         # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
         self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
 
+    def _clear_rates(self, n: int) -> None:
+        """The input-disturbance rates of the n hypotheses, at rest (zero)."""
+        self._bias_rates = np.zeros(n)
+        self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
+        self._bias_growth = np.zeros(n)  # ... and the last such change while it grew the rate (an onset)
+        self._target_prev = np.zeros(n)  # the last tick's unexplained increment while at rest (else 0)
+        self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
+
     def reset(self, y: float, u: float) -> None:
         """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
         kept: what the record showed of the plant stays true across a bumpless restart."""
@@ -485,11 +489,7 @@ class FlowBounds:
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
                 self.g_ranges = [(min(lo, hi), max(lo, hi))] * len(self.g_ranges)
                 self.g_lo, self.g_hi = min(lo, hi), max(lo, hi)
-        self._bias_rates = np.zeros(len(self._bias_rates))
-        self._bias_fast = np.zeros(len(self._bias_rates))
-        self._bias_growth = np.zeros(len(self._bias_rates))
-        self._target_prev = np.zeros(len(self._bias_rates))
-        self._bias_guard = 0.0
+        self._clear_rates(len(self._bias_rates))
         self.upper = y + self.margin
         self.lower = self.guard_lower = y - self.margin
         self.nominal = y
@@ -589,6 +589,7 @@ class FlowBounds:
                 # floor keeps the rate above: taken at once there it drove the air 15-20 % over after the
                 # rich upset, measured). Without a noise estimate it is the rate above.
                 fast = self._bias_fast[i]
+                growth = rest_target = 0.0  # the onset's growth (_guard_rate); the target the next tick reads
                 if inc_sigma <= 0.0:
                     fast = self._bias_rates[i]
                 elif still and at_rest:
@@ -597,26 +598,26 @@ class FlowBounds:
                     # fitted range `still` holds under a moving command too, and a loop's own swing (the
                     # gain or timing error of a large dm) was taken at once as an onset and cut the fuel
                     # every few ticks (smith_pi, robustness d0190: a limit cycle, air overshoot 23 %)
-                    fast = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
+                    new = noise_gate(fast, target, inc_sigma, self.BIAS_STEP, 1.0 - a)
+                    # an onset the gate took at once, confirmed by the tick before moving the same way
+                    # by GROWTH_CONFIRM sigmas (the ramp's first, partial increment) or by its own size
+                    # beyond GROWTH_ALONE sigmas (white noise: about once in 10^9 ticks): its growth
+                    # counts one tick more in the guard's rate (_guard_rate). Unconfirmed, a single noise
+                    # spike past the gate at rest would be doubled: it cut the fuel 9 % at a steady 50 %
+                    # load (programmes campaign, ramp_step_down d0015, 48 s; 2 % with the rate alone).
+                    # Without the size rule, a 2 s air reading shows nothing of an upset on the tick
+                    # before the one the gate takes (programmes step_down_up: 14 rich-tick runs of 100, 5)
+                    move = abs(target - fast)  # the change the gate measures
+                    last = self._target_prev[i]
+                    led = last * target > 0.0 and abs(last) > self.GROWTH_CONFIRM * inc_sigma
+                    confirmed = led or move > self.GROWTH_ALONE * inc_sigma
+                    if move > self.BIAS_STEP * inc_sigma and confirmed and (new - fast) * new > 0.0:
+                        growth = new - fast
+                    fast, rest_target = new, target
                 else:
                     fast = a * fast + (1.0 - a) * target
-                # an onset the gate took at once, confirmed by the tick before moving the same way by
-                # GROWTH_CONFIRM sigmas (the ramp's first, partial increment) or by its own size beyond
-                # GROWTH_ALONE sigmas (white noise: about once in 10^9 ticks): its growth counts one
-                # tick more in the guard's rate (_guard_rate). Unconfirmed, a single noise spike past
-                # the gate at rest would be doubled: it cut the fuel 9 % at a steady 50 % load
-                # (programmes campaign, ramp_step_down d0015, 48 s; 2 % with the rate alone). Without
-                # the size rule, a 2 s air reading shows nothing of an upset on the tick before the one
-                # the gate takes (programmes step_down_up: 14 rich-tick runs of 100, 5 with it)
-                growth = fast - self._bias_fast[i]
-                onset = inc_sigma > 0.0 and still and at_rest
-                move = abs(target - self._bias_fast[i])  # the change the gate measures
-                jumped = onset and move > self.BIAS_STEP * inc_sigma
-                prev_t = self._target_prev[i]
-                led = prev_t * target > 0.0 and abs(prev_t) > self.GROWTH_CONFIRM * inc_sigma
-                confirmed = led or move > self.GROWTH_ALONE * inc_sigma
-                self._bias_growth[i] = growth if jumped and confirmed and growth * fast > 0.0 else 0.0
-                self._target_prev[i] = target if onset else 0.0
+                self._bias_growth[i] = growth
+                self._target_prev[i] = rest_target
                 self._bias_fast[i] = fast
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))

@@ -526,18 +526,18 @@ class ResidualMonitor:
         ones; white noise neither); the window is then cleared, so a noisy transmitter is alarmed again
         after a full window."""
         steps = list(self.steps)
-        if self.kind == "integrating":
-            d2 = [(b - a) / math.sqrt(3.0) for a, b in zip(steps, steps[1:], strict=False)]
+        if self.kind == "integrating":  # the checked differences: second / sqrt(3), or first
+            checked = [(b - a) / math.sqrt(3.0) for a, b in zip(steps, steps[1:], strict=False)]
         else:
-            d2 = steps[-self.window :]
+            checked = steps[-self.window :]
         if self.noisy:
             lim = self.noise_max
-            if any(len(x) == 2 and all(abs(s) <= lim for s in x) for x in (steps[-2:], d2[-2:])):
+            if any(len(x) == 2 and all(abs(s) <= lim for s in x) for x in (steps[-2:], checked[-2:])):
                 self.noisy = False
                 self.steps.clear()
                 return None
-        elif len(d2) == self.window:
-            rms = math.sqrt(sum(s * s for s in d2) / self.window)
+        elif len(checked) == self.window:
+            rms = math.sqrt(sum(s * s for s in checked) / self.window)
             self.noisy = rms > self.noise_max
             self.noise_rms = rms
         if self.noisy:
