@@ -178,3 +178,48 @@ def test_a_lone_spike_at_rest_is_not_grown_into_a_faster_onset():
 
     assert lowest(-0.006) > 0.87
     assert lowest(-0.008) < 0.86
+
+
+def _air_loop(gain_scale: float, delay: int, seed: int, ticks: int = 140):
+    """An air channel gain_scale x the model's gain, its reading ``delay`` ticks late with the model's
+    noise, under a proportional law on the reading (r = 0.9 kg/s, 0.7 from tick 10, 0.9 from tick 25);
+    a -0.1 V valve upset from tick 60 that the law answers by holding its command off zero, and a
+    setpoint step to 0.85 at tick 100 on top of it. Per tick from 1: (actual, lower bound, g_lo, g_hi)."""
+    model = AirModelConfig()
+    m = type(model)(gain=model.gain * gain_scale, time_constants_s=model.time_constants_s)
+    Ad, Bd, C = discrete_model(m, 1.0)
+    rng = np.random.default_rng(seed)
+    x = np.zeros(len(Bd))
+    actual = [0.9]
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    b.reset(0.9, 0.0)
+    b.noise_sigma = model.noise_sigma
+    u, out = 0.0, []  # (u: the command applied over the period that ends at tick k)
+    for k in range(1, ticks):
+        d = -0.1 if k > 60 else 0.0
+        x = Ad @ x + Bd * (u + d)
+        actual.append(0.9 + float(C @ x))
+        y = actual[max(0, k - delay)] + rng.normal(0.0, model.noise_sigma)
+        lo, _ = b.update(y, u)
+        out.append((actual[k], lo, b.g_lo, b.g_hi))
+        r = 0.7 if 10 <= k < 25 else 0.85 if k >= 100 else 0.9
+        u = 1.0 * (r - y)  # (a proportional law: the upset leaves the command held off zero, at 0.1 V)
+    return out
+
+
+@pytest.mark.parametrize("gain_scale", [0.8, 1.2])
+def test_an_answered_input_disturbance_does_not_collapse_the_air_gain_fit(gain_scale):
+    """An input disturbance the law holds its command against ramps the model's increments by a constant
+    while the reading stays still: fitted without an intercept that reads as a gain near zero (the fitted
+    range fell to the prior's lowest, 0.6 x the true gain, on a 1.18 x valve: programmes campaign,
+    ramp_step_down d0096). With the intercept and the fits started afresh after the onset, the range
+    keeps the true gain from the first fit on, through the upset and the setpoint step after it."""
+    true = AirModelConfig().gain * gain_scale
+    out = _air_loop(gain_scale, 2, seed=1)
+    fitted = [(g_lo, g_hi) for _a, _lo, g_lo, g_hi in out[30:]]
+    assert fitted[0][1] - fitted[0][0] < 0.5 * AirModelConfig().gain  # the fit has narrowed the prior
+    missed = [f for f in fitted if not f[0] <= true <= f[1]]
+    assert not missed, missed[:3]
+    # and the (slow-rate) lower bound holds the actual air again once its rate has followed the upset
+    # (tick 67: the reading shows it at 63), to the end
+    assert all(lo <= a + 1e-9 for a, lo, _g, _h in out[66:])

@@ -400,3 +400,27 @@ def test_air_travel_stuck_check_takes_the_input_bias_uncertainty_off(converging)
         assert reasons[-1] is None
     else:
         assert reasons[-1] is not None and "stuck" in reasons[-1]
+
+
+@pytest.mark.parametrize("still_for", [0, 70])
+def test_a_slowly_converging_bias_is_uncertain_over_its_window_not_the_history(still_for):
+    """The observer converges over tens of ticks: 0.003 V a tick here, so over the check's 5-tick history
+    it moves 0.012 V while command + bias is 0.05 V (its shortfall): 0.0128 kg/s of implied travel, past
+    the 0.01 limit. Its spread over the last BIAS_WINDOW ticks is the travel's
+    uncertainty: three identical readings then are not "stuck" (measured before: the outputs held 35 s
+    after the robustness rich upset, campaign d0108). A bias that has sat still for the whole window is
+    certain again, and a frozen reading under it is caught."""
+    from shsts_rt.daemon.quality import BIAS_WINDOW
+
+    q = _air_quality()
+    reasons = []
+    n = 40 + still_for
+    for k in range(n):
+        bias = -0.06 - 0.003 * min(k, 40)  # from -0.06 to -0.18 over 40 ticks, then still
+        y = 0.9958 if k >= n - 3 else 0.99 + 0.0001 * k
+        reasons.append(q.check(y, 0.05, 1.0, bias))  # command + bias: 0.05 V, the observer's shortfall
+    assert still_for == 0 or still_for > BIAS_WINDOW
+    if still_for:
+        assert reasons[-1] is not None and "stuck" in reasons[-1]
+    else:
+        assert reasons[-1] is None

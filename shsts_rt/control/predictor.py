@@ -400,6 +400,7 @@ class FlowBounds:
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     GROWTH_CONFIRM = 1.0  # an onset's growth counts if the tick before moved the same way by these sigmas
     GROWTH_ALONE = 6.0  # ... or if the onset's own move is beyond these sigmas
+    ONSET_HOLD = 3  # ticks beyond the longest dead time the fits skip after an onset (its rate's growth)
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
@@ -442,14 +443,12 @@ class FlowBounds:
         self._bias_lo = self._bias_hi = 0.0
         n = self.d_hi - self.d_lo + 1
         self._clear_rates(n)
-        self._sx12 = np.zeros(max(0, n - 1))
         self.delay_estimate: float | None = None  # the record's dead time (ticks), once it shows one
         self._n_info = 0.0
         self._since_info = math.inf  # ticks since the last informative one (a move the fits can tell by)
         self._g_static: float | None = None
-        self._sxx = np.zeros(n)
-        self._sxy = np.zeros(n)
-        self._syy = np.zeros(n)
+        self._hold = 0  # ticks the fits still skip after an upset's onset
+        self._clear_fit()
         self.upper = self.lower = self.nominal = 0.0
         self.kept: list[int] = list(range(self.d_lo, self.d_hi + 1))
         # the pair fit the record prefers, (index of its shorter dead time, fraction f), or None, and the
@@ -461,6 +460,20 @@ class FlowBounds:
         self.g_ranges: list[tuple[float, float]] = [(self.prior_lo, self.prior_hi)] * n
         # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
         self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
+
+    def _clear_fit(self) -> None:
+        """The fits' exponentially weighted sums, empty: per hypothesis the regressor's (the model's
+        increment) square, its products with the reading's increment and with the next hypothesis',
+        and for the integrating channel's intercept the regressor's, the increments' and the weights'."""
+        n = self.d_hi - self.d_lo + 1
+        self._sxx = np.zeros(n)
+        self._sxy = np.zeros(n)
+        self._syy = np.zeros(n)
+        self._sx12 = np.zeros(max(0, n - 1))
+        self._sx = np.zeros(n)
+        self._sy = 0.0
+        self._sw = 0.0
+        self._n_fit = 0.0  # informative ticks in these sums (weighted as they are)
 
     def _clear_rates(self, n: int) -> None:
         """The input-disturbance rates of the n hypotheses, at rest (zero)."""
@@ -570,6 +583,7 @@ class FlowBounds:
                 0.5 * sum(self.g_ranges[d - self.d_lo]) * abs(m[-1 - d] - m[-2 - d]) <= 3.0 * sigma
                 for d in self.kept
             )
+            onset = False  # the gate took an upset's onset at once under some hypothesis
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -611,6 +625,7 @@ class FlowBounds:
                     last = self._target_prev[i]
                     led = last * target > 0.0 and abs(last) > self.GROWTH_CONFIRM * inc_sigma
                     confirmed = led or move > self.GROWTH_ALONE * inc_sigma
+                    onset = onset or move > self.BIAS_STEP * inc_sigma
                     if move > self.BIAS_STEP * inc_sigma and confirmed and (new - fast) * new > 0.0:
                         growth = new - fast
                     fast, rest_target = new, target
@@ -623,36 +638,75 @@ class FlowBounds:
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
             self._bias_guard = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
+            if onset:
+                # an upset's onset: the fits start afresh once its rate has grown and shown under every
+                # dead time (ONSET_HOLD ticks on), their intercept then the new rate; meanwhile the
+                # ranges and the kept dead times stand (the reading's fall under the law's answering
+                # raise read as a gain below the prior's lowest, measured on the same draw as below)
+                self._clear_fit()
+                self._hold = self.d_hi + self.ONSET_HOLD
         lam = self.LAMBDA
         dms = []
+        held = self._hold > 0
+        self._hold = max(0, self._hold - 1)
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
-            dms.append(dm)
+            dms.append(0.0 if held else dm)
+            if held:
+                continue
             self._sxx[i] = lam * self._sxx[i] + dm * dm
             self._sxy[i] = lam * self._sxy[i] + dm * dy
             self._syy[i] = lam * self._syy[i] + dy * dy
+            self._sx[i] = lam * self._sx[i] + dm
         for i in range(len(dms) - 1):  # adjacent pairs: a dead time between two ticks
-            self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
-        resid = np.empty(len(self._sxx))
-        gains = np.empty(len(self._sxx))
-        for i in range(len(self._sxx)):
-            g = self._sxy[i] / self._sxx[i] if self._sxx[i] > 1e-12 else self.gain
+            if not held:
+                self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
+        if not held:
+            self._sw = lam * self._sw + 1.0
+            self._sy = lam * self._sy + dy
+        sxx, sxy, syy, sx12 = self._sxx, self._sxy, self._syy, self._sx12
+        intercept = self.kind == "integrating" and self.noise_sigma > 0.0
+        if intercept:
+            # the fit with an intercept (the exponentially weighted sums centred): an input disturbance
+            # moves the reading by a constant rate the model's increments do not explain, and a law that
+            # holds the flow against it holds the model's increment constant off zero. Fitted without one,
+            # that pair (dm constant, dy zero) reads as a gain near zero: the air's fitted range fell to
+            # the prior's lowest gain, 0.6 x the true one, the bounds credited a raise of the command at
+            # that gain and the air floor drove the air 19 % over its setpoint, the coordinator's fuel
+            # after it (programmes campaign, ramp_step_down d0096, 240-260 s, measured).
+            # Only with the rig loop's noise estimate, i.e. with the onset gate that restarts the fits at
+            # an upset (below). Without it (pi, ratio) the guard's rate lags an upset's growth by the
+            # trend's filter, and the collapsed gain's conservative air floor had been making up for that
+            # lag: with the intercept there, pi ran a rich tick after the robustness rich upset on 15 more
+            # of 200 draws (robustness.yaml: 174 -> 160 passed, measured); their fit stays as it was
+            w = max(self._sw, 1e-9)  # (0 right after a fresh start of the fits: every sum is 0)
+            sxx = self._sxx - self._sx * self._sx / w
+            sxy = self._sxy - self._sx * self._sy / w
+            syy = self._syy - np.full(len(self._syy), self._sy * self._sy / w)
+            sx12 = self._sx12 - self._sx[:-1] * self._sx[1:] / w
+        resid = np.empty(len(sxx))
+        gains = np.empty(len(sxx))
+        # a fit whose regressor has too little variation left (a centred sum of a constant increment)
+        # keeps its last gain: its estimate would be the noise's
+        fits = self.gain**2 * sxx >= self.MIN_SNR * self.noise_energy  # (with the intercept only)
+        for i in range(len(sxx)):
+            g = sxy[i] / sxx[i] if sxx[i] > 1e-12 else self.gain
             g = min(max(g, self.prior_lo), self.prior_hi)
             gains[i] = g
-            resid[i] = max(0.0, self._syy[i] - 2.0 * g * self._sxy[i] + g * g * self._sxx[i])
+            resid[i] = max(0.0, syy[i] - 2.0 * g * sxy[i] + g * g * sxx[i])
         # A dead time between two ticks d and d + 1 (the reading interpolates: y = (1 - f) F(k - d) +
         # f F(k - d - 1)): a two-regressor fit per adjacent pair, a = g (1 - f), b = g f, both >= 0.
         pair_best: tuple[float, int, float, float] | None = None  # (residual, i, gain, f)
-        for i in range(len(self._sx12)):
-            s11, s22, s12 = self._sxx[i], self._sxx[i + 1], self._sx12[i]
+        for i in range(len(sx12)):
+            s11, s22, s12 = sxx[i], sxx[i + 1], sx12[i]
             det = s11 * s22 - s12 * s12
             if det <= 1e-12 * max(s11 * s22, 1e-30):
                 continue
-            a = (s22 * self._sxy[i] - s12 * self._sxy[i + 1]) / det
-            b = (s11 * self._sxy[i + 1] - s12 * self._sxy[i]) / det
+            a = (s22 * sxy[i] - s12 * sxy[i + 1]) / det
+            b = (s11 * sxy[i + 1] - s12 * sxy[i]) / det
             if a < 0 or b < 0 or a + b <= 0:
                 continue
-            r = self._syy[i] - 2 * (a * self._sxy[i] + b * self._sxy[i + 1])
+            r = syy[i] - 2 * (a * sxy[i] + b * sxy[i + 1])
             r += a * a * s11 + 2 * a * b * s12 + b * b * s22
             r = max(0.0, r)
             if pair_best is None or r < pair_best[0]:
@@ -671,6 +725,8 @@ class FlowBounds:
         tells = 25.0 * max(self.margin / 2.0, 1e-6) ** 2  # a model move 5 sigma beyond the noise, squared
         informative = self.gain**2 * dm_nom * dm_nom > tells
         self._n_info = lam * self._n_info + (1.0 if informative else 0.0)
+        if not held:
+            self._n_fit = lam * self._n_fit + (1.0 if informative else 0.0)
         # a move the dead-time fits can tell by: on the integrating channel a change of the model's
         # increment (a command held off the rest command ramps the model by a constant, which the reading
         # cannot tell from a steady input disturbance's ramp: after an upset the law holds exactly that)
@@ -683,6 +739,10 @@ class FlowBounds:
             and self._n_info >= self.MIN_INFORMATIVE
         )
         static = self._static_gain(y, m)
+        told = bool(fits.any()) and self._n_fit >= self.MIN_INFORMATIVE
+        if intercept and excited and self.excited and not told:
+            # (integrating) no fit has variation left to tell by: the dead times, gains and estimate stand
+            return
         kept, ranges = [], []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             if static is not None and not excited:
@@ -695,7 +755,7 @@ class FlowBounds:
                 ranges.append(self.g_ranges[i])
                 continue
             kept.append(d)
-            if excited:
+            if excited and (fits[i] or not intercept):
                 g = frac[1] if in_pair and frac is not None else gains[i]
                 lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))

@@ -58,6 +58,7 @@ MODEL_UNCERTAINTY = 1.0
 # soft residual alarms on this many ticks (decaying by one per quiet tick): the model is wrong, say so
 MISMATCH_TICKS = 20
 DRIFT_STEP_FRACTION = 0.1
+BIAS_WINDOW = 60  # ticks of the input bias whose spread is the stuck check's travel uncertainty
 
 
 @dataclass
@@ -78,6 +79,8 @@ class ChannelQuality:
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
     # (value, command, the input bias the command includes: the air observer's b_u, 0 for none) triples
     history: deque[tuple[float, float, float]] = field(default_factory=deque)
+    # the input bias over the last BIAS_WINDOW ticks: its spread is the travel's uncertainty
+    bias_record: deque[float] = field(default_factory=deque)
 
     def check(self, y: float, cmd_v: float | None, period_s: float, bias_v: float = 0.0) -> str | None:
         """Return None if GOOD, else the reason (one short phrase). ``bias_v``: the learnt input bias
@@ -85,6 +88,9 @@ class ChannelQuality:
         self.history.append((y, math.nan if cmd_v is None else cmd_v, bias_v))
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
+        self.bias_record.append(bias_v)
+        while len(self.bias_record) > BIAS_WINDOW:
+            self.bias_record.popleft()
         reason = self._reason(y, period_s)
         if reason is None:
             self.last_good = y
@@ -152,7 +158,11 @@ class ChannelQuality:
         # identical; "stuck" went to hold, whose 0 V let the upset drift the air down, and the resume ran
         # a tick at AFR 13.88 (robustness fuel_delay_2s, smith_pi, seed 7; campaign d0037 likewise). A
         # frozen transmitter under a still bias is caught as before.
-        bias = [h[2] for h in hist[: len(hist) - n + 1]]
+        # The spread is taken over the last BIAS_WINDOW ticks up to that reading, not over the few of the
+        # history: the observer converges over tens of ticks, and over the history's 5 it moved 0.018 V
+        # while it was still 0.034 V short, three quantised readings came out identical 35 s after the
+        # robustness rich upset and "stuck" held the outputs (robustness campaign d0108, nsmpc, 255 s)
+        bias = list(self.bias_record)[: len(self.bias_record) - n + 1]
         unc = max(bias) - min(bias) if bias else 0.0
         travel = 0.0
         for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
@@ -179,6 +189,7 @@ class ChannelQuality:
         self.last_good = None
         self.ticks_since_good = 0
         self.history.clear()
+        self.bias_record.clear()
         self.stuck_at = None
 
 
