@@ -5,6 +5,7 @@ construction; the campaign tests run a 30 s scenario for 2 draws."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -524,6 +525,40 @@ def test_the_out_of_sample_programmes_keep_the_robustness_checks_on_programmes_o
             if a.fuel_lpm and b.fuel_lpm
         ]
         assert min(steps) < 0 < max(steps)  # load goes down as well as up
+
+
+# programmes campaign draw d0096 (hil/campaigns/programmes.yaml): a 1.22 x pump with a 3.3 s dead time, a
+# 1.18 x air valve read 1.77 s late, 1.19 x noise
+D0096 = {
+    "fuel.gain_scale": 1.2197989731669252,
+    "fuel.delay_s": 3.295048777802596,
+    "fuel.a1_scale": 0.9057386886810712,
+    "air.gain_scale": 1.1797431295233058,
+    "air.delay_s": 1.7731445252491407,
+    "sensors.fuel_sigma_lpm": 0.0035685578060033188,
+    "sensors.air_sigma_kg_s": 0.0009516154149342183,
+}
+
+
+def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_swing():
+    """The rich pair (fuel +0.1 V, air -0.1 V at 220 s) on draw d0096 of the out-of-sample programme B,
+    in-process with the real rig loop. Fitted through the two upsets, the bounds' gain ranges bent (the
+    fuel's 28 % low, the air's to the prior's lowest), the guard cut the fuel to 2.03 L/min where the air
+    burnt 3.2 at afr_min (the mixture 71 % lean at 228 s), the air floor then drove the air 15 % over and
+    the coordinator's fuel after it: both flows still swinging at 260 s (limit-cycle checks failed). With
+    the fits restarted at each onset (FlowBounds._fit) the fuel's lowest is 2.45 L/min, the lean peak 37
+    %, and every check of the programme passes (measured)."""
+    from shsts_rt.hil import runner
+    from shsts_rt.hil.scenario import DEFAULT_SCENARIO_DIR
+
+    sc = load_scenario(DEFAULT_SCENARIO_DIR / "programmes" / "ramp_step_down.yaml")
+    sc = dataclasses.replace(sc, seed=100096, plant={**sc.plant, **D0096})
+    res = runner.run_scenario(sc, "nsmpc", inprocess=True)
+    failed = [c["name"] for c in res.checks if not c["passed"]]
+    assert not failed, failed
+    rows = [r for r in res.runs[0].rows if 220.0 <= float(r["t_s"]) <= 240.0]
+    assert min(float(r["actual_fuel_lpm"]) for r in rows) > 2.3
+    assert max(float(r["ratio_error_actual"]) for r in rows) < 0.5
 
 
 def test_seed_per_draw_gives_every_draw_its_own_noise_and_every_controller_the_same(tiny, tmp_path):

@@ -448,6 +448,7 @@ class FlowBounds:
         self._since_info = math.inf  # ticks since the last informative one (a move the fits can tell by)
         self._g_static: float | None = None
         self._hold = 0  # ticks the fits still skip after an upset's onset
+        self._restarted = False  # the fits restarted at an onset and have not told anything since
         self._clear_fit()
         self.upper = self.lower = self.nominal = 0.0
         self.kept: list[int] = list(range(self.d_lo, self.d_hi + 1))
@@ -566,6 +567,7 @@ class FlowBounds:
         if y_prev is None:
             return
         dy = y - y_prev
+        onset = False  # the reading took an upset's onset (a move no kept hypothesis explains, at rest)
         if self.kind == "integrating":
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
             # rate if that dead time is the true one (under a wrong one it is the timing error, which is
@@ -583,7 +585,6 @@ class FlowBounds:
                 0.5 * sum(self.g_ranges[d - self.d_lo]) * abs(m[-1 - d] - m[-2 - d]) <= 3.0 * sigma
                 for d in self.kept
             )
-            onset = False  # the gate took an upset's onset at once under some hypothesis
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -638,13 +639,25 @@ class FlowBounds:
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
             self._bias_guard = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
-            if onset:
-                # an upset's onset: the fits start afresh once its rate has grown and shown under every
-                # dead time (ONSET_HOLD ticks on), their intercept then the new rate; meanwhile the
-                # ranges and the kept dead times stand (the reading's fall under the law's answering
-                # raise read as a gain below the prior's lowest, measured on the same draw as below)
-                self._clear_fit()
-                self._hold = self.d_hi + self.ONSET_HOLD
+        elif self.noise_sigma > 0.0 and self.excited:
+            # lag channel: an input upset's onset is a reading increment beyond BIAS_STEP sigmas that no
+            # kept hypothesis' model move explains, the model at rest under every one of them
+            sigma = max(self.margin / 2.0, 1e-9)
+            inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma)
+            moves = [(0.5 * sum(self.g_ranges[d - self.d_lo]), m[-1 - d] - m[-2 - d]) for d in self.kept]
+            at_rest = all(g * abs(dm) <= 3.0 * sigma for g, dm in moves)
+            onset = at_rest and min(abs(dy - g * dm) for g, dm in moves) > self.BIAS_STEP * inc_sigma
+        if onset:
+            # an upset's onset: the fits start afresh once it has shown under every dead time and the lag
+            # (ONSET_HOLD ticks on), the integrating channel's intercept then the new rate; meanwhile the
+            # ranges and the kept dead times stand. Decision, measured: fitted through it, the reading's
+            # move against the law's (or the guard's) answering command read as a gain far off the
+            # true one: the air's fell to the prior's lowest (below, d0096); the fuel's after the rich
+            # pair's +0.1 V fell 28 % (its upper bound then credited the guard's cut at that gain and the
+            # guard cut the fuel to 2.0 L/min where the air burnt 3.0 at afr_min; same draw, 226 s)
+            self._clear_fit()
+            self._hold = self.d_hi + self.ONSET_HOLD
+            self._restarted = True
         lam = self.LAMBDA
         dms = []
         held = self._hold > 0
@@ -688,7 +701,7 @@ class FlowBounds:
         gains = np.empty(len(sxx))
         # a fit whose regressor has too little variation left (a centred sum of a constant increment)
         # keeps its last gain: its estimate would be the noise's
-        fits = self.gain**2 * sxx >= self.MIN_SNR * self.noise_energy  # (with the intercept only)
+        fits = self.gain**2 * sxx >= self.MIN_SNR * self.noise_energy
         for i in range(len(sxx)):
             g = sxy[i] / sxx[i] if sxx[i] > 1e-12 else self.gain
             g = min(max(g, self.prior_lo), self.prior_hi)
@@ -740,9 +753,11 @@ class FlowBounds:
         )
         static = self._static_gain(y, m)
         told = bool(fits.any()) and self._n_fit >= self.MIN_INFORMATIVE
-        if intercept and excited and self.excited and not told:
-            # (integrating) no fit has variation left to tell by: the dead times, gains and estimate stand
+        if excited and self.excited and not told and (intercept or self._restarted):
+            # no fit has variation left to tell by (with the intercept, a constant increment has none), or
+            # none yet since an onset restarted them: the dead times, gains and estimate stand
             return
+        self._restarted = False
         kept, ranges = [], []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             if static is not None and not excited:
@@ -755,7 +770,7 @@ class FlowBounds:
                 ranges.append(self.g_ranges[i])
                 continue
             kept.append(d)
-            if excited and (fits[i] or not intercept):
+            if excited and (fits[i] or not intercept):  # (a lag fit is refitted once told)
                 g = frac[1] if in_pair and frac is not None else gains[i]
                 lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))

@@ -718,6 +718,7 @@ class TwoChannelController:
 
         # 2 predict (with the command applied over the last period)
         f_hat = fuel.predict(meas.fuel_lpm, self.u_prev["fuel"])
+        self._fuel_bounds.noise_sigma = self._fuel_noise  # (the onset test's noise: FlowBounds._fit)
         self._fuel_hi = self._fuel_bounds.update(meas.fuel_lpm, self.u_prev["fuel"])[1]
         self._air_bounds.noise_sigma = self._air_noise
         self._air_bounds.update(meas.air_kg_s, self.u_prev["air"])
