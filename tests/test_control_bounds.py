@@ -85,12 +85,13 @@ def test_air_lower_bound_holds_while_the_air_is_closed_down(gain_scale, delay):
         assert lo <= actual[k] + 1e-9, (k, lo, actual[k])
 
 
-def _air_run(inputs, *, sigma, estimate, seed, noisy=True, spike=0.0, confirm=None):
+def _air_run(inputs, *, sigma, estimate, seed, noisy=True, spike=0.0, confirm=None, grows=None):
     """An air channel at rest (0.9 kg/s, command 0 V) whose valve takes the input disturbance ``inputs``
     (V per tick), the command held (the model still), the reading 2 ticks late, with white noise of
     ``sigma`` (``noisy``) and ``spike`` added to the reading at tick 20; the bounds with the rig loop's
     noise estimate ``estimate`` and, with ``confirm``, both of the growth's rules at that many sigmas
-    (inf: the rate alone). Per tick: (actual now, the guard's bound now, the guard's bound one period
+    (inf: the rate alone), with ``grows`` the ticks an onset's further growth is followed at once (0:
+    none). Per tick: (actual now, the guard's bound now, the guard's bound one period
     ahead, actual one period ahead, the floor's bound now)."""
     model = AirModelConfig(noise_sigma=sigma)
     rng = np.random.default_rng(seed)
@@ -101,6 +102,8 @@ def _air_run(inputs, *, sigma, estimate, seed, noisy=True, spike=0.0, confirm=No
     b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
     if confirm is not None:
         b.GROWTH_CONFIRM = b.GROWTH_ALONE = confirm
+    if grows is not None:
+        b.ONSET_GROWS = grows
     b.reset(reading[0], 0.0)
     b.noise_sigma = estimate
     out = []
@@ -162,6 +165,21 @@ def test_the_guards_rate_counts_a_confirmed_onsets_growth_one_tick_more():
     with_growth = sum(_holds_from_the_onset(_air_onset(s)) for s in range(20))
     without = sum(_holds_from_the_onset(_air_onset(s, confirm=math.inf)) for s in range(20))
     assert with_growth >= 15 and without <= 1, (with_growth, without)
+
+
+def test_an_onsets_rate_still_growing_the_tick_after_is_followed_at_once():
+    """A -0.06 V upset that begins late in a tick (a sixth of it in the first increment): the gate takes
+    the onset, but the next increment's growth is within its 4 sigmas and was smoothed, so the guard's
+    bound one period ahead stood above the actual air. Followed at once (and grown) on the tick after an
+    onset, the bound holds from the onset on 20 of 20 noise seeds (measured), smoothed on 9."""
+    inputs = [0.0] * 30 + [-0.01] + [-0.06] * 12
+
+    def holds(grows):
+        runs = [_air_run(inputs, sigma=0.0008, estimate=0.0008, seed=s, grows=grows) for s in range(20)]
+        return sum(_holds_from_the_onset(out) for out in runs)
+
+    followed, smoothed = holds(None), holds(0)
+    assert followed >= 18 and smoothed <= 12, (followed, smoothed)
 
 
 def test_a_lone_spike_at_rest_is_not_grown_into_a_faster_onset():

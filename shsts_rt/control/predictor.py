@@ -400,6 +400,7 @@ class FlowBounds:
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     GROWTH_CONFIRM = 1.0  # an onset's growth counts if the tick before moved the same way by these sigmas
     GROWTH_ALONE = 6.0  # ... or if the onset's own move is beyond these sigmas
+    ONSET_GROWS = 2  # ticks after an onset a further move the same way is its rate still growing
     ONSET_HOLD = 3  # ticks beyond the longest dead time the fits skip after an onset (its rate's growth)
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
@@ -482,6 +483,8 @@ class FlowBounds:
         self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
         self._bias_growth = np.zeros(n)  # ... and the last such change while it grew the rate (an onset)
         self._target_prev = np.zeros(n)  # the last tick's unexplained increment while at rest (else 0)
+        self._onset_age = np.full(n, np.inf)  # ticks since the gate took an onset (inf: none)
+        self._onset_sign = np.zeros(n)  # ... and the way it moved the rate
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
 
     def reset(self, y: float, u: float) -> None:
@@ -626,12 +629,30 @@ class FlowBounds:
                     last = self._target_prev[i]
                     led = last * target > 0.0 and abs(last) > self.GROWTH_CONFIRM * inc_sigma
                     confirmed = led or move > self.GROWTH_ALONE * inc_sigma
-                    onset = onset or move > self.BIAS_STEP * inc_sigma
-                    if move > self.BIAS_STEP * inc_sigma and confirmed and (new - fast) * new > 0.0:
+                    took = move > self.BIAS_STEP * inc_sigma
+                    onset = onset or took
+                    # the ticks right after an onset the gate took: its rate is still growing (the servo's
+                    # lag, a start within a tick), so a further move the same way is taken at once and
+                    # grown too, however small; the gate's smoothing is for noise about a settled rate.
+                    # Decision, measured: smoothed, the second increment of a -0.1 V air upset (-0.012
+                    # against the onset's -0.007 kg/s, 3 sigma) left the guard's bound one period ahead
+                    # 2.3 % above the actual air and the fuel ran a tick at AFR 13.98 (programmes
+                    # step_down_up d0020, 204 s; d0093 13.83)
+                    grows = (
+                        not took
+                        and self._onset_age[i] < self.ONSET_GROWS
+                        and (target - fast) * self._onset_sign[i] > 0.0
+                    )
+                    if grows:
+                        new = target
+                    if (took and confirmed or grows) and (new - fast) * new > 0.0:
                         growth = new - fast
+                    if took:
+                        self._onset_age[i], self._onset_sign[i] = 0.0, math.copysign(1.0, target - fast)
                     fast, rest_target = new, target
                 else:
                     fast = a * fast + (1.0 - a) * target
+                self._onset_age[i] += 1.0
                 self._bias_growth[i] = growth
                 self._target_prev[i] = rest_target
                 self._bias_fast[i] = fast
