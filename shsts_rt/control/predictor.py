@@ -673,7 +673,7 @@ class FlowBounds:
             # (ONSET_HOLD ticks on), the integrating channel's intercept then the new rate; meanwhile the
             # ranges and the kept dead times stand. Decision, measured: fitted through it, the reading's
             # move against the law's (or the guard's) answering command read as a gain far off the
-            # true one: the air's fell to the prior's lowest (below, d0096); the fuel's after the rich
+            # true one: the air's fell to the prior's lowest (d0096, below); the fuel's after the rich
             # pair's +0.1 V fell 28 % (its upper bound then credited the guard's cut at that gain and the
             # guard cut the fuel to 2.0 L/min where the air burnt 3.0 at afr_min; same draw, 226 s)
             self._clear_fit()
@@ -709,7 +709,7 @@ class FlowBounds:
             # that gain and the air floor drove the air 19 % over its setpoint, the coordinator's fuel
             # after it (programmes campaign, ramp_step_down d0096, 240-260 s, measured).
             # Only with the rig loop's noise estimate, i.e. with the onset gate that restarts the fits at
-            # an upset (below). Without it (pi, ratio) the guard's rate lags an upset's growth by the
+            # an upset (above). Without it (pi, ratio) the guard's rate lags an upset's growth by the
             # trend's filter, and the collapsed gain's conservative air floor had been making up for that
             # lag: with the intercept there, pi ran a rich tick after the robustness rich upset on 15 more
             # of 200 draws (robustness.yaml: 174 -> 160 passed, measured); their fit stays as it was
