@@ -1,12 +1,13 @@
-# Out-of-sample load programmes (hil/scenarios/programmes/): two programmes the controllers were not
-# developed on (steps down as well as up, a ramp faster than the fuel dead time, single-channel and lean
-# upsets), on 100 plants drawn over the issue 11 ranges with a draw seed no other spec uses, and a noise
-# seed per draw. The robustness campaigns run one programme (robustness/nominal); this one asks whether
-# what passes there passes on programmes and plants it was not tuned against.
+# Out-of-sample load programmes (hil/scenarios/programmes/): three programmes the controllers were not
+# developed on (steps down as well as up, a ramp faster than the fuel dead time, a low load, changes of one
+# flow alone, single-channel and lean upsets), on 100 plants drawn over the issue 11 ranges with a draw
+# seed no other spec uses, and a noise seed per draw. The robustness campaigns run one programme
+# (robustness/nominal); this one asks whether what passes there passes on programmes and plants it was
+# not tuned against.
 #   shsts-rt hil campaign hil/campaigns/programmes.yaml --out out/campaign-programmes --workers 2
 name: programmes
 title: "out-of-sample programmes, issue 11 ranges, a noise seed per draw"
-scenarios: [programmes/step_down_up, programmes/ramp_step_down]
+scenarios: [programmes/step_down_up, programmes/ramp_step_down, programmes/low_load]
 controllers: [nsmpc, lmpc, smith_pi, pi, ratio]
 draws: 100
 draw_seed: 2027
