@@ -5,7 +5,6 @@ construction; the campaign tests run a 30 s scenario for 2 draws."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -527,19 +526,6 @@ def test_the_out_of_sample_programmes_keep_the_robustness_checks_on_programmes_o
         assert min(steps) < 0 < max(steps)  # load goes down as well as up
 
 
-# programmes campaign draw d0096 (hil/campaigns/programmes.yaml): a 1.22 x pump with a 3.3 s dead time, a
-# 1.18 x air valve read 1.77 s late, 1.19 x noise
-D0096 = {
-    "fuel.gain_scale": 1.2197989731669252,
-    "fuel.delay_s": 3.295048777802596,
-    "fuel.a1_scale": 0.9057386886810712,
-    "air.gain_scale": 1.1797431295233058,
-    "air.delay_s": 1.7731445252491407,
-    "sensors.fuel_sigma_lpm": 0.0035685578060033188,
-    "sensors.air_sigma_kg_s": 0.0009516154149342183,
-}
-
-
 def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_swing():
     """The rich pair (fuel +0.1 V, air -0.1 V at 220 s) on draw d0096 of the out-of-sample programme B,
     in-process with the real rig loop. Fitted through the two upsets, the bounds' gain ranges bent (the
@@ -549,11 +535,16 @@ def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_sw
     the fits restarted at each onset (FlowBounds._fit) the fuel's lowest is 2.45 L/min, the lean peak 37
     %, and every check of the programme passes (measured)."""
     from shsts_rt.hil import runner
-    from shsts_rt.hil.scenario import DEFAULT_SCENARIO_DIR
 
-    sc = load_scenario(DEFAULT_SCENARIO_DIR / "programmes" / "ramp_step_down.yaml")
-    sc = dataclasses.replace(sc, seed=100096, plant={**sc.plant, **D0096})
-    res = runner.run_scenario(sc, "nsmpc", inprocess=True)
+    # the campaign's own task: a 1.22 x pump with a 3.3 s dead time, a 1.18 x valve read 1.77 s late,
+    # 1.19 x noise, noise seed 100096
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "programmes.yaml")
+    (task,) = [
+        t
+        for t in campaign.campaign_tasks(c)
+        if (t["scenario"], t["controller"], t["draw"]) == ("ramp_step_down", "nsmpc", 96)
+    ]
+    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
     failed = [c["name"] for c in res.checks if not c["passed"]]
     assert not failed, failed
     rows = [r for r in res.runs[0].rows if 220.0 <= float(r["t_s"]) <= 240.0]

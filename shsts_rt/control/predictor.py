@@ -570,24 +570,23 @@ class FlowBounds:
         if y_prev is None:
             return
         dy = y - y_prev
+        sigma = max(self.margin / 2.0, 1e-9)
+        # a reading increment's noise sigma, from the rig loop's estimate (0 without one: no onset test)
+        inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma) if self.noise_sigma > 0 else 0.0
+        # per kept dead time: the middle of its gain range and the model's increment this reading shows
+        moves = [(0.5 * sum(self.g_ranges[d - self.d_lo]), m[-1 - d] - m[-2 - d]) for d in self.kept]
+        # the model at rest under every kept dead time: only then is a reading's move no response to the
+        # commands under any hypothesis still consistent with the record (an upset's onset). Under one
+        # hypothesis alone it is not: a reading falling one tick after a commanded air decrease is "still"
+        # under the longest dead time, whose onset rate taken at once dropped the guard's bound 0.07 kg/s
+        # below the air floor's and cut the fuel 48 % under its setpoint on a 100 -> 70 % load step
+        # (campaign draw seed 32, d0036: fuel 3.66 -> 1.9 L/min, measured)
+        at_rest = all(g * abs(dm) <= 3.0 * sigma for g, dm in moves)
         onset = False  # the reading took an upset's onset (a move no kept hypothesis explains, at rest)
         if self.kind == "integrating":
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
             # rate if that dead time is the true one (under a wrong one it is the timing error, which is
             # why each hypothesis keeps its own: the bounds take the extremes over them), smoothed
-            sigma = max(self.margin / 2.0, 1e-9)
-            # a reading increment's noise sigma, from the rig loop's estimate (0 without one)
-            inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma) if self.noise_sigma > 0 else 0.0
-            # the model at rest under every kept dead time: only then is a reading's move no response to
-            # the commands under any hypothesis still consistent with the record (an upset's onset). Under
-            # one hypothesis alone it is not: a reading falling one tick after a commanded air decrease is
-            # "still" under the longest dead time, whose onset rate taken at once dropped the guard's
-            # bound 0.07 kg/s below the air floor's and cut the fuel 48 % under its setpoint on a 100 ->
-            # 70 % load step (campaign draw seed 32, d0036: fuel 3.66 -> 1.9 L/min, measured)
-            at_rest = all(
-                0.5 * sum(self.g_ranges[d - self.d_lo]) * abs(m[-1 - d] - m[-2 - d]) <= 3.0 * sigma
-                for d in self.kept
-            )
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -660,13 +659,9 @@ class FlowBounds:
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
             self._bias_guard = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
-        elif self.noise_sigma > 0.0 and self.excited:
+        elif inc_sigma > 0.0 and self.excited:
             # lag channel: an input upset's onset is a reading increment beyond BIAS_STEP sigmas that no
             # kept hypothesis' model move explains, the model at rest under every one of them
-            sigma = max(self.margin / 2.0, 1e-9)
-            inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma)
-            moves = [(0.5 * sum(self.g_ranges[d - self.d_lo]), m[-1 - d] - m[-2 - d]) for d in self.kept]
-            at_rest = all(g * abs(dm) <= 3.0 * sigma for g, dm in moves)
             onset = at_rest and min(abs(dy - g * dm) for g, dm in moves) > self.BIAS_STEP * inc_sigma
         if onset:
             # an upset's onset: the fits start afresh once it has shown under every dead time and the lag
@@ -680,22 +675,18 @@ class FlowBounds:
             self._hold = self.d_hi + self.ONSET_HOLD
             self._restarted = True
         lam = self.LAMBDA
-        dms = []
-        held = self._hold > 0
+        held = self._hold > 0  # the ticks after an onset: the fits skip the upset's rise
         self._hold = max(0, self._hold - 1)
-        for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
-            dm = m[-1 - d] - m[-2 - d]  # the model's increment that shows in this reading under d
-            dms.append(0.0 if held else dm)
-            if held:
-                continue
-            self._sxx[i] = lam * self._sxx[i] + dm * dm
-            self._sxy[i] = lam * self._sxy[i] + dm * dy
-            self._syy[i] = lam * self._syy[i] + dy * dy
-            self._sx[i] = lam * self._sx[i] + dm
-        for i in range(len(dms) - 1):  # adjacent pairs: a dead time between two ticks
-            if not held:
-                self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
         if not held:
+            # the model's increment that shows in this reading under each dead time d
+            dms = [m[-1 - d] - m[-2 - d] for d in range(self.d_lo, self.d_hi + 1)]
+            for i, dm in enumerate(dms):
+                self._sxx[i] = lam * self._sxx[i] + dm * dm
+                self._sxy[i] = lam * self._sxy[i] + dm * dy
+                self._syy[i] = lam * self._syy[i] + dy * dy
+                self._sx[i] = lam * self._sx[i] + dm
+            for i in range(len(dms) - 1):  # adjacent pairs: a dead time between two ticks
+                self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
             self._sw = lam * self._sw + 1.0
             self._sy = lam * self._sy + dy
         sxx, sxy, syy, sx12 = self._sxx, self._sxy, self._syy, self._sx12
@@ -716,7 +707,7 @@ class FlowBounds:
             w = max(self._sw, 1e-9)  # (0 right after a fresh start of the fits: every sum is 0)
             sxx = self._sxx - self._sx * self._sx / w
             sxy = self._sxy - self._sx * self._sy / w
-            syy = self._syy - np.full(len(self._syy), self._sy * self._sy / w)
+            syy = self._syy - self._sy * self._sy / w
             sx12 = self._sx12 - self._sx[:-1] * self._sx[1:] / w
         resid = np.empty(len(sxx))
         gains = np.empty(len(sxx))

@@ -77,15 +77,16 @@ class ChannelQuality:
     last_good: float | None = None
     ticks_since_good: int = 0
     stuck_at: float | None = None  # latched once detected: BAD until the reading moves again
-    # (value, command, the input bias the command includes: the air observer's b_u, 0 for none) triples
-    history: deque[tuple[float, float, float]] = field(default_factory=deque)
-    # the input bias over the last BIAS_WINDOW ticks: its spread is the travel's uncertainty
+    # (value, command) pairs over the stuck check's ticks and the dead time
+    history: deque[tuple[float, float]] = field(default_factory=deque)
+    # the input bias the command includes (the air observer's b_u, 0 for none) over the last BIAS_WINDOW
+    # ticks: its spread is the travel's uncertainty
     bias_record: deque[float] = field(default_factory=deque)
 
     def check(self, y: float, cmd_v: float | None, period_s: float, bias_v: float = 0.0) -> str | None:
         """Return None if GOOD, else the reason (one short phrase). ``bias_v``: the learnt input bias
         ``cmd_v`` already includes (integrating channel), whose recent movement is its uncertainty."""
-        self.history.append((y, math.nan if cmd_v is None else cmd_v, bias_v))
+        self.history.append((y, math.nan if cmd_v is None else cmd_v))
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
         self.bias_record.append(bias_v)
