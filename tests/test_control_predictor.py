@@ -111,6 +111,36 @@ def test_integrating_predictor_with_trend_has_no_offset_under_input_disturbance(
     assert abs(preds0[-1] - ys[-1]) > 0.01  # the plain Smith predictor keeps an offset on an integrator
 
 
+def test_the_integrating_predictor_takes_the_gain_the_record_shows():
+    """An air valve 1.25 x the model's: the plain Smith predictor on the integrating channel is wrong by
+    the gain error of every move still inside the dead time; with the gain set (the rig loop's estimate,
+    FlowBounds) it is exact again once the moves made before it have left the dead time."""
+    import dataclasses
+
+    model = AirModelConfig()
+    plant = dataclasses.replace(model, gain=1.25 * model.gain)
+    rng = np.random.default_rng(5)
+    u = np.repeat(rng.uniform(-0.2, 0.2, 16), 4)
+    d = 2
+    ys, meas = _delayed_plant(plant, 1.0, d, u)
+    p = ModelPredictor(model, 1.0, trend_gain=0.0)
+    p.set_delay(d)
+    p.reset(meas[0], 0.0)
+    k_set = 30
+    preds = []
+    for k in range(len(u)):
+        if k == k_set:
+            before = p.update(meas[k], u[k - 1])
+            preds.append(before)
+            p.set_gain(plant.gain)
+            continue
+        preds.append(p.update(meas[k], u[k - 1] if k else 0.0))
+    err = np.abs(np.array(preds) - ys)
+    assert err[10:k_set].max() > 0.005  # the wrong gain: off by the moves inside the dead time
+    np.testing.assert_allclose(preds[k_set + d + 2 :], ys[k_set + d + 2 :], atol=1e-9)
+    assert p.gain == pytest.approx(plant.gain)
+
+
 def test_the_air_trend_within_its_noise_is_shrunk_and_a_disturbance_ramp_passes_whole():
     model = AirModelConfig()
     n = 80

@@ -552,6 +552,28 @@ def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_sw
     assert max(float(r["ratio_error_actual"]) for r in rows) < 0.5
 
 
+def test_an_air_upset_on_a_hot_slow_valve_is_rejected_without_a_limit_cycle():
+    """The +0.1 V air upset at 240 s of the out-of-sample low-load programme on draw d0007 (a 1.29 x
+    valve read 1.84 s late), in-process with the real rig loop. With the model's gain in the air law's
+    predictor the air undershot after the upset and swung 1.6 % of its setpoint 10-30 s later (the
+    limit-cycle check failed); with the gain the record shows (the bounds' fit, as on the fuel) the
+    swing is under the 1 % limit and every check of the programme passes (measured)."""
+    from shsts_rt.hil import runner
+
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "programmes.yaml")
+    (task,) = [
+        t
+        for t in campaign.campaign_tasks(c)
+        if (t["scenario"], t["controller"], t["draw"]) == ("low_load", "nsmpc", 7)
+    ]
+    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
+    failed = [c["name"] for c in res.checks if not c["passed"]]
+    assert not failed, failed
+    rows = [r for r in res.runs[0].rows if 250.0 <= float(r["t_s"]) <= 270.0]
+    air = [float(r["actual_air_kg_s"]) for r in rows]
+    assert (max(air) - min(air)) / 2 < 0.01 * float(rows[0]["sp_air_kg_s"])
+
+
 def test_seed_per_draw_gives_every_draw_its_own_noise_and_every_controller_the_same(tiny, tmp_path):
     tiny.write_text(SPEC + "seed_per_draw: true\n")
     c = campaign.load_campaign(tiny)

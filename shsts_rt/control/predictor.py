@@ -294,10 +294,11 @@ class ModelPredictor:
         return self.model.gain * self._gain_factor
 
     def set_gain(self, g: float) -> None:
-        """Lag channel: use static gain g from now on (the rig loop's estimate, FlowBounds). The model
-        history is rescaled and the residual shifted with it, so the prediction moves only by what the
-        new gain says about the moves still inside the dead time (no bump)."""
-        if self.model.kind != "lag" or not g > 0:
+        """Use gain g from now on (the rig loop's estimate, FlowBounds): the lag channel's static gain,
+        the integrating channel's rate per volt. The model history is rescaled and the residual shifted
+        with it, so the prediction moves only by what the new gain says about the moves still inside the
+        dead time (no bump)."""
+        if not g > 0:
             return
         f = g / self.gain
         if abs(f - 1.0) < 1e-9:

@@ -244,10 +244,16 @@ class TwoChannelController:
                 and abs(d_est - (pred.d + pred.d_frac)) > DELAY_DEADBAND
             ):
                 pred.set_delay(d_est)
-            # the lag channel's gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded,
-            # 2.0 unloaded); the feed-forward's static inverse uses the same estimate
+            # the gain likewise (the fuel pump's K is an assumption: 1.553 L/min/V loaded, 2.0 unloaded;
+            # the air valve's k' varies 0.7-1.3 x over the rigs of the range); the feed-forward's inverse
+            # (the lag's static one, the integrating channel's velocity one) uses the same estimate.
+            # The integrating channel's estimate exists once its fit is trusted (``excited``). Decision,
+            # measured (docs/control.md "The air law's predictor takes the valve's gain"): with the
+            # model's gain the air law's observer read a 1.2-1.3 x valve's stronger response to its own
+            # counter-command as a moving disturbance, undershot after a +0.1 V upset and swung 1.0-1.6
+            # % 10-30 s later (7 of the 100 low-load programme draws, 0 with the estimate)
             g = bounds.gain_estimate()
-            if g is not None and bounds.kind == "lag" and abs(g / self._gain_est[ch] - 1.0) > GAIN_DEADBAND:
+            if g is not None and abs(g / self._gain_est[ch] - 1.0) > GAIN_DEADBAND:
                 self._gain_est[ch] = g
                 if isinstance(pred, ModelPredictor):
                     pred.set_gain(g)
@@ -662,7 +668,7 @@ class TwoChannelController:
                 # pulse that moves the flow by this tick's change of the coordinator's shift (not the
                 # envelope's: its selects use readings up to 3 s old and must not be chased that hard)
                 step_shift = coord_shift - self._shift_prev[ch]
-                ff = (rate_ref + step_shift / dt) / ccfg.model.gain
+                ff = (rate_ref + step_shift / dt) / self._gain_est[ch]
                 self._shift_prev[ch] = coord_shift
                 law_ref = (
                     ref - step_shift
@@ -692,7 +698,7 @@ class TwoChannelController:
             self.ff[ch] = ff
             # the coordination part of the feed-forward drives the shift model (see _realised)
             ff_coord = ff - (
-                rate_ref / ccfg.model.gain
+                rate_ref / self._gain_est[ch]
                 if ccfg.model.kind == "integrating"
                 else (ref - base_ref - coord_shift) / self._gain_est[ch]
             )
