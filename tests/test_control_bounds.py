@@ -184,18 +184,35 @@ def test_an_onsets_rate_still_growing_the_tick_after_is_followed_at_once():
 
 def test_a_lone_spike_at_rest_is_not_grown_into_a_faster_onset():
     """The growth needs the tick before to have moved the same way (the ramp's partial first increment)
-    or a move beyond GROWTH_ALONE (6) sigmas of an increment (1.13 g/s here). A single reading 6 g/s low
-    at rest (5.3 sigma: past the gate's 4, short of 6) is taken as an onset at once but not grown: the
-    guard's bound bottoms at 0.8759 kg/s (measured), grown it would at 0.8639. At 8 g/s (7 sigma) it is
-    grown: 0.8539 against 0.8699."""
+    or a move beyond GROWTH_ALONE (5) sigmas of an increment (1.13 g/s here). A single reading 5 g/s low
+    at rest (4.4 sigma: past the gate's 4, short of 5) is taken as an onset at once but not grown: the
+    guard's bound bottoms at 0.8789 kg/s (measured). At 6 g/s (5.3 sigma) it is grown: 0.8639."""
 
     def lowest(spike):
         out = _air_onset(0, spike=spike, noisy=False)
         assert any(g < lo - 0.005 for _a, g, _n, _a1, lo in out)  # the gate took it at once
         return min(g for _a, g, _n, _a1, _lo in out)
 
-    assert lowest(-0.006) > 0.87
-    assert lowest(-0.008) < 0.86
+    assert lowest(-0.005) > 0.875
+    assert lowest(-0.006) < 0.87
+
+
+def test_an_onset_past_five_sigmas_is_grown_without_the_tick_before(monkeypatch):
+    """A -0.1 V valve upset from a tick's start, read 2 ticks late at twice the model's noise (1.6 g/s,
+    the rig loop's estimate the same): the first increment is the servo lag's share of the rate (0.57 of
+    it at best, less when the upset starts within the tick), about 5-6 sigma of an increment here, and
+    the tick before shows nothing. Grown from 5 sigma alone the guard's bound holds the actual air from
+    the onset on 14 of 20 noise seeds, from 6 on 8 (measured: the rest are the first increment's
+    shortfall, which no rate from one reading can see)."""
+    inputs = [0.0] * 30 + [-0.1] * 12
+
+    def holds(alone):
+        monkeypatch.setattr(FlowBounds, "GROWTH_ALONE", alone)
+        runs = [_air_run(inputs, sigma=0.0016, estimate=0.0016, seed=s) for s in range(20)]
+        return sum(_holds_from_the_onset(out) for out in runs)
+
+    five, six = holds(5.0), holds(6.0)
+    assert five >= 12 and six <= 10, (five, six)
 
 
 def _air_loop(gain_scale: float, delay: int, seed: int, ticks: int = 140):

@@ -574,6 +574,31 @@ def test_an_air_upset_on_a_hot_slow_valve_is_rejected_without_a_limit_cycle():
     assert (max(air) - min(air)) / 2 < 0.01 * float(rows[0]["sp_air_kg_s"])
 
 
+def test_an_air_upset_under_a_noisy_reading_opens_the_onset_gate():
+    """The rich pair at 220 s of the robustness programme on noise-seed-2 draw d0011 (a 0.74 x valve read
+    1.7 s late, 1.98 x noise), in-process with the real rig loop. The guard's onset gate opens only while
+    the model is at rest under every kept dead time, "at rest" meaning within the reading's noise: taken
+    at the configured noise (0.8 g/s) the law's own answer to the 2 x noisy reading (a 0.0116 V command,
+    2.6 g/s of model move under the shortest dead time) kept it shut through the -0.1 V upset, the guard
+    followed at the filtered rate and the mixture ran 4 ticks below AFR 14, to 13.67 (measured). At the
+    noise the rig loop estimates, the gate takes the onset and no tick past the causal window is rich.
+    (With the noise estimate biased low at start-up, before e9d1552's successor, a false onset at 21 s had
+    frozen the kept dead times without the shortest one, which hid the fault.)"""
+    from shsts_rt.hil import runner
+
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "robustness-noise2.yaml")
+    (task,) = [
+        t
+        for t in campaign.campaign_tasks(c)
+        if (t["scenario"], t["controller"], t["draw"]) == ("nominal", "nsmpc", 11)
+    ]
+    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
+    failed = [c["name"] for c in res.checks if not c["passed"]]
+    assert not failed, failed
+    rows = [r for r in res.runs[0].rows if 224.0 <= float(r["t_s"]) <= 230.0]
+    assert min(float(r["ratio_error_actual"]) for r in rows) > -0.0476  # AFR 14.0 from 224 s on
+
+
 def test_seed_per_draw_gives_every_draw_its_own_noise_and_every_controller_the_same(tiny, tmp_path):
     tiny.write_text(SPEC + "seed_per_draw: true\n")
     c = campaign.load_campaign(tiny)

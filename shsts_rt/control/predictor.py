@@ -400,7 +400,7 @@ class FlowBounds:
     BIAS_STEP = 4.0  # the guard's rate: a change beyond this many sigmas of a reading increment at once
     PAIR_GAIN = 0.5  # a pair fit replaces the best single dead time when its residual is below this share
     GROWTH_CONFIRM = 1.0  # an onset's growth counts if the tick before moved the same way by these sigmas
-    GROWTH_ALONE = 6.0  # ... or if the onset's own move is beyond these sigmas
+    GROWTH_ALONE = 5.0  # ... or if the onset's own move is beyond these sigmas
     ONSET_GROWS = 2  # ticks after an onset a further move the same way is its rate still growing
     ONSET_HOLD = 3  # ticks beyond the longest dead time the fits skip after an onset (its rate's growth)
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
@@ -581,8 +581,13 @@ class FlowBounds:
         # hypothesis alone it is not: a reading falling one tick after a commanded air decrease is "still"
         # under the longest dead time, whose onset rate taken at once dropped the guard's bound 0.07 kg/s
         # below the air floor's and cut the fuel 48 % under its setpoint on a 100 -> 70 % load step
-        # (campaign draw seed 32, d0036: fuel 3.66 -> 1.9 L/min, measured)
-        at_rest = all(g * abs(dm) <= 3.0 * sigma for g, dm in moves)
+        # (campaign draw seed 32, d0036: fuel 3.66 -> 1.9 L/min, measured). "Within the noise" is the
+        # reading's noise as the gate takes it (the rig loop's estimate where it is larger than the
+        # configured one): at the configured noise a 2 x noisy reading's own wander kept the law's
+        # command moving by more than that, and the gate shut through a -0.1 V air upset on a 0.74 x
+        # valve (robustness noise seed 2, d0011: the fuel guard followed at the filtered rate and the
+        # mixture ran at AFR 13.7 for 4 ticks, measured)
+        at_rest = all(g * abs(dm) <= 3.0 * max(sigma, self.noise_sigma) for g, dm in moves)
         onset = False  # the reading took an upset's onset (a move no kept hypothesis explains, at rest)
         if self.kind == "integrating":
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's

@@ -132,6 +132,12 @@ class TwoChannelController:
         self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
         self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
         self._noise_var = {"fuel": 0.0, "air": 0.0}
+        self._noise_sum = {"fuel": 0.0, "air": 0.0}
+        self._noise_w = {"fuel": 0.0, "air": 0.0}
+        self._d2_hist: dict[str, deque[float]] = {
+            "fuel": deque(maxlen=self.NOISE_WINDOW),
+            "air": deque(maxlen=self.NOISE_WINDOW),
+        }
         self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
         self._fuel_noise = 0.0  # ... and of the fuel reading, L/min
         self._shift_model = {
@@ -201,12 +207,22 @@ class TwoChannelController:
         self._shift_x = {ch: np.zeros(len(m[1])) for ch, m in self._shift_model.items()}
         self._realised = {"fuel": 0.0, "air": 0.0}  # flow moved by the coordination feed-forward so far
 
-    NOISE_FILTER = 0.97  # EWMA factor of the air estimate's noise (about 30 ticks)
+    NOISE_FILTER = 0.97  # EWMA factor of the noise estimate (about 30 ticks)
+    NOISE_WINDOW = 61  # ticks of second differences whose median scales the winsorisation
+    NOISE_MEDIAN_MIN = 10  # ... once it has this many (before: the model's noise as a floor)
 
     def _track_noise(self) -> None:
         """Estimate each reading's noise sigma from its model residual's second differences
         (r(k) - 2 r(k-1) + r(k-2): an offset and a ramp, i.e. an input disturbance on the integrating
-        channel, drop out; white noise gives 6 sigma^2), smoothed over ~30 ticks (NOISE_FILTER)."""
+        channel, drop out; white noise gives 6 sigma^2): an EWMA of their squares over ~30 ticks
+        (NOISE_FILTER), divided by its weight so far (unbiased from the first ticks), each square
+        winsorised at 3 sigma of a robust scale, the median of the magnitudes over the last
+        NOISE_WINDOW ticks (1.4826 / sqrt(6) x it for white noise). Decision, measured (docs/control.md
+        "The noise estimate"): the EWMA from 0 was (1 - 0.97^n) of the variance for ~60 ticks and the
+        guard's onset gate took 2-3 sigma increments as upsets at start-up (7 % fuel cuts at a steady 30
+        % load); divided by its weight with the clip at its own 3 sigma it took a start-up's model errors
+        at full weight (5-10 x the noise for 20 s); the median alone is unbiased and robust but twice as
+        noisy (the campaign's programmes 293 -> 269 of 300 passed)."""
         for ch in ("fuel", "air"):
             pred = getattr(self, ch).predictor
             if not isinstance(pred, ModelPredictor):
@@ -215,15 +231,20 @@ class TwoChannelController:
             hist.append(pred.components()["resid"])
             if len(hist) == 3:
                 d2 = hist[2] - 2.0 * hist[1] + hist[0]
-                # winsorised at 3 sigma (the estimate's, or the model's while it is smaller): the one-tick
-                # kink an input disturbance makes at its onset is not noise (measured: Fig. 7's onset alone
-                # widened the dead band to 0.7 % for 30 s and the fuel stopped following the air early)
-                sigma = math.sqrt(self._noise_var[ch])
-                clip = 3.0 * math.sqrt(6.0) * max(sigma, getattr(self.cfg, ch).model.noise_sigma)
+                mags = self._d2_hist[ch]
+                mags.append(abs(d2))
+                # winsorised at 3 sigma of the robust scale: the one-tick kink an input disturbance makes
+                # at its onset is not noise (measured: Fig. 7's onset alone widened the dead band to 0.7
+                # % for 30 s and the fuel stopped following the air early), nor a start-up's model error
+                scale = float(np.median(mags)) / 0.6745
+                if len(mags) < self.NOISE_MEDIAN_MIN:
+                    scale = max(scale, math.sqrt(6.0) * getattr(self.cfg, ch).model.noise_sigma)
+                clip = 3.0 * scale
                 d2 = max(-clip, min(clip, d2))
-                self._noise_var[ch] = (
-                    self.NOISE_FILTER * self._noise_var[ch] + (1.0 - self.NOISE_FILTER) * d2 * d2 / 6.0
-                )
+                a = self.NOISE_FILTER
+                self._noise_sum[ch] = a * self._noise_sum[ch] + (1.0 - a) * d2 * d2 / 6.0
+                self._noise_w[ch] = a * self._noise_w[ch] + (1.0 - a)
+                self._noise_var[ch] = self._noise_sum[ch] / self._noise_w[ch]
         self._air_noise = math.sqrt(self._noise_var["air"])
         self._fuel_noise = math.sqrt(self._noise_var["fuel"])
 
