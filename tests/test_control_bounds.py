@@ -12,10 +12,11 @@ from shsts_rt.control.config import AirModelConfig, FuelModelConfig
 from shsts_rt.control.predictor import FlowBounds, discrete_model
 
 
-def _plant(model, gain_scale: float, delay: int, commands):
-    """Actual and measured flow of a channel whose gain is gain_scale x the model's and whose reading is
-    ``delay`` ticks late; the command of tick k acts over [k, k+1]."""
-    m = type(model)(gain=model.gain * gain_scale, time_constants_s=model.time_constants_s)
+def _plant(model, gain_scale: float, delay: int, commands, tau_scale: float = 1.0):
+    """Actual and measured flow of a channel whose gain is gain_scale x the model's (its first lag
+    tau_scale x) and whose reading is ``delay`` ticks late; the command of tick k acts over [k, k+1]."""
+    taus = tuple(t * (tau_scale if i == 0 else 1.0) for i, t in enumerate(model.time_constants_s))
+    m = type(model)(gain=model.gain * gain_scale, time_constants_s=taus)
     Ad, Bd, C = discrete_model(m, 1.0)
     x = np.zeros(len(Bd))
     actual = [float(C @ x)]
@@ -42,6 +43,26 @@ def test_fuel_bounds_contain_the_actual_flow_for_every_plant_of_the_range(gain_s
         u_prev = commands[k]
 
 
+@pytest.mark.parametrize("tau_scale", [0.7, 1.3])
+def test_fuel_bounds_hold_a_start_ramp_on_a_pump_slower_or_faster_than_the_model(tau_scale):
+    """The pump's lag is known to within its a1 range (0.7-1.3 x): a start from rest at the highest gain
+    and the longest dead time, the bounds one period ahead against the actual flow. Without the lag's
+    dynamics term (LAG_MARGIN) the slower pump runs above the upper bound once the ramp stops, and the
+    faster one above the upper bound on the ramp's first tick (measured; with the bank of three lags,
+    FlowBounds._alt, both hold: the rich start tick of robustness combined_rich seeds 7-10)."""
+    model = FuelModelConfig(noise_sigma=0.0)
+    commands = list(np.linspace(0.0, 1.5, 5)) + [1.5] * 12
+    actual, reading = _plant(model, 1.5, 4, commands, tau_scale=tau_scale)
+    b = FlowBounds(model, 1.0, (0.7, 1.5), 1.0)
+    b.reset(0.0, 0.0)
+    u_prev = 0.0
+    for k in range(1, len(commands) - 1):
+        b.update(reading[k], u_prev)
+        u = commands[k]
+        assert b.next_lower(u) - 1e-9 <= actual[k + 1] <= b.next_upper(u) + 1e-9, (k, actual[k + 1])
+        u_prev = u
+
+
 def test_fuel_bounds_meet_the_reading_once_still_and_learn_the_gain():
     model = FuelModelConfig(noise_sigma=0.0)
     commands = [2.0] * 30
@@ -59,14 +80,18 @@ def test_fuel_bounds_meet_the_reading_once_still_and_learn_the_gain():
 
 def test_a_start_from_rest_assumes_the_highest_gain():
     """No record yet: the fuel the guard allows is what the 1.5 x pump would give (the rich start of
-    issue 11 on a 2.0 L/min/V pump)."""
+    issue 11 on a 2.0 L/min/V pump), with the fastest lag of its a1 range (LAG_MARGIN)."""
+    import dataclasses
+
     model = FuelModelConfig(noise_sigma=0.0)
     b = FlowBounds(model, 1.0, (0.7, 1.5), 1.0)
     b.reset(0.0, 0.0)
     b.update(0.0, 0.0)
     u = b.max_command(3.0)
-    c0c1 = discrete_model(model, 1.0)
-    step = float(c0c1[2] @ c0c1[1]) / model.gain  # unit model's one-tick response
+    taus = model.time_constants_s
+    fast = dataclasses.replace(model, time_constants_s=(taus[0] * (1 - FlowBounds.LAG_MARGIN), *taus[1:]))
+    _a, bd, c = discrete_model(fast, 1.0)
+    step = float(c @ bd) / model.gain  # the fastest lag's one-tick response, unit gain
     assert 1.5 * model.gain * step * u == pytest.approx(3.0, rel=1e-6)
 
 

@@ -30,6 +30,7 @@ removes it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 
@@ -403,6 +404,7 @@ class FlowBounds:
     GROWTH_ALONE = 5.0  # ... or if the onset's own move is beyond these sigmas
     ONSET_GROWS = 2  # ticks after an onset a further move the same way is its rate still growing
     ONSET_HOLD = 3  # ticks beyond the longest dead time the fits skip after an onset (its rate's growth)
+    LAG_MARGIN = 0.3  # the lag channel's first time constant is known to within this share (a1 0.7-1.3 x)
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
@@ -421,6 +423,14 @@ class FlowBounds:
             kind=model.kind, gain=1.0, time_constants_s=model.time_constants_s, delay_s=model.delay_s
         )
         self.Ad, self.Bd, self.C = discrete_model(unit, dt)
+        # lag channel: the pump's lag is known to within LAG_MARGIN (its a1, 0.7-1.3 x), so the bounds
+        # take the model's moves under its first time constant that much shorter and longer too (the
+        # extremes of the moves; the fits and the point estimate keep the model's own)
+        self._alt: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        if model.kind == "lag" and self.LAG_MARGIN > 0 and model.time_constants_s:
+            for f in (1.0 - self.LAG_MARGIN, 1.0 + self.LAG_MARGIN):
+                taus = tuple(t * (f if j == 0 else 1.0) for j, t in enumerate(model.time_constants_s))
+                self._alt.append(discrete_model(dataclasses.replace(unit, time_constants_s=taus), dt))
         self.kind = model.kind
         self.gain = model.gain
         self.prior_lo = model.gain * gain_factors[0]
@@ -440,6 +450,8 @@ class FlowBounds:
         self.noise_floor = 9.0 * self.noise_energy  # 3 sigma
         self.x = np.zeros(len(self.Bd))
         self._m: deque[float] = deque(maxlen=self.d_hi + 3)
+        self._alt_x = [np.zeros(len(b)) for _a, b, _c in self._alt]
+        self._alt_m: list[deque[float]] = [deque(maxlen=self.d_hi + 3) for _ in self._alt]
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -495,6 +507,10 @@ class FlowBounds:
         self.x = np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u)
         self._m.clear()
         self._m.extend([float(self.C @ self.x)] * (self.d_hi + 3))
+        for j, (_a, b, c) in enumerate(self._alt):
+            self._alt_x[j] = np.full(len(b), u)
+            self._alt_m[j].clear()
+            self._alt_m[j].extend([float(c @ self._alt_x[j])] * (self.d_hi + 3))
         self._y_prev = y
         self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
         if self.kind == "lag" and self._g_static is None and u >= self.MIN_LEVEL:
@@ -518,17 +534,23 @@ class FlowBounds:
             self.reset(y, u_prev)
         self.x = self.Ad @ self.x + self.Bd * (u_prev - self._u_ss)
         self._m.append(float(self.C @ self.x))
+        for j, (ad, bd, cd) in enumerate(self._alt):
+            self._alt_x[j] = ad @ self._alt_x[j] + bd * u_prev
+            self._alt_m[j].append(float(cd @ self._alt_x[j]))
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
+        ms = [m] + [list(h) for h in self._alt_m]  # the model and the lag bank's other lags
         self._fit(y, m)
         hi = lo = lo_g = None
         # per hypothesis still consistent with the record: its gain range, the model's move the reading
         # has not shown yet, and the input disturbance's share over that time (the guard's fast one last)
-        hyps: list[tuple[float, float, float, float, float]] = []
+        # (the moves: one per lag of the bank, the model's first)
+        hyps: list[tuple[float, float, list[float], float, float]] = []
         for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
             if d not in self.kept or i in self._pair_only:
                 continue
             b = self._bias_rates[i] * d
-            hyps.append((*self.g_ranges[i], m[-1] - m[-1 - d], b, min(b, self._guard_rate(i) * d)))
+            moves = [mj[-1] - mj[-1 - d] for mj in ms]
+            hyps.append((*self.g_ranges[i], moves, b, min(b, self._guard_rate(i) * d)))
         if self._pair is not None:
             # a dead time between two ticks, d + f: the reading interpolates, y = (1 - f) F(k - d) +
             # f F(k - d - 1), so the flow now is y + g ((1 - f) (m(k) - m(k - d)) + f (m(k) - m(k - d - 1))),
@@ -540,13 +562,13 @@ class FlowBounds:
             i0, f = self._pair
             d0 = self.d_lo + i0
             for fe in (max(0.0, f - self.PAIR_FRAC_MARGIN), min(1.0, f + self.PAIR_FRAC_MARGIN)):
-                delta = (1.0 - fe) * (m[-1] - m[-1 - d0]) + fe * (m[-1] - m[-2 - d0])
+                moves = [(1.0 - fe) * (mj[-1] - mj[-1 - d0]) + fe * (mj[-1] - mj[-2 - d0]) for mj in ms]
                 b = (1.0 - fe) * self._bias_rates[i0] * d0 + fe * self._bias_rates[i0 + 1] * (d0 + 1)
                 bf = (1.0 - fe) * self._guard_rate(i0) * d0 + fe * self._guard_rate(i0 + 1) * (d0 + 1)
-                hyps.append((*self.g_ranges[i0], delta, b, min(b, bf)))
-        for g_lo, g_hi, delta, b, b_fast in hyps:
-            up = g_hi * delta if delta > 0 else g_lo * delta
-            dn = g_lo * delta if delta > 0 else g_hi * delta
+                hyps.append((*self.g_ranges[i0], moves, b, min(b, bf)))
+        for g_lo, g_hi, moves, b, b_fast in hyps:
+            up = max(g_hi * delta if delta > 0 else g_lo * delta for delta in moves)
+            dn = min(g_lo * delta if delta > 0 else g_hi * delta for delta in moves)
             # integrating channel: an input disturbance moves the flow at the rate the reading shows
             # beyond the model's increments, and goes on over the d ticks the reading has not shown yet.
             # (the rate is what the hypothesis' gain range cannot explain, so a gain error is not
@@ -843,12 +865,13 @@ class FlowBounds:
     def min_command(self, need: float) -> float:
         """Lowest command whose flow one period ahead stays >= ``need`` for every kept hypothesis (a
         falling move taken at the highest gain)."""
-        c0 = self._next_delta(self._u_ss)
-        c1 = float(self.C @ self.Bd)
         room = need - self.lower - self._bias_lo
-        if c1 <= 0:
+        lines = self._lines()
+        if any(c1 <= 0 for _c0, c1 in lines):
             return -math.inf
-        return ((room / self.g_hi if room <= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
+        return max(
+            ((room / self.g_hi if room <= 0 else room / self.g_lo) - c0) / c1 + self._u_ss for c0, c1 in lines
+        )
 
     MIN_LEVEL = 0.3  # model output (V-equivalent) below which a static-gain sample is too noisy
 
@@ -872,9 +895,25 @@ class FlowBounds:
         now = float(self.C @ self.x)
         return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now
 
+    def _next_deltas(self, u: float) -> list[float]:
+        """The model's move over the next period under u, and each other lag's of the bank (lag
+        channel; for those the rest command is 0 V)."""
+        out = [self._next_delta(u)]
+        for (a, b, c), x in zip(self._alt, self._alt_x, strict=True):
+            out.append(float(c @ (a @ x + b * u)) - float(c @ x))
+        return out
+
+    def _lines(self) -> list[tuple[float, float]]:
+        """Each lag's move over the next period as c0 + c1 (u - u_ss): (c0, c1) per lag, the model's
+        first (max_command / min_command solve on every one)."""
+        out = [(self._next_delta(self._u_ss), float(self.C @ self.Bd))]
+        for (a, b, c), x in zip(self._alt, self._alt_x, strict=True):
+            out.append((float(c @ (a @ x)) - float(c @ x), float(c @ b)))
+        return out
+
     def next_upper(self, u: float) -> float:
-        delta = self._next_delta(u)
-        return self.upper + (self.g_hi * delta if delta > 0 else self.g_lo * delta) + self._bias_hi
+        up = max(self.g_hi * dl if dl > 0 else self.g_lo * dl for dl in self._next_deltas(u))
+        return self.upper + up + self._bias_hi
 
     def next_nominal(self, u: float) -> float:
         """The point estimate (``nominal``) one period ahead under the command u."""
@@ -883,8 +922,7 @@ class FlowBounds:
     def next_lower(self, u: float, guard: bool = False) -> float:
         """The lower bound one period ahead under u; ``guard``: with the fuel guard's rate (an upset's
         onset taken at once), never above the other."""
-        delta = self._next_delta(u)
-        move = self.g_lo * delta if delta > 0 else self.g_hi * delta
+        move = min(self.g_lo * dl if dl > 0 else self.g_hi * dl for dl in self._next_deltas(u))
         if guard:
             return self.guard_lower + move + self._bias_guard
         return self.lower + move + self._bias_lo
@@ -893,7 +931,9 @@ class FlowBounds:
         """Highest command whose flow one period ahead stays <= ``limit`` for every kept hypothesis (a
         rising move is taken at the highest gain; if the present move alone overshoots, the command that
         stops it soonest)."""
-        c0 = self._next_delta(self._u_ss)  # the model's move with u = u_ss (0 V for the lag channel)
-        c1 = float(self.C @ self.Bd)
+        # per lag of the bank: its move with u = u_ss (0 V for the lag channel) and its slope
         room = limit - self.upper - self._bias_hi
-        return ((room / self.g_hi if room >= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
+        return min(
+            ((room / self.g_hi if room >= 0 else room / self.g_lo) - c0) / c1 + self._u_ss
+            for c0, c1 in self._lines()
+        )
