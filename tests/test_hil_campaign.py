@@ -526,6 +526,23 @@ def test_the_out_of_sample_programmes_keep_the_robustness_checks_on_programmes_o
         assert min(steps) < 0 < max(steps)  # load goes down as well as up
 
 
+def _campaign_draw_passes(spec: str, scenario: str, draw: int) -> list[dict]:
+    """A committed campaign's own NSMPC task (its draw's plant overrides and noise seed), in-process with
+    the real rig loop: asserts every check of the scenario passes, returns the main run's rows."""
+    from shsts_rt.hil import runner
+
+    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / spec)
+    (task,) = [
+        t
+        for t in campaign.campaign_tasks(c)
+        if (t["scenario"], t["controller"], t["draw"]) == (scenario, "nsmpc", draw)
+    ]
+    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
+    failed = [c["name"] for c in res.checks if not c["passed"]]
+    assert not failed, failed
+    return list(res.runs[0].rows)
+
+
 def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_swing():
     """The rich pair (fuel +0.1 V, air -0.1 V at 220 s) on draw d0096 of the out-of-sample programme B,
     in-process with the real rig loop. Fitted through the two upsets, the bounds' gain ranges bent (the
@@ -534,20 +551,9 @@ def test_the_rich_pair_on_an_unidentified_rig_is_answered_without_a_deep_lean_sw
     the coordinator's fuel after it: both flows still swinging at 260 s (limit-cycle checks failed). With
     the fits restarted at each onset (FlowBounds._fit) the fuel's lowest is 2.45 L/min, the lean peak 37
     %, and every check of the programme passes (measured)."""
-    from shsts_rt.hil import runner
-
-    # the campaign's own task: a 1.22 x pump with a 3.3 s dead time, a 1.18 x valve read 1.77 s late,
-    # 1.19 x noise, noise seed 100096
-    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "programmes.yaml")
-    (task,) = [
-        t
-        for t in campaign.campaign_tasks(c)
-        if (t["scenario"], t["controller"], t["draw"]) == ("ramp_step_down", "nsmpc", 96)
-    ]
-    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
-    failed = [c["name"] for c in res.checks if not c["passed"]]
-    assert not failed, failed
-    rows = [r for r in res.runs[0].rows if 220.0 <= float(r["t_s"]) <= 240.0]
+    # a 1.22 x pump with a 3.3 s dead time, a 1.18 x valve read 1.77 s late, 1.19 x noise, seed 100096
+    rows = _campaign_draw_passes("programmes.yaml", "ramp_step_down", 96)
+    rows = [r for r in rows if 220.0 <= float(r["t_s"]) <= 240.0]
     assert min(float(r["actual_fuel_lpm"]) for r in rows) > 2.3
     assert max(float(r["ratio_error_actual"]) for r in rows) < 0.5
 
@@ -558,18 +564,8 @@ def test_an_air_upset_on_a_hot_slow_valve_is_rejected_without_a_limit_cycle():
     predictor the air undershot after the upset and swung 1.6 % of its setpoint 10-30 s later (the
     limit-cycle check failed); with the gain the record shows (the bounds' fit, as on the fuel) the
     swing is under the 1 % limit and every check of the programme passes (measured)."""
-    from shsts_rt.hil import runner
-
-    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "programmes.yaml")
-    (task,) = [
-        t
-        for t in campaign.campaign_tasks(c)
-        if (t["scenario"], t["controller"], t["draw"]) == ("low_load", "nsmpc", 7)
-    ]
-    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
-    failed = [c["name"] for c in res.checks if not c["passed"]]
-    assert not failed, failed
-    rows = [r for r in res.runs[0].rows if 250.0 <= float(r["t_s"]) <= 270.0]
+    rows = _campaign_draw_passes("programmes.yaml", "low_load", 7)
+    rows = [r for r in rows if 250.0 <= float(r["t_s"]) <= 270.0]
     air = [float(r["actual_air_kg_s"]) for r in rows]
     assert (max(air) - min(air)) / 2 < 0.01 * float(rows[0]["sp_air_kg_s"])
 
@@ -582,20 +578,10 @@ def test_an_air_upset_under_a_noisy_reading_opens_the_onset_gate():
     2.6 g/s of model move under the shortest dead time) kept it shut through the -0.1 V upset, the guard
     followed at the filtered rate and the mixture ran 4 ticks below AFR 14, to 13.67 (measured). At the
     noise the rig loop estimates, the gate takes the onset and no tick past the causal window is rich.
-    (With the noise estimate biased low at start-up, before e9d1552's successor, a false onset at 21 s had
+    (With the noise estimate biased low at start-up, before 4316af6, a false onset at 21 s had
     frozen the kept dead times without the shortest one, which hid the fault.)"""
-    from shsts_rt.hil import runner
-
-    c = campaign.load_campaign(campaign.DEFAULT_CAMPAIGN_DIR / "robustness-noise2.yaml")
-    (task,) = [
-        t
-        for t in campaign.campaign_tasks(c)
-        if (t["scenario"], t["controller"], t["draw"]) == ("nominal", "nsmpc", 11)
-    ]
-    res = runner.run_scenario(campaign.scenario_for(task), "nsmpc", inprocess=True)
-    failed = [c["name"] for c in res.checks if not c["passed"]]
-    assert not failed, failed
-    rows = [r for r in res.runs[0].rows if 224.0 <= float(r["t_s"]) <= 230.0]
+    rows = _campaign_draw_passes("robustness-noise2.yaml", "nominal", 11)
+    rows = [r for r in rows if 224.0 <= float(r["t_s"]) <= 230.0]
     assert min(float(r["ratio_error_actual"]) for r in rows) > -0.0476  # AFR 14.0 from 224 s on
 
 
