@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import deque
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import expm, solve_toeplitz
@@ -452,6 +453,9 @@ class FlowBounds:
         self._m: deque[float] = deque(maxlen=self.d_hi + 3)
         self._alt_x = [np.zeros(len(b)) for _a, b, _c in self._alt]
         self._alt_m: list[deque[float]] = [deque(maxlen=self.d_hi + 3) for _ in self._alt]
+        # each other lag's move over the next period is c0 + c1 u with c0 = (C A - C) x, c1 = C B
+        self._alt_k = [(c @ a - c, float(c @ b)) for a, b, c in self._alt]
+        self._alt_lines: list[tuple[float, float]] = [(0.0, c1) for _k, c1 in self._alt_k]
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -511,6 +515,7 @@ class FlowBounds:
             self._alt_x[j] = np.full(len(b), u)
             self._alt_m[j].clear()
             self._alt_m[j].extend([float(c @ self._alt_x[j])] * (self.d_hi + 3))
+            self._alt_lines[j] = (float(self._alt_k[j][0] @ self._alt_x[j]), self._alt_k[j][1])
         self._y_prev = y
         self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
         if self.kind == "lag" and self._g_static is None and u >= self.MIN_LEVEL:
@@ -535,10 +540,11 @@ class FlowBounds:
         self.x = self.Ad @ self.x + self.Bd * (u_prev - self._u_ss)
         self._m.append(float(self.C @ self.x))
         for j, (ad, bd, cd) in enumerate(self._alt):
-            self._alt_x[j] = ad @ self._alt_x[j] + bd * u_prev
-            self._alt_m[j].append(float(cd @ self._alt_x[j]))
+            x = self._alt_x[j] = ad @ self._alt_x[j] + bd * u_prev
+            self._alt_m[j].append(float(cd @ x))
+            self._alt_lines[j] = (float(self._alt_k[j][0] @ x), self._alt_k[j][1])
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
-        ms = [m] + [list(h) for h in self._alt_m]  # the model and the lag bank's other lags
+        ms: list[Sequence[float]] = [m, *self._alt_m]  # the model and the lag bank's other lags
         self._fit(y, m)
         hi = lo = lo_g = None
         # per hypothesis still consistent with the record: its gain range, the model's move the reading
@@ -898,18 +904,12 @@ class FlowBounds:
     def _next_deltas(self, u: float) -> list[float]:
         """The model's move over the next period under u, and each other lag's of the bank (lag
         channel; for those the rest command is 0 V)."""
-        out = [self._next_delta(u)]
-        for (a, b, c), x in zip(self._alt, self._alt_x, strict=True):
-            out.append(float(c @ (a @ x + b * u)) - float(c @ x))
-        return out
+        return [self._next_delta(u)] + [c0 + c1 * u for c0, c1 in self._alt_lines]
 
     def _lines(self) -> list[tuple[float, float]]:
         """Each lag's move over the next period as c0 + c1 (u - u_ss): (c0, c1) per lag, the model's
         first (max_command / min_command solve on every one)."""
-        out = [(self._next_delta(self._u_ss), float(self.C @ self.Bd))]
-        for (a, b, c), x in zip(self._alt, self._alt_x, strict=True):
-            out.append((float(c @ (a @ x)) - float(c @ x), float(c @ b)))
-        return out
+        return [(self._next_delta(self._u_ss), float(self.C @ self.Bd)), *self._alt_lines]
 
     def next_upper(self, u: float) -> float:
         up = max(self.g_hi * dl if dl > 0 else self.g_lo * dl for dl in self._next_deltas(u))

@@ -35,6 +35,7 @@ cross-limiting selects govern the ratio ("air leads on increase, fuel leads on d
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from typing import Literal, Protocol
@@ -134,6 +135,7 @@ class TwoChannelController:
         self._noise_var = {"fuel": 0.0, "air": 0.0}
         self._noise_sum = {"fuel": 0.0, "air": 0.0}
         self._noise_w = {"fuel": 0.0, "air": 0.0}
+        self._d2_sorted: dict[str, list[float]] = {"fuel": [], "air": []}  # the same, in order
         self._d2_hist: dict[str, deque[float]] = {
             "fuel": deque(maxlen=self.NOISE_WINDOW),
             "air": deque(maxlen=self.NOISE_WINDOW),
@@ -231,12 +233,16 @@ class TwoChannelController:
             hist.append(pred.components()["resid"])
             if len(hist) == 3:
                 d2 = hist[2] - 2.0 * hist[1] + hist[0]
-                mags = self._d2_hist[ch]
+                mags, ranked = self._d2_hist[ch], self._d2_sorted[ch]
+                if len(mags) == mags.maxlen:
+                    del ranked[bisect.bisect_left(ranked, mags[0])]
                 mags.append(abs(d2))
+                bisect.insort(ranked, abs(d2))
                 # winsorised at 3 sigma of the robust scale: the one-tick kink an input disturbance makes
                 # at its onset is not noise (measured: Fig. 7's onset alone widened the dead band to 0.7
                 # % for 30 s and the fuel stopped following the air early), nor a start-up's model error
-                scale = float(np.median(mags)) / 0.6745
+                n = len(ranked)
+                scale = 0.5 * (ranked[(n - 1) // 2] + ranked[n // 2]) / 0.6745  # the median
                 if len(mags) < self.NOISE_MEDIAN_MIN:
                     scale = max(scale, math.sqrt(6.0) * getattr(self.cfg, ch).model.noise_sigma)
                 clip = 3.0 * scale
