@@ -220,7 +220,7 @@ class TwoChannelController:
         (NOISE_FILTER), divided by its weight so far (unbiased from the first ticks), each square
         winsorised at 3 sigma of a robust scale, the median of the magnitudes over the last
         NOISE_WINDOW ticks (1.4826 / sqrt(6) x it for white noise). Decision, measured (docs/control.md
-        "The noise estimate"): the EWMA from 0 was (1 - 0.97^n) of the variance for ~60 ticks and the
+        "The onset gate's noise"): the EWMA from 0 was (1 - 0.97^n) of the variance for ~60 ticks and the
         guard's onset gate took 2-3 sigma increments as upsets at start-up (7 % fuel cuts at a steady 30
         % load); divided by its weight with the clip at its own 3 sigma it took a start-up's model errors
         at full weight (5-10 x the noise for 20 s); the median alone is unbiased and robust but twice as
