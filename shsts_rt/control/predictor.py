@@ -456,6 +456,7 @@ class FlowBounds:
         # each other lag's move over the next period is c0 + c1 u with c0 = (C A - C) x, c1 = C B
         self._alt_k = [(c @ a - c, float(c @ b)) for a, b, c in self._alt]
         self._alt_lines: list[tuple[float, float]] = [(0.0, c1) for _k, c1 in self._alt_k]
+        self._c1 = float(self.C @ self.Bd)  # the model's move over the next period per volt
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -479,6 +480,14 @@ class FlowBounds:
         self.g_ranges: list[tuple[float, float]] = [(self.prior_lo, self.prior_hi)] * n
         # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
         self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
+
+    def _set_alt(self, j: int, x: np.ndarray, fill: int = 1) -> None:
+        """Lag j of the bank at state x: its output into its history (``fill`` times) and its move over
+        the next period as c0 + c1 u (``_alt_lines``)."""
+        k, c1 = self._alt_k[j]
+        self._alt_x[j] = x
+        self._alt_m[j].extend([float(self._alt[j][2] @ x)] * fill)
+        self._alt_lines[j] = (float(k @ x), c1)
 
     def _clear_fit(self) -> None:
         """The fits' exponentially weighted sums, empty: per hypothesis the regressor's (the model's
@@ -511,11 +520,9 @@ class FlowBounds:
         self.x = np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u)
         self._m.clear()
         self._m.extend([float(self.C @ self.x)] * (self.d_hi + 3))
-        for j, (_a, b, c) in enumerate(self._alt):
-            self._alt_x[j] = np.full(len(b), u)
+        for j, (_a, b, _c) in enumerate(self._alt):
             self._alt_m[j].clear()
-            self._alt_m[j].extend([float(c @ self._alt_x[j])] * (self.d_hi + 3))
-            self._alt_lines[j] = (float(self._alt_k[j][0] @ self._alt_x[j]), self._alt_k[j][1])
+            self._set_alt(j, np.full(len(b), u), fill=self.d_hi + 3)
         self._y_prev = y
         self._bias_lo = self._bias_hi = 0.0  # at rest: u holds the flow still
         if self.kind == "lag" and self._g_static is None and u >= self.MIN_LEVEL:
@@ -539,10 +546,8 @@ class FlowBounds:
             self.reset(y, u_prev)
         self.x = self.Ad @ self.x + self.Bd * (u_prev - self._u_ss)
         self._m.append(float(self.C @ self.x))
-        for j, (ad, bd, cd) in enumerate(self._alt):
-            x = self._alt_x[j] = ad @ self._alt_x[j] + bd * u_prev
-            self._alt_m[j].append(float(cd @ x))
-            self._alt_lines[j] = (float(self._alt_k[j][0] @ x), self._alt_k[j][1])
+        for j, (ad, bd, _c) in enumerate(self._alt):
+            self._set_alt(j, ad @ self._alt_x[j] + bd * u_prev)
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
         ms: list[Sequence[float]] = [m, *self._alt_m]  # the model and the lag bank's other lags
         self._fit(y, m)
@@ -600,8 +605,9 @@ class FlowBounds:
             return
         dy = y - y_prev
         sigma = max(self.margin / 2.0, 1e-9)
+        noise = max(sigma, self.noise_sigma)  # the reading's (the rig loop's estimate where larger)
         # a reading increment's noise sigma, from the rig loop's estimate (0 without one: no onset test)
-        inc_sigma = math.sqrt(2.0) * max(sigma, self.noise_sigma) if self.noise_sigma > 0 else 0.0
+        inc_sigma = math.sqrt(2.0) * noise if self.noise_sigma > 0 else 0.0
         # per kept dead time: the middle of its gain range and the model's increment this reading shows
         moves = [(0.5 * sum(self.g_ranges[d - self.d_lo]), m[-1 - d] - m[-2 - d]) for d in self.kept]
         # the model at rest under every kept dead time: only then is a reading's move no response to the
@@ -615,7 +621,7 @@ class FlowBounds:
         # command moving by more than that, and the gate shut through a -0.1 V air upset on a 0.74 x
         # valve (robustness noise seed 2, d0011: the fuel guard followed at the filtered rate and the
         # mixture ran at AFR 13.7 for 4 ticks, measured)
-        at_rest = all(g * abs(dm) <= 3.0 * max(sigma, self.noise_sigma) for g, dm in moves)
+        at_rest = all(g * abs(dm) <= 3.0 * noise for g, dm in moves)
         onset = False  # the reading took an upset's onset (a move no kept hypothesis explains, at rest)
         if self.kind == "integrating":
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
@@ -909,7 +915,7 @@ class FlowBounds:
     def _lines(self) -> list[tuple[float, float]]:
         """Each lag's move over the next period as c0 + c1 (u - u_ss): (c0, c1) per lag, the model's
         first (max_command / min_command solve on every one)."""
-        return [(self._next_delta(self._u_ss), float(self.C @ self.Bd)), *self._alt_lines]
+        return [(self._next_delta(self._u_ss), self._c1), *self._alt_lines]
 
     def next_upper(self, u: float) -> float:
         up = max(self.g_hi * dl if dl > 0 else self.g_lo * dl for dl in self._next_deltas(u))

@@ -132,7 +132,7 @@ class TwoChannelController:
         self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
         self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
         self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
-        self._noise_var = {"fuel": 0.0, "air": 0.0}
+        # the noise estimate's EWMA of squared second differences and its weight so far (_track_noise)
         self._noise_sum = {"fuel": 0.0, "air": 0.0}
         self._noise_w = {"fuel": 0.0, "air": 0.0}
         self._d2_sorted: dict[str, list[float]] = {"fuel": [], "air": []}  # the same, in order
@@ -250,9 +250,8 @@ class TwoChannelController:
                 a = self.NOISE_FILTER
                 self._noise_sum[ch] = a * self._noise_sum[ch] + (1.0 - a) * d2 * d2 / 6.0
                 self._noise_w[ch] = a * self._noise_w[ch] + (1.0 - a)
-                self._noise_var[ch] = self._noise_sum[ch] / self._noise_w[ch]
-        self._air_noise = math.sqrt(self._noise_var["air"])
-        self._fuel_noise = math.sqrt(self._noise_var["fuel"])
+        sigma = {ch: math.sqrt(self._noise_sum[ch] / w) if w > 0 else 0.0 for ch, w in self._noise_w.items()}
+        self._air_noise, self._fuel_noise = sigma["air"], sigma["fuel"]
 
     def _adapt_delays(self) -> None:
         """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has

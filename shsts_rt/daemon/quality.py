@@ -81,7 +81,7 @@ class ChannelQuality:
     history: deque[tuple[float, float]] = field(default_factory=deque)
     # the input bias the command includes (the air observer's b_u, 0 for none) over the last BIAS_WINDOW
     # ticks: its spread is the travel's uncertainty
-    bias_record: deque[float] = field(default_factory=deque)
+    bias_record: deque[float] = field(default_factory=lambda: deque(maxlen=BIAS_WINDOW))
 
     def check(self, y: float, cmd_v: float | None, period_s: float, bias_v: float = 0.0) -> str | None:
         """Return None if GOOD, else the reason (one short phrase). ``bias_v``: the learnt input bias
@@ -90,8 +90,6 @@ class ChannelQuality:
         while len(self.history) > self.stuck_ticks + self.dead_ticks:
             self.history.popleft()
         self.bias_record.append(bias_v)
-        while len(self.bias_record) > BIAS_WINDOW:
-            self.bias_record.popleft()
         reason = self._reason(y, period_s)
         if reason is None:
             self.last_good = y
