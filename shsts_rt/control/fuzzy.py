@@ -43,6 +43,10 @@ def label_peaks(lo: float = -1.0, hi: float = 1.0) -> np.ndarray:
     return np.linspace(lo, hi, len(LABELS))
 
 
+_PEAKS_IN = label_peaks()  # the inputs' (fixed domain: built once, not on every call)
+_PEAKS_IN.setflags(write=False)
+
+
 def tri_memberships(x: float | np.ndarray, peaks: np.ndarray) -> np.ndarray:
     """Membership of x in each triangle; shape (7,) for a scalar, (7, len(x)) for an array.
 
@@ -58,7 +62,7 @@ def mamdani(e: float, de: float, out_range: float, grid_points: int = 201) -> fl
     """Table 1 Mamdani inference with centroid defuzzification; inputs on (-1, 1), output on +-out_range."""
     e = min(1.0, max(-1.0, e))
     de = min(1.0, max(-1.0, de))
-    peaks_in = label_peaks()
+    peaks_in = _PEAKS_IN
     mu_e = tri_memberships(e, peaks_in)
     mu_de = tri_memberships(de, peaks_in)
     firing = np.minimum(mu_e[:, None], mu_de[None, :])  # AND = min, rule (i, j)

@@ -449,7 +449,7 @@ class FlowBounds:
         # residual energy a true hypothesis collects from the reading's noise alone (increments: 2 sigma^2)
         self.noise_energy = 2.0 * max(model.noise_sigma, 1e-6) ** 2 / (1.0 - self.LAMBDA)
         self.noise_floor = 9.0 * self.noise_energy  # 3 sigma
-        self.x = np.zeros(len(self.Bd))
+        self._set_x(np.zeros(len(self.Bd)))
         self._m: deque[float] = deque(maxlen=self.d_hi + 3)
         self._alt_x = [np.zeros(len(b)) for _a, b, _c in self._alt]
         self._alt_m: list[deque[float]] = [deque(maxlen=self.d_hi + 3) for _ in self._alt]
@@ -481,6 +481,14 @@ class FlowBounds:
         # the widest gain range over the kept hypotheses (reported; the guard's hold cap uses it)
         self.g_lo, self.g_hi = self.prior_lo, self.prior_hi
 
+    def _set_x(self, x: np.ndarray) -> None:
+        """The model at state x (always reassigned, never changed in place), with its output now and
+        its free response over the next period, which every move over that period starts from
+        (``_next_delta``: several calls a tick)."""
+        self.x = x
+        self._cx = float(self.C @ x)
+        self._ax = self.Ad @ x
+
     def _set_alt(self, j: int, x: np.ndarray, fill: int = 1) -> None:
         """Lag j of the bank at state x: its output into its history (``fill`` times) and its move over
         the next period as c0 + c1 u (``_alt_lines``)."""
@@ -493,33 +501,35 @@ class FlowBounds:
         """The fits' exponentially weighted sums, empty: per hypothesis the regressor's (the model's
         increment) square, its products with the reading's increment and with the next hypothesis',
         and for the integrating channel's intercept the regressor's, the increments' and the weights'."""
+        # (plain lists of floats: numpy's per-element indexing was the fit's largest cost per tick, and
+        # elementwise + - * / round the same; min() of a list is exact)
         n = self.d_hi - self.d_lo + 1
-        self._sxx = np.zeros(n)
-        self._sxy = np.zeros(n)
-        self._syy = np.zeros(n)
-        self._sx12 = np.zeros(max(0, n - 1))
-        self._sx = np.zeros(n)
+        self._sxx = [0.0] * n
+        self._sxy = [0.0] * n
+        self._syy = [0.0] * n
+        self._sx12 = [0.0] * max(0, n - 1)
+        self._sx = [0.0] * n
         self._sy = 0.0
         self._sw = 0.0
         self._n_fit = 0.0  # informative ticks in these sums (weighted as they are)
 
     def _clear_rates(self, n: int) -> None:
         """The input-disturbance rates of the n hypotheses, at rest (zero)."""
-        self._bias_rates = np.zeros(n)
-        self._bias_fast = np.zeros(n)  # the same rates, a change beyond BIAS_STEP sigmas taken at once
-        self._bias_growth = np.zeros(n)  # ... and the last such change while it grew the rate (an onset)
-        self._target_prev = np.zeros(n)  # the last tick's unexplained increment while at rest (else 0)
-        self._onset_age = np.full(n, np.inf)  # ticks since the gate took an onset (inf: none)
-        self._onset_sign = np.zeros(n)  # ... and the way it moved the rate
+        self._bias_rates = [0.0] * n
+        self._bias_fast = [0.0] * n  # the same rates, a change beyond BIAS_STEP sigmas taken at once
+        self._bias_growth = [0.0] * n  # ... and the last such change while it grew the rate (an onset)
+        self._target_prev = [0.0] * n  # the last tick's unexplained increment while at rest (else 0)
+        self._onset_age = [math.inf] * n  # ticks since the gate took an onset (inf: none)
+        self._onset_sign = [0.0] * n  # ... and the way it moved the rate
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
 
     def reset(self, y: float, u: float) -> None:
         """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
         kept: what the record showed of the plant stays true across a bumpless restart."""
         self._u_ss = u if self.kind == "integrating" else 0.0
-        self.x = np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u)
+        self._set_x(np.zeros(len(self.Bd)) if self.kind == "integrating" else np.full(len(self.Bd), u))
         self._m.clear()
-        self._m.extend([float(self.C @ self.x)] * (self.d_hi + 3))
+        self._m.extend([self._cx] * (self.d_hi + 3))
         for j, (_a, b, _c) in enumerate(self._alt):
             self._alt_m[j].clear()
             self._set_alt(j, np.full(len(b), u), fill=self.d_hi + 3)
@@ -544,8 +554,8 @@ class FlowBounds:
         """The reading at tick k and the command applied over the last period -> (lower, upper) now."""
         if not self._m:
             self.reset(y, u_prev)
-        self.x = self.Ad @ self.x + self.Bd * (u_prev - self._u_ss)
-        self._m.append(float(self.C @ self.x))
+        self._set_x(self.Ad @ self.x + self.Bd * (u_prev - self._u_ss))
+        self._m.append(self._cx)
         for j, (ad, bd, _c) in enumerate(self._alt):
             self._set_alt(j, ad @ self._alt_x[j] + bd * u_prev)
         m = list(self._m)  # oldest first; m[-1] = m(k), m[-1-d] = m(k-d)
@@ -578,8 +588,8 @@ class FlowBounds:
                 bf = (1.0 - fe) * self._guard_rate(i0) * d0 + fe * self._guard_rate(i0 + 1) * (d0 + 1)
                 hyps.append((*self.g_ranges[i0], moves, b, min(b, bf)))
         for g_lo, g_hi, moves, b, b_fast in hyps:
-            up = max(g_hi * delta if delta > 0 else g_lo * delta for delta in moves)
-            dn = min(g_lo * delta if delta > 0 else g_hi * delta for delta in moves)
+            up = max([g_hi * delta if delta > 0 else g_lo * delta for delta in moves])
+            dn = min([g_lo * delta if delta > 0 else g_hi * delta for delta in moves])
             # integrating channel: an input disturbance moves the flow at the rate the reading shows
             # beyond the model's increments, and goes on over the d ticks the reading has not shown yet.
             # (the rate is what the hypothesis' gain range cannot explain, so a gain error is not
@@ -720,13 +730,13 @@ class FlowBounds:
         if not held:
             # the model's increment that shows in this reading under each dead time d
             dms = [m[-1 - d] - m[-2 - d] for d in range(self.d_lo, self.d_hi + 1)]
-            for i, dm in enumerate(dms):
-                self._sxx[i] = lam * self._sxx[i] + dm * dm
-                self._sxy[i] = lam * self._sxy[i] + dm * dy
-                self._syy[i] = lam * self._syy[i] + dy * dy
-                self._sx[i] = lam * self._sx[i] + dm
-            for i in range(len(dms) - 1):  # adjacent pairs: a dead time between two ticks
-                self._sx12[i] = lam * self._sx12[i] + dms[i] * dms[i + 1]
+            dyy = dy * dy
+            self._sxx = [lam * s + dm * dm for s, dm in zip(self._sxx, dms, strict=True)]
+            self._sxy = [lam * s + dm * dy for s, dm in zip(self._sxy, dms, strict=True)]
+            self._syy = [lam * s + dyy for s in self._syy]
+            self._sx = [lam * s + dm for s, dm in zip(self._sx, dms, strict=True)]
+            # adjacent pairs: a dead time between two ticks
+            self._sx12 = [lam * s + d0 * d1 for s, d0, d1 in zip(self._sx12, dms[:-1], dms[1:], strict=True)]
             self._sw = lam * self._sw + 1.0
             self._sy = lam * self._sy + dy
         sxx, sxy, syy, sx12 = self._sxx, self._sxy, self._syy, self._sx12
@@ -745,20 +755,24 @@ class FlowBounds:
             # lag: with the intercept there, pi ran a rich tick after the robustness rich upset on 15 more
             # of 200 draws (robustness.yaml: 174 -> 160 passed, measured); their fit stays as it was
             w = max(self._sw, 1e-9)  # (0 right after a fresh start of the fits: every sum is 0)
-            sxx = self._sxx - self._sx * self._sx / w
-            sxy = self._sxy - self._sx * self._sy / w
-            syy = self._syy - self._sy * self._sy / w
-            sx12 = self._sx12 - self._sx[:-1] * self._sx[1:] / w
-        resid = np.empty(len(sxx))
-        gains = np.empty(len(sxx))
+            sx, sy = self._sx, self._sy
+            syy_c = sy * sy / w
+            sxx = [s - x * x / w for s, x in zip(self._sxx, sx, strict=True)]
+            sxy = [s - x * sy / w for s, x in zip(self._sxy, sx, strict=True)]
+            syy = [s - syy_c for s in self._syy]
+            sx12 = [s - x0 * x1 / w for s, x0, x1 in zip(self._sx12, sx[:-1], sx[1:], strict=True)]
+        resid: list[float] = []
+        gains: list[float] = []
         # a fit whose regressor has too little variation left (a centred sum of a constant increment)
         # keeps its last gain: its estimate would be the noise's
-        fits = self.gain**2 * sxx >= self.MIN_SNR * self.noise_energy
-        for i in range(len(sxx)):
-            g = sxy[i] / sxx[i] if sxx[i] > 1e-12 else self.gain
-            g = min(max(g, self.prior_lo), self.prior_hi)
-            gains[i] = g
-            resid[i] = max(0.0, syy[i] - 2.0 * g * sxy[i] + g * g * sxx[i])
+        g2, snr_energy = self.gain**2, self.MIN_SNR * self.noise_energy
+        fits = [g2 * s >= snr_energy for s in sxx]
+        prior_lo, prior_hi = self.prior_lo, self.prior_hi
+        for s_xx, s_xy, s_yy in zip(sxx, sxy, syy, strict=True):
+            g = s_xy / s_xx if s_xx > 1e-12 else self.gain
+            g = min(max(g, prior_lo), prior_hi)
+            gains.append(g)
+            resid.append(max(0.0, s_yy - 2.0 * g * s_xy + g * g * s_xx))
         # A dead time between two ticks d and d + 1 (the reading interpolates: y = (1 - f) F(k - d) +
         # f F(k - d - 1)): a two-regressor fit per adjacent pair, a = g (1 - f), b = g f, both >= 0.
         pair_best: tuple[float, int, float, float] | None = None  # (residual, i, gain, f)
@@ -777,7 +791,7 @@ class FlowBounds:
             if pair_best is None or r < pair_best[0]:
                 g = min(max(a + b, self.prior_lo), self.prior_hi)
                 pair_best = (r, i, g, b / (a + b))
-        best = float(resid.min())
+        best = min(resid)
         frac: tuple[int, float, float] | None = None  # (i, gain, f) when a pair fits clearly better
         if pair_best is not None and pair_best[0] < self.PAIR_GAIN * best:
             frac = (pair_best[1], pair_best[2], pair_best[3])
@@ -799,12 +813,9 @@ class FlowBounds:
         if self.kind == "integrating":
             move = dm_nom - (m[-2 - self.d_nom] - m[-3 - self.d_nom])
         self._since_info = 0.0 if self.gain**2 * move * move > tells else self._since_info + 1.0
-        excited = self.excited or (
-            self.gain**2 * float(self._sxx.min()) >= self.MIN_SNR * self.noise_energy
-            and self._n_info >= self.MIN_INFORMATIVE
-        )
+        excited = self.excited or (g2 * min(self._sxx) >= snr_energy and self._n_info >= self.MIN_INFORMATIVE)
         static = self._static_gain(y, m)
-        told = bool(fits.any()) and self._n_fit >= self.MIN_INFORMATIVE
+        told = any(fits) and self._n_fit >= self.MIN_INFORMATIVE
         if excited and self.excited and not told and (intercept or self._restarted):
             # no fit has variation left to tell by (with the intercept, a constant increment has none), or
             # none yet since an onset restarted them: the dead times, gains and estimate stand
@@ -843,7 +854,7 @@ class FlowBounds:
         # 70 s after the last move, the prediction jumped 1.5 % and the coordinator's fuel blipped 0.6 %)
         stale = was_excited and excited and self._since_info > self.d_hi - self.d_lo + 2
         if not stale:  # (stale: the last informative move's estimate stands)
-            self.best_delay = self.d_lo + int(np.argmin(resid))
+            self.best_delay = self.d_lo + resid.index(min(resid))  # (the first lowest, as np.argmin)
             if not excited:
                 self.delay_estimate = None
             elif frac is not None:
@@ -904,8 +915,7 @@ class FlowBounds:
         return self._g_static
 
     def _next_delta(self, u: float) -> float:
-        now = float(self.C @ self.x)
-        return float(self.C @ (self.Ad @ self.x + self.Bd * (u - self._u_ss))) - now
+        return float(self.C @ (self._ax + self.Bd * (u - self._u_ss))) - self._cx
 
     def _next_deltas(self, u: float) -> list[float]:
         """The model's move over the next period under u, and each other lag's of the bank (lag
