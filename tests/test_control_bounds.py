@@ -283,3 +283,50 @@ def test_an_answered_input_disturbance_does_not_collapse_the_air_gain_fit(gain_s
     # and the (slow-rate) lower bound holds the actual air again once its rate has followed the upset
     # (tick 67: the reading shows it at 63), to the end
     assert all(lo <= a + 1e-9 for a, lo, _g, _h in out[66:])
+
+
+def _onset_steps(inputs, *, estimate: float, spike: float = 0.0, noisy: bool = False, seed: int = 3):
+    """The air bounds' onset_step per tick of an exact valve run (reading 2 ticks late, the command never
+    moved: every move is the valve's upset), a reading off by ``spike`` at tick 20; and the valve's
+    disturbance rate per tick at the model's gain (reading units)."""
+    sigma = 0.0008
+    model = AirModelConfig(noise_sigma=sigma)
+    rng = np.random.default_rng(seed)
+    _actual, reading = _plant(model, 1.0, 2, inputs)
+    reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
+    reading[20] += spike
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    b.reset(reading[0], 0.0)
+    b.noise_sigma = estimate
+    steps = []
+    for k in range(1, len(inputs)):
+        b.update(reading[k], 0.0)
+        steps.append(b.onset_step)
+    return steps, model.gain * max(inputs, key=abs)
+
+
+@pytest.mark.parametrize(("estimate", "noisy"), [(0.0, False), (0.0008, True)])
+def test_an_upsets_onset_step_is_the_rate_it_shows_and_its_growth(estimate, noisy):
+    """A +0.1 V valve upset from rest (the air law's onset feed-forward takes onset_step): on a noise-free
+    reading (no noise estimate) and through the onset gate on a noisy one, the steps come on the
+    reading's first two increments of the upset (the servo lag's partial first one, then its growth),
+    nothing before, and add up to the upset's rate (measured 0.97-1.0 of it)."""
+    steps, rate = _onset_steps([0.0] * 30 + [0.1] * 12, estimate=estimate, noisy=noisy)
+    taken = [k for k, s in enumerate(steps) if s != 0.0]
+    assert taken and taken[0] >= 30 and len(taken) <= 3, taken
+    assert all(s > 0.0 for s in steps if s != 0.0)
+    assert sum(steps) == pytest.approx(rate, rel=0.1), (sum(steps), rate)
+
+
+def test_a_spikes_return_is_no_onset_the_other_way(monkeypatch):
+    """A reading 7 g/s low at rest (6 sigma of an increment at the 0.8 g/s estimate) is an onset the gate
+    takes (the guard's side), and the next reading's return moves the rate 7 g/s back up: measured from
+    the spike's rate that is an onset of its own, 'lean', which stepped the air law for nothing
+    (programmes step_down_up d0073). From zero it is no upset: no lean step at all (and with the whole
+    move counted, one)."""
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
+    assert any(s < 0.0 for s in steps)  # the spike itself: taken
+    assert max(steps) == 0.0, steps
+    monkeypatch.setattr(FlowBounds, "_onset_step", lambda self, new, old, inc_sigma: new - old)
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
+    assert max(steps) > 0.005
