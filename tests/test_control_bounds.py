@@ -327,19 +327,6 @@ def test_a_spikes_return_is_no_onset_the_other_way(monkeypatch):
     steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
     assert any(s < 0.0 for s in steps)  # the spike itself: taken
     assert max(steps) == 0.0, steps
-    monkeypatch.setattr(FlowBounds, "_onset_step", lambda self, i, new, old, inc_sigma: new - old)
+    monkeypatch.setattr(FlowBounds, "_onset_step", lambda self, new, old, inc_sigma: new - old)
     steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
     assert max(steps) > 0.005
-
-
-def test_an_increment_short_of_five_sigmas_steps_nothing(monkeypatch):
-    """A reading 5 g/s high at rest (4.4 sigma of an increment at the 0.8 g/s estimate): the gate takes it
-    at once for the guard's bound, but the law steps only on a rate beyond 5 sigma: no step. From 4 sigma
-    (the gate's own threshold) it stepped, and on a noisy reading whose estimate ran 15 % low a 4.8 sigma
-    increment stepped the air law 0.027 V and the fuel followed the dip (robustness-noise-per-draw
-    d0096, measured)."""
-    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=0.005)
-    assert steps == [0.0] * len(steps)
-    monkeypatch.setattr(FlowBounds, "GROWTH_ALONE", FlowBounds.BIAS_STEP)
-    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=0.005)
-    assert max(steps) > 0.004

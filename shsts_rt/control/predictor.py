@@ -525,7 +525,6 @@ class FlowBounds:
         # the change of the rate an onset took at once this tick (else 0), the air law's (onset_step)
         self._onset_steps = [0.0] * n
         self._rest_rates = [0.0] * n  # a noise-free reading's: the rate the last onset took
-        self._fed = [0.0] * n  # the rate the onset steps have stood for so far (_onset_step)
 
     def reset(self, y: float, u: float) -> None:
         """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
@@ -670,7 +669,7 @@ class FlowBounds:
                     if still and at_rest:
                         if abs(target - self._rest_rates[i]) > self.BIAS_STEP * math.sqrt(2.0) * noise:
                             self._onset_steps[i] = self._onset_step(
-                                i, target, self._rest_rates[i], math.sqrt(2.0) * noise
+                                target, self._rest_rates[i], math.sqrt(2.0) * noise
                             )
                             self._rest_rates[i] = target
                     else:
@@ -715,7 +714,7 @@ class FlowBounds:
                     if took:
                         self._onset_age[i], self._onset_sign[i] = 0.0, math.copysign(1.0, target - fast)
                     if took and confirmed or grows:  # the ticks whose move the guard's rate counts
-                        self._onset_steps[i] = self._onset_step(i, new, fast, inc_sigma)
+                        self._onset_steps[i] = self._onset_step(new, fast, inc_sigma)
                     fast, rest_target = new, target
                 else:
                     fast = a * fast + (1.0 - a) * target
@@ -894,24 +893,18 @@ class FlowBounds:
         with an air delay above 1.45 s, 5 with this)."""
         return float(self._bias_fast[i] + self._bias_growth[i])
 
-    def _onset_step(self, i: int, new: float, old: float, inc_sigma: float) -> float:
-        """The part of an onset's move from rate ``old`` to ``new`` (hypothesis i) that is an upset's
-        (onset_step): the new rate less what the steps since the last one already stood for (``_fed``),
-        from 0 where it crossed 0; none unless the new rate is itself beyond GROWTH_ALONE (5) sigmas of a
-        reading increment, and none where it reverses a rate the gate had taken beyond BIAS_STEP sigmas
-        the other way (a spike's return). The law steps its command on it (the guard's bound alone on
-        the gate's onsets), so a false one costs more. Decisions, measured: with the whole move, a noise
-        spike the gate had taken as an onset (-7 g/s at rest on a 1.7 x noisy reading) returned as an
-        onset the other way (+11 g/s, the reading's own increment +3.9 g/s) and the air law stepped
-        0.055 V three ticks before a real upset (programmes step_down_up d0073: the air never settled);
-        from 4 sigmas, a 4.8 sigma increment at rest (an estimate 15 % below the reading's noise) stepped
-        it 0.027 V and the fuel followed the dip into a 1.25 % swing (robustness-noise-per-draw d0096)."""
-        if abs(new) <= self.GROWTH_ALONE * inc_sigma or (
-            old * new < 0.0 and abs(old) > self.BIAS_STEP * inc_sigma
-        ):
+    def _onset_step(self, new: float, old: float, inc_sigma: float) -> float:
+        """The part of an onset's move from rate ``old`` to ``new`` that is an upset's (onset_step): none
+        unless the new rate is itself beyond BIAS_STEP sigmas of a reading increment, none where it
+        reverses a rate that was as far beyond them the other way (a spike's return), and from 0 where the
+        rate crossed 0. Decision, measured: the whole move let a noise spike the gate had taken as an
+        onset (-7 g/s at rest on a 1.7 x noisy reading) return as an onset the other way (+11 g/s against
+        the spike's rate, the reading's own increment +3.9 g/s), and the air law stepped 0.055 V for it
+        three ticks before a real upset (programmes step_down_up d0073: the air never settled)."""
+        limit = self.BIAS_STEP * inc_sigma
+        if abs(new) <= limit or (old * new < 0.0 and abs(old) > limit):
             return 0.0
-        fed, self._fed[i] = self._fed[i], new
-        return new - fed if fed * new > 0.0 else new
+        return new - old if old * new > 0.0 else new
 
     @property
     def onset_step(self) -> float:
