@@ -522,9 +522,6 @@ class FlowBounds:
         self._onset_age = [math.inf] * n  # ticks since the gate took an onset (inf: none)
         self._onset_sign = [0.0] * n  # ... and the way it moved the rate
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
-        # the change of the rate an onset took at once this tick (else 0), the air law's (onset_step)
-        self._onset_steps = [0.0] * n
-        self._rest_rates = [0.0] * n  # a noise-free reading's: the rate the last onset took
 
     def reset(self, y: float, u: float) -> None:
         """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
@@ -640,7 +637,6 @@ class FlowBounds:
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
             # rate if that dead time is the true one (under a wrong one it is the timing error, which is
             # why each hypothesis keeps its own: the bounds take the extremes over them), smoothed
-            self._onset_steps = [0.0] * len(self._onset_steps)
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -663,17 +659,6 @@ class FlowBounds:
                 growth = rest_target = 0.0  # the onset's growth (_guard_rate); the target the next tick reads
                 if inc_sigma <= 0.0:
                     fast = self._bias_rates[i]
-                    # a noise-free reading (no noise estimate): a change of the unexplained rate at rest is
-                    # an onset as it shows, beyond BIAS_STEP sigmas of the configured noise (onset_step);
-                    # while the model moves the last onset's rate follows the smoothed one
-                    if still and at_rest:
-                        if abs(target - self._rest_rates[i]) > self.BIAS_STEP * math.sqrt(2.0) * noise:
-                            self._onset_steps[i] = self._onset_step(
-                                target, self._rest_rates[i], math.sqrt(2.0) * noise
-                            )
-                            self._rest_rates[i] = target
-                    else:
-                        self._rest_rates[i] = self._bias_rates[i]
                 elif still and at_rest:
                     # ... and only while the model's own move is within the reading's noise under every kept
                     # dead time (at_rest): with a narrow
@@ -713,8 +698,6 @@ class FlowBounds:
                         growth = new - fast
                     if took:
                         self._onset_age[i], self._onset_sign[i] = 0.0, math.copysign(1.0, target - fast)
-                    if took and confirmed or grows:  # the ticks whose move the guard's rate counts
-                        self._onset_steps[i] = self._onset_step(new, fast, inc_sigma)
                     fast, rest_target = new, target
                 else:
                     fast = a * fast + (1.0 - a) * target
@@ -892,31 +875,6 @@ class FlowBounds:
         (hil/campaigns/programmes.yaml, step_down_up d0008, 204 s; 33 of its 100 draws failed so, all
         with an air delay above 1.45 s, 5 with this)."""
         return float(self._bias_fast[i] + self._bias_growth[i])
-
-    def _onset_step(self, new: float, old: float, inc_sigma: float) -> float:
-        """The part of an onset's move from rate ``old`` to ``new`` that is an upset's (onset_step): none
-        unless the new rate is itself beyond BIAS_STEP sigmas of a reading increment, none where it
-        reverses a rate that was as far beyond them the other way (a spike's return), and from 0 where the
-        rate crossed 0. Decision, measured: the whole move let a noise spike the gate had taken as an
-        onset (-7 g/s at rest on a 1.7 x noisy reading) return as an onset the other way (+11 g/s against
-        the spike's rate, the reading's own increment +3.9 g/s), and the air law stepped 0.055 V for it
-        three ticks before a real upset (programmes step_down_up d0073: the air never settled)."""
-        limit = self.BIAS_STEP * inc_sigma
-        if abs(new) <= limit or (old * new < 0.0 and abs(old) > limit):
-            return 0.0
-        return new - old if old * new > 0.0 else new
-
-    @property
-    def onset_step(self) -> float:
-        """Integrating channel: the change of the input disturbance's rate (reading units per tick) an
-        upset's onset showed on this tick's reading under the best dead-time hypothesis, 0 on every other
-        tick. With a noise estimate the onset gate's confirmed onsets and their growth (the moves the
-        guard's rate takes at once, _guard_rate); on a noise-free reading every change of the unexplained
-        rate at rest beyond BIAS_STEP sigmas of the configured noise. The air law's onset feed-forward
-        (TwoChannelController._onset_kick)."""
-        if self.kind != "integrating":
-            return 0.0
-        return self._onset_steps[self.best_delay - self.d_lo]
 
     def gain_estimate(self) -> float | None:
         """The plant's gain as the record shows it (the best hypothesis' fit once trusted, else the lag
