@@ -571,7 +571,7 @@ def test_the_fuel_does_not_follow_the_air_the_select_raised_for_it():
 
 
 def test_the_loops_noise_estimate_is_unbiased_from_its_first_ticks():
-    """The rig loop's reading-noise estimate (TwoChannelController._track_noise: an EWMA of 0.97 of the
+    """The rig loop's reading-noise estimate (twochannel.ReadingNoise: an EWMA of 0.97 of the
     squared second differences, winsorised at 3 sigma of their median) is divided by its weight so far:
     from 0 it was (1 - 0.97^n) of the variance, 0.54 x the sigma 20 ticks in on average (measured), so
     the guard's onset gate at 4 such sigmas took 2-3 sigma increments as upsets at start-up (campaign

@@ -330,6 +330,11 @@ class ModelPredictor:
             + self.trend_gain * self._trend_eff()
         )
 
+    @property
+    def residual(self) -> float:
+        """The last reading less the model's output at its dead time, y(k) - y_m(k - d)."""
+        return self._resid
+
     def components(self) -> dict[str, float]:
         return {"resid": self._resid, "trend": self._trend}
 
@@ -484,10 +489,11 @@ class FlowBounds:
     def _set_x(self, x: np.ndarray) -> None:
         """The model at state x (always reassigned, never changed in place), with its output now and
         its free response over the next period, which every move over that period starts from
-        (``_next_delta``: several calls a tick)."""
+        (``_next_delta``: several calls a tick), and that move at the rest command (``_lines``)."""
         self.x = x
         self._cx = float(self.C @ x)
         self._ax = self.Ad @ x
+        self._c0 = float(self.C @ self._ax) - self._cx  # the move over the next period at the rest command
 
     def _set_alt(self, j: int, x: np.ndarray, fill: int = 1) -> None:
         """Lag j of the bank at state x: its output into its history (``fill`` times) and its move over
@@ -925,7 +931,7 @@ class FlowBounds:
     def _lines(self) -> list[tuple[float, float]]:
         """Each lag's move over the next period as c0 + c1 (u - u_ss): (c0, c1) per lag, the model's
         first (max_command / min_command solve on every one)."""
-        return [(self._next_delta(self._u_ss), self._c1), *self._alt_lines]
+        return [(self._c0, self._c1), *self._alt_lines]
 
     def next_upper(self, u: float) -> float:
         up = max(self.g_hi * dl if dl > 0 else self.g_lo * dl for dl in self._next_deltas(u))

@@ -78,6 +78,59 @@ def bounds_at_rest(env: EnvelopeConfig, afr_sp: float, fuel: FlowBounds, air: Fl
     return all(b.nominal >= MIN_FLOW and b.upper - b.lower <= room * b.nominal for b in (fuel, air))
 
 
+class ReadingNoise:
+    """A reading's noise sigma from its model residual's second differences (r(k) - 2 r(k-1) + r(k-2):
+    an offset and a ramp, i.e. an input disturbance on the integrating channel, drop out; white noise
+    gives 6 sigma^2): an EWMA of their squares over ~30 ticks (FILTER), divided by its weight so far
+    (unbiased from the first ticks), each square winsorised at 3 sigma of a robust scale, the median of
+    the magnitudes over the last WINDOW ticks (1.4826 / sqrt(6) x it for white noise). Decision, measured
+    (docs/control.md "The onset gate's noise"): the EWMA from 0 was (1 - 0.97^n) of the variance for ~60
+    ticks and the guard's onset gate took 2-3 sigma increments as upsets at start-up (7 % fuel cuts at a
+    steady 30 % load); divided by its weight with the clip at its own 3 sigma it took a start-up's model
+    errors at full weight (5-10 x the noise for 20 s); the median alone is unbiased and robust but twice
+    as noisy (the campaign's programmes 293 -> 269 of 300 passed)."""
+
+    FILTER = 0.97  # EWMA factor of the estimate (about 30 ticks)
+    WINDOW = 61  # ticks of second differences whose median scales the winsorisation
+    MEDIAN_MIN = 10  # ... once it has this many (before: the model's noise as a floor)
+
+    def __init__(self, model_sigma: float) -> None:
+        self.model_sigma = model_sigma  # the model's configured noise: the scale's floor at first
+        self._resid: deque[float] = deque(maxlen=3)
+        self._mags: deque[float] = deque(maxlen=self.WINDOW)  # |second difference|, oldest first
+        self._ranked: list[float] = []  # the same, in order (the median)
+        self._sum = 0.0  # the EWMA of the winsorised squares / 6
+        self._weight = 0.0  # ... and its weight so far
+
+    @property
+    def sigma(self) -> float:
+        return math.sqrt(self._sum / self._weight) if self._weight > 0 else 0.0
+
+    def update(self, resid: float) -> None:
+        hist = self._resid
+        hist.append(resid)
+        if len(hist) < 3:
+            return
+        d2 = hist[2] - 2.0 * hist[1] + hist[0]
+        mags, ranked = self._mags, self._ranked
+        if len(mags) == mags.maxlen:
+            del ranked[bisect.bisect_left(ranked, mags[0])]
+        mags.append(abs(d2))
+        bisect.insort(ranked, abs(d2))
+        # winsorised at 3 sigma of the robust scale: the one-tick kink an input disturbance makes at its
+        # onset is not noise (measured: Fig. 7's onset alone widened the dead band to 0.7 % for 30 s and
+        # the fuel stopped following the air early), nor a start-up's model error
+        n = len(ranked)
+        scale = 0.5 * (ranked[(n - 1) // 2] + ranked[n // 2]) / 0.6745  # the median
+        if len(mags) < self.MEDIAN_MIN:
+            scale = max(scale, math.sqrt(6.0) * self.model_sigma)
+        clip = 3.0 * scale
+        d2 = max(-clip, min(clip, d2))
+        a = self.FILTER
+        self._sum = a * self._sum + (1.0 - a) * d2 * d2 / 6.0
+        self._weight = a * self._weight + (1.0 - a)
+
+
 class ChannelLaw(Protocol):
     """What TwoChannelController needs from a channel (NsmpcChannel, baselines.PiChannel)."""
 
@@ -131,15 +184,8 @@ class TwoChannelController:
         self._engaged = False  # the coordinator has engaged since the last setpoint change
         self._gain_est = {"fuel": cfg.fuel.model.gain, "air": cfg.air.model.gain}  # the record's estimate
         self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
-        self._resid_hist: dict[str, deque[float]] = {"fuel": deque(maxlen=3), "air": deque(maxlen=3)}
-        # the noise estimate's EWMA of squared second differences and its weight so far (_track_noise)
-        self._noise_sum = {"fuel": 0.0, "air": 0.0}
-        self._noise_w = {"fuel": 0.0, "air": 0.0}
-        self._d2_sorted: dict[str, list[float]] = {"fuel": [], "air": []}  # the same, in order
-        self._d2_hist: dict[str, deque[float]] = {
-            "fuel": deque(maxlen=self.NOISE_WINDOW),
-            "air": deque(maxlen=self.NOISE_WINDOW),
-        }
+        # each reading's noise estimate from its model residual (_track_noise)
+        self._noise = {ch: ReadingNoise(getattr(cfg, ch).model.noise_sigma) for ch in ("fuel", "air")}
         self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
         self._fuel_noise = 0.0  # ... and of the fuel reading, L/min
         self._shift_model = {
@@ -209,49 +255,14 @@ class TwoChannelController:
         self._shift_x = {ch: np.zeros(len(m[1])) for ch, m in self._shift_model.items()}
         self._realised = {"fuel": 0.0, "air": 0.0}  # flow moved by the coordination feed-forward so far
 
-    NOISE_FILTER = 0.97  # EWMA factor of the noise estimate (about 30 ticks)
-    NOISE_WINDOW = 61  # ticks of second differences whose median scales the winsorisation
-    NOISE_MEDIAN_MIN = 10  # ... once it has this many (before: the model's noise as a floor)
-
     def _track_noise(self) -> None:
-        """Estimate each reading's noise sigma from its model residual's second differences
-        (r(k) - 2 r(k-1) + r(k-2): an offset and a ramp, i.e. an input disturbance on the integrating
-        channel, drop out; white noise gives 6 sigma^2): an EWMA of their squares over ~30 ticks
-        (NOISE_FILTER), divided by its weight so far (unbiased from the first ticks), each square
-        winsorised at 3 sigma of a robust scale, the median of the magnitudes over the last
-        NOISE_WINDOW ticks (1.4826 / sqrt(6) x it for white noise). Decision, measured (docs/control.md
-        "The onset gate's noise"): the EWMA from 0 was (1 - 0.97^n) of the variance for ~60 ticks and the
-        guard's onset gate took 2-3 sigma increments as upsets at start-up (7 % fuel cuts at a steady 30
-        % load); divided by its weight with the clip at its own 3 sigma it took a start-up's model errors
-        at full weight (5-10 x the noise for 20 s); the median alone is unbiased and robust but twice as
-        noisy (the campaign's programmes 293 -> 269 of 300 passed)."""
+        """Each reading's noise sigma from its model predictor's residual (ReadingNoise); a channel
+        without a model predictor keeps 0."""
         for ch in ("fuel", "air"):
             pred = getattr(self, ch).predictor
-            if not isinstance(pred, ModelPredictor):
-                continue
-            hist = self._resid_hist[ch]
-            hist.append(pred.components()["resid"])
-            if len(hist) == 3:
-                d2 = hist[2] - 2.0 * hist[1] + hist[0]
-                mags, ranked = self._d2_hist[ch], self._d2_sorted[ch]
-                if len(mags) == mags.maxlen:
-                    del ranked[bisect.bisect_left(ranked, mags[0])]
-                mags.append(abs(d2))
-                bisect.insort(ranked, abs(d2))
-                # winsorised at 3 sigma of the robust scale: the one-tick kink an input disturbance makes
-                # at its onset is not noise (measured: Fig. 7's onset alone widened the dead band to 0.7
-                # % for 30 s and the fuel stopped following the air early), nor a start-up's model error
-                n = len(ranked)
-                scale = 0.5 * (ranked[(n - 1) // 2] + ranked[n // 2]) / 0.6745  # the median
-                if len(mags) < self.NOISE_MEDIAN_MIN:
-                    scale = max(scale, math.sqrt(6.0) * getattr(self.cfg, ch).model.noise_sigma)
-                clip = 3.0 * scale
-                d2 = max(-clip, min(clip, d2))
-                a = self.NOISE_FILTER
-                self._noise_sum[ch] = a * self._noise_sum[ch] + (1.0 - a) * d2 * d2 / 6.0
-                self._noise_w[ch] = a * self._noise_w[ch] + (1.0 - a)
-        sigma = {ch: math.sqrt(self._noise_sum[ch] / w) if w > 0 else 0.0 for ch, w in self._noise_w.items()}
-        self._air_noise, self._fuel_noise = sigma["air"], sigma["fuel"]
+            if isinstance(pred, ModelPredictor):
+                self._noise[ch].update(pred.residual)
+        self._air_noise, self._fuel_noise = self._noise["air"].sigma, self._noise["fuel"].sigma
 
     def _adapt_delays(self) -> None:
         """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has
