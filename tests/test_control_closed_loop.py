@@ -11,7 +11,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hilcases import PAPER_AIR_KG_S, PAPER_FUEL_LPM, case, settled_sim
+from hilcases import PAPER_AIR_KG_S, PAPER_FUEL_LPM, SCENARIOS, case, settled_sim
 
 from shsts_rt.control import ControlConfig, Measurements, Setpoints, build_controller
 from shsts_rt.control import metrics as M
@@ -74,6 +74,13 @@ def _floor_pct(unc):
     return abs(unc.col("ratio_error_actual")[np.searchsorted(unc.t, 52.0)]) * 100.0
 
 
+def _window_iae(c, t0: float, t1: float) -> float:
+    """The ratio error's IAE (% s, 1 s ticks) over [t0, t1)."""
+    t = np.asarray(c.t)
+    e = np.abs(c.col("ratio_error_actual"))[(t >= t0) & (t < t1)]
+    return float(np.sum(e)) * 100.0
+
+
 def test_fig7_air_upset_fuel_follows():
     co = case("fig7_air_disturbance", "coordinated")
     unc = case("fig7_air_disturbance", "uncoordinated")
@@ -87,9 +94,16 @@ def test_fig7_air_upset_fuel_follows():
     # at 54-59 s, and the fuel no longer follows the part of it the air realised: the price of not locking
     # a hot pump's fuel at +15 % for a minute, test_the_fuel_does_not_follow_the_air_the_select_raised...)
     # 0.56 (23.0 % s) since the coordinator's dead band is 9 sigma of the estimated reading noise (6 before):
-    # the noise-free reading's estimate is not 0 (the model's kinks), so the band widened a little here too
-    assert co.fig("coordination.ratio_error_iae") < 0.57 * unc.fig("coordination.ratio_error_iae")
-    assert co.fig("coordination.ratio_error_iae") < 23.5
+    # the noise-free reading's estimate is not 0 (the model's kinks), so the band widened a little here too.
+    # Since the fuel guard takes a lean upset's end (FlowBounds._end_share), the fuel stands 0.8 % under
+    # the air's ratio for as long as the law holds the upset's cancel, coordinated or not (19.3 -> 95.1 %
+    # s, uncoordinated 41 -> 112 % s, measured), so coordination's share is taken over the upset's
+    # transient (50-65 s: 22.8 against 38.7 % s) and the hold's price is bounded on its own
+    iae = {r: _window_iae(c, 50.0, 65.0) for r, c in (("co", co), ("unc", unc))}
+    assert iae["co"] < 0.65 * iae["unc"], iae
+    assert co.fig("coordination.ratio_error_iae") < 100.0
+    e_held = co.col("ratio_error_actual")[np.asarray(co.t) >= 80.0] * 100.0
+    assert 0.0 < float(np.mean(np.abs(e_held))) < 1.0  # the cancel's reserve: under 1 % of the ratio
     assert co.fig("coordination.rich_time_s") == 0.0
     # Peak: halving our own uncoordinated NSMPC is physically impossible here; the coordinated peak sits
     # on the causality floor (the scenario's check takes it as limit_floor)
@@ -482,8 +496,9 @@ def test_fig7_with_the_recovery_stays_on_the_causality_floor_and_never_rich():
     # without the recovery once follow_net_of_select came (21.1 against 21.8 before it); since the noise
     # estimate's robust scale (a noise-free reading's estimate stays 0, so the coordinator's band is its
     # floor and the fuel follows the upset from its onset) 19.3 against 16.2 % s: both lower, the
-    # recovery's price 3 % s of ratio IAE for the air back in band 6 s sooner (measured)
-    assert co.fig("coordination.ratio_error_iae") < 21.0
+    # recovery's price 3 % s of ratio IAE for the air back in band 6 s sooner (measured); 95.1 against 96.0
+    # % s since the guard takes the upset's end (the fuel held 0.8 % under through the held cancel)
+    assert co.fig("coordination.ratio_error_iae") < 100.0
     assert co.fig("coordination.ratio_error_iae") < 1.25 * off.fig("coordination.ratio_error_iae")
     assert co.fig("air.disturbance_recovery_s") < off.fig("air.disturbance_recovery_s")  # 9 s against 15 s
 
@@ -590,3 +605,50 @@ def test_the_loops_noise_estimate_is_unbiased_from_its_first_ticks():
         ratios.append((ctl._air_noise / sa, ctl._fuel_noise / sf))
     air, fuel = np.mean(ratios, axis=0)
     assert 0.8 < air < 1.2 and 0.8 < fuel < 1.2, (air, fuel)
+
+
+def _air_pulse_run(scenario: str, run: str, controller: str, t_on: float, volts: float, length_s: float):
+    """A scenario's run (hil/scenarios/<scenario>.yaml) with its disturbances replaced by one air pulse
+    (``volts`` from ``t_on`` for ``length_s``), 60 s after it, seed 1, in-process: (lowest actual AFR
+    from the pulse on, the states the fallback took)."""
+    from shsts_rt.hil import runner
+    from shsts_rt.hil.scenario import load_scenario
+    from shsts_rt.sim.plant.config import Disturbance
+
+    sc = load_scenario(SCENARIOS / f"{scenario}.yaml")
+    sc = dataclasses.replace(
+        sc,
+        runs=[r for r in sc.runs if r.name == run],
+        checks=(),
+        seed=1,
+        duration_s=t_on + 60,
+        disturbances=(Disturbance(channel="air", t_s=t_on, offset_v=volts, until_s=t_on + length_s),),
+    )
+    rows = runner.run_scenario(sc, controller, inprocess=True).runs[0].rows
+    afr = [
+        float(r["actual_air_kg_s"]) / float(r["actual_fuel_kg_s"])
+        for r in rows
+        if float(r["t_s"]) >= t_on and float(r["actual_fuel_kg_s"]) > 1e-3
+    ]
+    return min(afr), {r["state"] for r in rows}
+
+
+@pytest.mark.parametrize("controller", ["nsmpc", "smith_pi", "lmpc"])
+def test_a_lean_air_pulse_that_ends_never_runs_rich_at_low_load(controller):
+    """The paper's Fig. 12 upset (+0.1 V on the servo amplifier for 5 s) at 30 % load, the default
+    (unidentified) configuration: the law holds the upset's cancel, the fuel has followed the air up, and
+    the pulse's end drops the air by k' c (d + 1) T = 0.05 kg/s, 16 % of 0.3 kg/s, before the fuel can
+    answer. With the guard's air bound crediting the upset's rate as going on over the dead time and the
+    next period the mixture ran at AFR 13.31 (nsmpc) and 13.82 (smith_pi), lmpc's 14.14 only because its
+    air law held less of a cancel; since FlowBounds._end_share 14.42, 14.55 and 14.48 (measured, seed 1)."""
+    afr, states = _air_pulse_run("programmes/low_load", "main", controller, 40.0, 0.1, 5.0)
+    assert afr >= 14.0, afr
+    assert states == {"normal"}, states
+
+
+def test_a_larger_lean_air_pulse_that_ends_never_runs_rich_on_the_identified_envelope():
+    """Fig. 12's scenario (identified envelope: gain +-5 %, dead time exact) with a +0.15 V pulse: 13.90
+    before FlowBounds._end_share, 14.30 since (measured, seed 1)."""
+    afr, states = _air_pulse_run("fig12_coordinated_experiment", "coordinated", "nsmpc", 50.0, 0.15, 5.0)
+    assert afr >= 14.0, afr
+    assert states == {"normal"}, states

@@ -221,7 +221,7 @@ class RichGuard:
         if self.robust:
             self._fb.reset(meas.fuel_lpm, uf)
             self._ab.reset(meas.air_kg_s, ua)
-            self.fuel_hi, self.air_lo = self._fb.upper, self._ab.lower
+            self.fuel_hi, self.air_lo = self._fb.upper, self._ab.guard_lower
         else:
             self._fp.reset(meas.fuel_lpm, uf)
             self._ap.reset(meas.air_kg_s, ua)
@@ -230,7 +230,8 @@ class RichGuard:
     def update(self, meas: Measurements, uf_prev: float, ua_prev: float) -> None:
         if self.robust:
             self.fuel_hi = self._fb.update(meas.fuel_lpm, uf_prev)[1]
-            self.air_lo = self._ab.update(meas.air_kg_s, ua_prev)[0]
+            self._ab.update(meas.air_kg_s, ua_prev)
+            self.air_lo = self._ab.guard_lower  # (its share of a lean upset's rate: FlowBounds._end_share)
         else:
             self.fuel_hi = self._fp.update(meas.fuel_lpm, uf_prev)
             self.air_lo = min(meas.air_kg_s, self._ap.update(meas.air_kg_s, ua_prev))
@@ -254,7 +255,7 @@ class RichGuard:
     def cap_next(self, uf0: float, ua: float, r_min: float) -> float:
         """Second pass: ... the air expected over the next period under the command ``ua`` burns."""
         if self.robust:
-            return self._cap(uf0, float(self._ab.next_lower(ua)), r_min)
+            return self._cap(uf0, float(self._ab.next_lower(ua, guard=True)), r_min)
         return self._cap(uf0, self.air_lo + self._ap.next_delta(ua), r_min)
 
     def air_floor(self, uf: float) -> float:

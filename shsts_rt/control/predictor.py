@@ -387,7 +387,8 @@ class FlowBounds:
       range; a lag channel at still commands (and at a bumpless start) learns its static gain y / m;
     * the integrating channel adds, per hypothesis, the input-disturbance rate the reading shows beyond
       any gain of its range (learnt fast while the model is still, held while its own moves make it
-      unidentifiable).
+      unidentifiable); the fuel guard's bound (``guard_lower``, ``next_lower(guard=True)``) takes a lean
+      rate as having ended just after the last reading (``_end_share``).
 
     ``delay_estimate`` and ``gain_estimate()`` are what the rig loop hands to the law's predictor.
 
@@ -462,6 +463,15 @@ class FlowBounds:
         self._alt_k = [(c @ a - c, float(c @ b)) for a, b, c in self._alt]
         self._alt_lines: list[tuple[float, float]] = [(0.0, c1) for _k, c1 in self._alt_k]
         self._c1 = float(self.C @ self.Bd)  # the model's move over the next period per volt
+        # integrating channel: the travel an input upset that ends leaves, in ticks of its rate: n ticks
+        # after the end, n - (the unit model's step response after n ticks) / T, the servo lag's share
+        # (about its 0.37 s from the first tick on; ``_end_share``)
+        self._end_travel = [0.0]
+        x_step = np.zeros(len(self.Bd))
+        for n in range(1, self.d_hi + 2):
+            x_step = self.Ad @ x_step + self.Bd
+            self._end_travel.append(n - float(self.C @ x_step) / dt if model.kind == "integrating" else 0.0)
+        self._end_next = self._end_travel[-1] - self._end_travel[-2]  # ... the next period's share (~0)
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -577,7 +587,8 @@ class FlowBounds:
                 continue
             b = self._bias_rates[i] * d
             moves = [mj[-1] - mj[-1 - d] for mj in ms]
-            hyps.append((*self.g_ranges[i], moves, b, min(b, self._guard_rate(i) * d)))
+            r = min(self._bias_rates[i], self._guard_rate(i))  # (the guard's: the lower of the two)
+            hyps.append((*self.g_ranges[i], moves, b, self._end_share(r, d)))
         if self._pair is not None:
             # a dead time between two ticks, d + f: the reading interpolates, y = (1 - f) F(k - d) +
             # f F(k - d - 1), so the flow now is y + g ((1 - f) (m(k) - m(k - d)) + f (m(k) - m(k - d - 1))),
@@ -591,8 +602,10 @@ class FlowBounds:
             for fe in (max(0.0, f - self.PAIR_FRAC_MARGIN), min(1.0, f + self.PAIR_FRAC_MARGIN)):
                 moves = [(1.0 - fe) * (mj[-1] - mj[-1 - d0]) + fe * (mj[-1] - mj[-2 - d0]) for mj in ms]
                 b = (1.0 - fe) * self._bias_rates[i0] * d0 + fe * self._bias_rates[i0 + 1] * (d0 + 1)
-                bf = (1.0 - fe) * self._guard_rate(i0) * d0 + fe * self._guard_rate(i0 + 1) * (d0 + 1)
-                hyps.append((*self.g_ranges[i0], moves, b, min(b, bf)))
+                r0 = min(self._bias_rates[i0], self._guard_rate(i0))
+                r1 = min(self._bias_rates[i0 + 1], self._guard_rate(i0 + 1))
+                bf = (1.0 - fe) * self._end_share(r0, d0) + fe * self._end_share(r1, d0 + 1)
+                hyps.append((*self.g_ranges[i0], moves, b, bf))
         for g_lo, g_hi, moves, b, b_fast in hyps:
             up = max([g_hi * delta if delta > 0 else g_lo * delta for delta in moves])
             dn = min([g_lo * delta if delta > 0 else g_hi * delta for delta in moves])
@@ -714,7 +727,9 @@ class FlowBounds:
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
-            self._bias_guard = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
+            r = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
+            # (the next period's share: of a lean rate, what an end just now still leaves, ~0)
+            self._bias_guard = r if r <= 0.0 else r * self._end_next
         elif inc_sigma > 0.0 and self.excited:
             # lag channel: an input upset's onset is a reading increment beyond BIAS_STEP sigmas that no
             # kept hypothesis' model move explains, the model at rest under every one of them
@@ -872,6 +887,17 @@ class FlowBounds:
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
 
+    def _end_share(self, rate: float, d: int) -> float:
+        """The fuel guard's share of an input-disturbance rate over the d ticks the reading has not
+        shown yet: a rich-side rate (< 0) goes on over all of them; a lean one (> 0) may have ended just
+        after the last reading, which leaves only the servo lag's travel (``_end_travel``). Decision,
+        measured (docs/control.md, "The end of a lean air upset"): credited over the dead time and the
+        next period, a lean upset's end dropped the air by k' c (d + 1) T before the fuel could answer
+        while the air law held its cancel c: 4.9 % of 1 kg/s at 0.1 V, afr_min's whole head-room under
+        the target ratio (4.8 %), 16 % at 30 % load, where the paper's +0.1 V five-second pulse (Fig. 12)
+        ran the mixture at AFR 13.3 with every controller that shares this guard."""
+        return rate * d if rate <= 0.0 else rate * self._end_travel[d]
+
     def _guard_rate(self, i: int) -> float:
         """The fuel guard's input-disturbance rate under hypothesis i: the fast rate, and on the tick a
         confirmed onset grows it, one more tick of that growth. Decision, measured: the first increments
@@ -943,7 +969,7 @@ class FlowBounds:
 
     def next_lower(self, u: float, guard: bool = False) -> float:
         """The lower bound one period ahead under u; ``guard``: with the fuel guard's rate (an upset's
-        onset taken at once), never above the other."""
+        onset taken at once, a lean one's end: ``_end_share``), never above the other."""
         move = min(self.g_lo * dl if dl > 0 else self.g_hi * dl for dl in self._next_deltas(u))
         if guard:
             return self.guard_lower + move + self._bias_guard
