@@ -402,6 +402,25 @@ def test_air_travel_stuck_check_takes_the_input_bias_uncertainty_off(converging)
         assert reasons[-1] is not None and "stuck" in reasons[-1]
 
 
+@pytest.mark.parametrize("turning", [False, True])
+def test_air_travel_stuck_check_takes_the_net_of_commands_that_turn_over(turning):
+    """The valve integrates its command: between the first and the last of three identical readings it
+    moved by the net of the commands over their intervals. Commands that turn over (+0.08 then -0.08 V)
+    leave it where it was, so three identical readings are not "stuck" (measured before, with the sum of
+    the commands' sizes: a start's air commands -0.084 then +0.025 V tripped it on three identical noisy
+    readings, robustness campaign d0051, smith_pi: hold at 10 s); the same size held one way is."""
+    q = _air_quality()
+    reasons = []
+    for k in range(10):
+        u = (0.08 if k % 2 else -0.08) if turning else 0.08
+        y = 0.9958 if k >= 7 else 0.99 + 0.001 * k
+        reasons.append(q.check(y, u, 1.0, 0.0))
+    if turning:
+        assert reasons[-1] is None
+    else:
+        assert reasons[-1] is not None and "stuck" in reasons[-1]
+
+
 @pytest.mark.parametrize("still_for", [0, 70])
 def test_a_slowly_converging_bias_is_uncertain_over_its_window_not_the_history(still_for):
     """The observer converges over tens of ticks: 0.003 V a tick here, so over the check's 5-tick history

@@ -17,7 +17,7 @@ Checks, in order, per channel (fuel L/min, air kg/s):
    the channel stays BAD until the reading moves (else holding the command would "clear" it).
 
    For the integrating air channel also: bit-identical readings while the applied commands imply valve
-   travel k' * sum |u + b_u| * T >= ``air_stuck_travel_kg_s`` beyond the dead time (a small constant
+   travel k' * |sum (u + b_u)| * T >= ``air_stuck_travel_kg_s`` beyond the dead time (a small constant
    closing command keeps closing the valve; gap 2 of docs/reliability.md);
 6. **model residual, drift, noise** (:class:`ResidualMonitor`, gap 3): the reading against a model of its
    channel driven by the applied commands; a frozen reading (3 identical samples) whose residual exceeds
@@ -140,7 +140,7 @@ class ChannelQuality:
         return n
 
     def _travel_stuck(self, y: float, period_s: float) -> str | None:
-        """Integrating channel: the valve travel the applied commands imply, k' * sum |u| * T, over the
+        """Integrating channel: the valve travel the applied commands imply, k' * |sum u| * T, over the
         bit-identical readings (each interval's command taken ``dead_ticks`` earlier, beyond the dead
         time). A live valve moved by that much changes the reading; a frozen transmitter does not. Needs no
         varying command: a small constant closing command still moves the valve (gap 2)."""
@@ -163,7 +163,11 @@ class ChannelQuality:
         # robustness rich upset and "stuck" held the outputs (robustness campaign d0108, nsmpc, 255 s)
         bias = list(self.bias_record)[: len(self.bias_record) - n + 1]
         unc = max(bias) - min(bias) if bias else 0.0
-        travel = 0.0
+        # the valve integrates its command, so what the run's first and last readings must differ by is
+        # the net of the intervals' commands, not the sum of their sizes. Decision, measured: with the sum,
+        # a start whose air commands turned over (-0.084 then +0.025 V) while the air stood still tripped
+        # "stuck" on three identical noisy readings (robustness campaign d0051, smith_pi, 10 s: hold)
+        net, used = 0.0, 0
         for i in range(len(hist) - n + 1, len(hist)):  # the n-1 intervals between identical readings
             j = i - self.dead_ticks
             if j < 0:
@@ -173,8 +177,9 @@ class ChannelQuality:
                 return None
             if y <= self.closed_below and u < 0:
                 continue  # a shut valve cannot close further: identical readings are expected
-            travel += max(0.0, abs(u) - unc)
-        travel *= self.travel_gain * period_s
+            net += u
+            used += 1
+        travel = max(0.0, abs(net) - used * unc) * self.travel_gain * period_s
         if travel >= self.travel_min:
             self.stuck_at = y
             return (
