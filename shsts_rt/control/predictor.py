@@ -465,13 +465,13 @@ class FlowBounds:
         self._c1 = float(self.C @ self.Bd)  # the model's move over the next period per volt
         # integrating channel: the travel an input upset that ends leaves, in ticks of its rate: n ticks
         # after the end, n - (the unit model's step response after n ticks) / T, the servo lag's share
-        # (about its 0.37 s from the first tick on; ``_end_share``)
-        self._end_travel = [0.0]
-        x_step = np.zeros(len(self.Bd))
-        for n in range(1, self.d_hi + 2):
-            x_step = self.Ad @ x_step + self.Bd
-            self._end_travel.append(n - float(self.C @ x_step) / dt if model.kind == "integrating" else 0.0)
-        self._end_next = self._end_travel[-1] - self._end_travel[-2]  # ... the next period's share (~0)
+        # (about its 0.37 s from the first tick on; ``_end_share``); the lag channel has no such rate
+        self._end_travel = [0.0] * (self.d_hi + 2)
+        if model.kind == "integrating":
+            x_step = np.zeros(len(self.Bd))
+            for n in range(1, self.d_hi + 2):
+                x_step = self.Ad @ x_step + self.Bd
+                self._end_travel[n] = n - float(self.C @ x_step) / dt
         self._u_ss = 0.0
         self._y_prev: float | None = None
         self._bias_lo = self._bias_hi = 0.0
@@ -537,6 +537,7 @@ class FlowBounds:
         self._target_prev = [0.0] * n  # the last tick's unexplained increment while at rest (else 0)
         self._onset_age = [math.inf] * n  # ticks since the gate took an onset (inf: none)
         self._onset_sign = [0.0] * n  # ... and the way it moved the rate
+        self._guard_rates = [0.0] * n  # per hypothesis the lower of the rate and the guard's (_fit)
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
 
     def reset(self, y: float, u: float) -> None:
@@ -587,8 +588,7 @@ class FlowBounds:
                 continue
             b = self._bias_rates[i] * d
             moves = [mj[-1] - mj[-1 - d] for mj in ms]
-            r = min(self._bias_rates[i], self._guard_rate(i))  # (the guard's: the lower of the two)
-            hyps.append((*self.g_ranges[i], moves, b, self._end_share(r, d)))
+            hyps.append((*self.g_ranges[i], moves, b, self._end_share(self._guard_rates[i], d)))
         if self._pair is not None:
             # a dead time between two ticks, d + f: the reading interpolates, y = (1 - f) F(k - d) +
             # f F(k - d - 1), so the flow now is y + g ((1 - f) (m(k) - m(k - d)) + f (m(k) - m(k - d - 1))),
@@ -602,8 +602,7 @@ class FlowBounds:
             for fe in (max(0.0, f - self.PAIR_FRAC_MARGIN), min(1.0, f + self.PAIR_FRAC_MARGIN)):
                 moves = [(1.0 - fe) * (mj[-1] - mj[-1 - d0]) + fe * (mj[-1] - mj[-2 - d0]) for mj in ms]
                 b = (1.0 - fe) * self._bias_rates[i0] * d0 + fe * self._bias_rates[i0 + 1] * (d0 + 1)
-                r0 = min(self._bias_rates[i0], self._guard_rate(i0))
-                r1 = min(self._bias_rates[i0 + 1], self._guard_rate(i0 + 1))
+                r0, r1 = self._guard_rates[i0], self._guard_rates[i0 + 1]
                 bf = (1.0 - fe) * self._end_share(r0, d0) + fe * self._end_share(r1, d0 + 1)
                 hyps.append((*self.g_ranges[i0], moves, b, bf))
         for g_lo, g_hi, moves, b, b_fast in hyps:
@@ -724,12 +723,12 @@ class FlowBounds:
                 self._bias_growth[i] = growth
                 self._target_prev[i] = rest_target
                 self._bias_fast[i] = fast
+            self._guard_rates = [min(r, self._guard_rate(i)) for i, r in enumerate(self._bias_rates)]
             kept = [i for i, d in enumerate(range(self.d_lo, self.d_hi + 1)) if d in self.kept]
             self._bias_lo = float(min(self._bias_rates[i] for i in kept))
             self._bias_hi = float(max(self._bias_rates[i] for i in kept))
-            r = min(self._bias_lo, float(min(self._guard_rate(i) for i in kept)))
-            # (the next period's share: of a lean rate, what an end just now still leaves, ~0)
-            self._bias_guard = r if r <= 0.0 else r * self._end_next
+            # the next period's share, after the longest dead time (of a lean rate ~0: _end_share)
+            self._bias_guard = self._end_share(min(self._guard_rates[i] for i in kept), 1, self.d_hi)
         elif inc_sigma > 0.0 and self.excited:
             # lag channel: an input upset's onset is a reading increment beyond BIAS_STEP sigmas that no
             # kept hypothesis' model move explains, the model at rest under every one of them
@@ -887,16 +886,19 @@ class FlowBounds:
         self.g_lo = min(r[0] for r in used)
         self.g_hi = max(r[1] for r in used)
 
-    def _end_share(self, rate: float, d: int) -> float:
-        """The fuel guard's share of an input-disturbance rate over the d ticks the reading has not
-        shown yet: a rich-side rate (< 0) goes on over all of them; a lean one (> 0) may have ended just
-        after the last reading, which leaves only the servo lag's travel (``_end_travel``). Decision,
+    def _end_share(self, rate: float, d: int, after: int = 0) -> float:
+        """The fuel guard's share of an input-disturbance rate over d ticks, ``after`` ticks past the last
+        reading (the d ticks the reading has not shown yet; the next period after them): a rich-side
+        rate (< 0) goes on over all of them; a lean one (> 0) may have ended just after the last reading,
+        which leaves only the servo lag's travel (``_end_travel``). Decision,
         measured (docs/control.md, "The end of a lean air upset"): credited over the dead time and the
         next period, a lean upset's end dropped the air by k' c (d + 1) T before the fuel could answer
         while the air law held its cancel c: 4.9 % of 1 kg/s at 0.1 V, afr_min's whole head-room under
         the target ratio (4.8 %), 16 % at 30 % load, where the paper's +0.1 V five-second pulse (Fig. 12)
         ran the mixture at AFR 13.3 with every controller that shares this guard."""
-        return rate * d if rate <= 0.0 else rate * self._end_travel[d]
+        if rate <= 0.0:
+            return rate * d
+        return rate * (self._end_travel[after + d] - self._end_travel[after])
 
     def _guard_rate(self, i: int) -> float:
         """The fuel guard's input-disturbance rate under hypothesis i: the fast rate, and on the tick a
