@@ -331,6 +331,21 @@ def build_parser(full_help: bool = True) -> argparse.ArgumentParser:
     )
     hc.add_argument("--no-plots", action="store_true", help="skip the failure PNG")
     hc.set_defaults(handler="shsts_rt.hil.campaign:campaign_cli")
+    hp = hcmd("pulses", "the air-pulse matrix: does a lean air upset that ends run the mixture rich?")
+    hp.add_argument("--out", required=True, metavar="DIR", help="output folder (required)")
+    hp.add_argument(
+        "--controllers",
+        default="nsmpc",
+        metavar="A,B",
+        help=f"comma-separated: {controllers} (default nsmpc)",
+    )
+    hp.add_argument(
+        "--seeds", type=_positive_int, default=2, metavar="N", help="noise seeds 1..N (default 2)"
+    )
+    hp.add_argument(
+        "--workers", type=_positive_int, default=None, metavar="N", help="process pool size (default: CPUs)"
+    )
+    hp.set_defaults(handler="shsts_rt.hil.pulses:pulses_cli")
     hs = hcmd("soak", "long lockstep run of the daemon with a random fault schedule")
     hs.add_argument("--ticks", type=_positive_int, default=86400, help="ticks to run (86400 = one day)")
     hs.add_argument("--seed", type=int, default=1, help="seed of the fault schedule")

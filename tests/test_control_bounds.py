@@ -240,11 +240,18 @@ def test_an_onset_past_five_sigmas_is_grown_without_the_tick_before(monkeypatch)
     assert five >= 12 and six <= 10, (five, six)
 
 
-def _air_loop(gain_scale: float, delay: int, seed: int, ticks: int = 140):
+def _air_loop(
+    gain_scale: float,
+    delay: int,
+    seed: int,
+    ticks: int = 140,
+    upset: tuple[int, int, float] = (60, 10**9, -0.1),
+):
     """An air channel gain_scale x the model's gain, its reading ``delay`` ticks late with the model's
     noise, under a proportional law on the reading (r = 0.9 kg/s, 0.7 from tick 10, 0.9 from tick 25);
-    a -0.1 V valve upset from tick 60 that the law answers by holding its command off zero, and a
-    setpoint step to 0.85 at tick 100 on top of it. Per tick from 1: (actual, lower bound, g_lo, g_hi)."""
+    a valve upset (``upset``: from tick, until tick, V; default -0.1 V from 60 on) that the law answers by
+    holding its command off zero, and a setpoint step to 0.85 at tick 100 on top of it. Per tick from 1:
+    (actual, lower bound, g_lo, g_hi, the gain range of the true dead time's hypothesis)."""
     model = AirModelConfig()
     m = type(model)(gain=model.gain * gain_scale, time_constants_s=model.time_constants_s)
     Ad, Bd, C = discrete_model(m, 1.0)
@@ -256,12 +263,12 @@ def _air_loop(gain_scale: float, delay: int, seed: int, ticks: int = 140):
     b.noise_sigma = model.noise_sigma
     u, out = 0.0, []  # (u: the command applied over the period that ends at tick k)
     for k in range(1, ticks):
-        d = -0.1 if k > 60 else 0.0
+        d = upset[2] if upset[0] < k <= upset[1] else 0.0
         x = Ad @ x + Bd * (u + d)
         actual.append(0.9 + float(C @ x))
         y = actual[max(0, k - delay)] + rng.normal(0.0, model.noise_sigma)
         lo, _ = b.update(y, u)
-        out.append((actual[k], lo, b.g_lo, b.g_hi))
+        out.append((actual[k], lo, b.g_lo, b.g_hi, b.g_ranges[delay - b.d_lo]))
         r = 0.7 if 10 <= k < 25 else 0.85 if k >= 100 else 0.9
         u = 1.0 * (r - y)  # (a proportional law: the upset leaves the command held off zero, at 0.1 V)
     return out
@@ -276,10 +283,86 @@ def test_an_answered_input_disturbance_does_not_collapse_the_air_gain_fit(gain_s
     keeps the true gain from the first fit on, through the upset and the setpoint step after it."""
     true = AirModelConfig().gain * gain_scale
     out = _air_loop(gain_scale, 2, seed=1)
-    fitted = [(g_lo, g_hi) for _a, _lo, g_lo, g_hi in out[30:]]
+    fitted = [(g_lo, g_hi) for _a, _lo, g_lo, g_hi, _r in out[30:]]
     assert fitted[0][1] - fitted[0][0] < 0.5 * AirModelConfig().gain  # the fit has narrowed the prior
     missed = [f for f in fitted if not f[0] <= true <= f[1]]
     assert not missed, missed[:3]
     # and the (slow-rate) lower bound holds the actual air again once its rate has followed the upset
     # (tick 67: the reading shows it at 63), to the end
-    assert all(lo <= a + 1e-9 for a, lo, _g, _h in out[66:])
+    assert all(lo <= a + 1e-9 for a, lo, _g, _h, _r in out[66:])
+
+
+@pytest.mark.parametrize("gain_scale", [0.8, 1.3])
+def test_a_fit_through_an_upsets_end_narrows_no_gain_range(gain_scale):
+    """A +0.1 V upset that ends while the law still moves its command against it (ticks 60-70): no onset
+    gate sees the end (the model moves), so the fit's window holds a rate that was not constant. Fitted
+    through it, the true dead time's gain came out at half the true one and its range dropped the true
+    gain (a 1.3 x valve read 2 s late in Fig. 12: range (0.18, 0.21) against 0.34, and a rich tick at
+    AFR 13.8). Such a fit's residual is many times the reading's noise: it narrows nothing, and the
+    true dead time's range keeps the true gain on every tick, through the end and the setpoint step."""
+    true = AirModelConfig().gain * gain_scale
+    out = _air_loop(gain_scale, 2, seed=1, upset=(60, 70, 0.1))
+    ranges = [r for *_x, r in out[30:]]
+    missed = [(k + 31, r) for k, r in enumerate(ranges) if not r[0] <= true <= r[1]]
+    assert not missed, missed[:3]
+    assert min(hi - lo for lo, hi in ranges) < 0.5 * AirModelConfig().gain  # and it does narrow
+
+
+def _onset_steps(inputs, *, estimate: float, spike: float = 0.0, noisy: bool = False, seed: int = 3):
+    """The air bounds' onset_step per tick of an exact valve run (reading 2 ticks late, the command never
+    moved: every move is the valve's upset), a reading off by ``spike`` at tick 20; and the valve's
+    disturbance rate per tick at the model's gain (reading units)."""
+    sigma = 0.0008
+    model = AirModelConfig(noise_sigma=sigma)
+    rng = np.random.default_rng(seed)
+    _actual, reading = _plant(model, 1.0, 2, inputs)
+    reading = [r + 0.9 + (rng.normal(0.0, sigma) if noisy else 0.0) for r in reading]
+    reading[20] += spike
+    b = FlowBounds(model, 1.0, (0.7, 1.3), 1.0)
+    b.reset(reading[0], 0.0)
+    b.noise_sigma = estimate
+    steps = []
+    for k in range(1, len(inputs)):
+        b.update(reading[k], 0.0)
+        steps.append(b.onset_step)
+    return steps, model.gain * max(inputs, key=abs)
+
+
+@pytest.mark.parametrize(("estimate", "noisy"), [(0.0, False), (0.0008, True)])
+def test_an_upsets_onset_step_is_the_rate_it_shows_and_its_growth(estimate, noisy):
+    """A +0.1 V valve upset from rest (the air law's onset feed-forward takes onset_step): on a noise-free
+    reading (no noise estimate) and through the onset gate on a noisy one, the steps come on the
+    reading's first two increments of the upset (the servo lag's partial first one, then its growth),
+    nothing before, and add up to the upset's rate (measured 0.97-1.0 of it)."""
+    steps, rate = _onset_steps([0.0] * 30 + [0.1] * 12, estimate=estimate, noisy=noisy)
+    taken = [k for k, s in enumerate(steps) if s != 0.0]
+    assert taken and taken[0] >= 30 and len(taken) <= 3, taken
+    assert all(s > 0.0 for s in steps if s != 0.0)
+    assert sum(steps) == pytest.approx(rate, rel=0.1), (sum(steps), rate)
+
+
+def test_a_spikes_return_is_no_onset_the_other_way(monkeypatch):
+    """A reading 7 g/s low at rest (6 sigma of an increment at the 0.8 g/s estimate) is an onset the gate
+    takes (the guard's side), and the next reading's return moves the rate 7 g/s back up: measured from
+    the spike's rate that is an onset of its own, 'lean', which stepped the air law for nothing
+    (programmes step_down_up d0073). From zero it is no upset: no lean step at all (and with the whole
+    move counted, one)."""
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
+    assert any(s < 0.0 for s in steps)  # the spike itself: taken
+    assert max(steps) == 0.0, steps
+    monkeypatch.setattr(FlowBounds, "_onset_step", lambda self, i, new, old, inc_sigma: new - old)
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=-0.007)
+    assert max(steps) > 0.005
+
+
+def test_an_increment_short_of_five_sigmas_steps_nothing(monkeypatch):
+    """A reading 5 g/s high at rest (4.4 sigma of an increment at the 0.8 g/s estimate): the gate takes it
+    at once for the guard's bound, but the law steps only on a rate beyond 5 sigma: no step. From 4 sigma
+    (the gate's own threshold) it stepped, and on a noisy reading whose estimate ran 15 % low a 4.8 sigma
+    increment stepped the air law 0.027 V and the fuel followed the dip (robustness-noise-per-draw
+    d0096, measured)."""
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=0.005)
+    assert steps == [0.0] * len(steps)
+    monkeypatch.setattr(FlowBounds, "GROWTH_ALONE", FlowBounds.BIAS_STEP)
+    steps, _rate = _onset_steps([0.0] * 40, estimate=0.0008, spike=0.005)
+    assert max(steps) > 0.004

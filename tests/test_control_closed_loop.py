@@ -98,9 +98,19 @@ def test_fig7_air_upset_fuel_follows():
     # Since the fuel guard takes a lean upset's end (FlowBounds._end_share), the fuel stands 0.8 % under
     # the air's ratio for as long as the law holds the upset's cancel, coordinated or not (19.3 -> 95.1 %
     # s, uncoordinated 41 -> 112 % s, measured), so coordination's share is taken over the upset's
-    # transient (50-65 s: 22.8 against 38.7 % s) and the hold's price is bounded on its own
-    iae = {r: _window_iae(c, 50.0, 65.0) for r, c in (("co", co), ("unc", unc))}
+    # transient (50-65 s: 22.8 against 38.7 % s) and the hold's price is bounded on its own.
+    # Since the upset's onset is fed forward (air.onset_feedforward, half its disturbance) the air comes
+    # back sooner without coordination too (38.7 -> 32.5 % s over the window; coordinated 22.8 -> 24.2),
+    # so coordination's own share is taken without the step (as the recovery's own gain is, below) and
+    # the step's runs are bounded against it (measured)
+    no_ff = {"air.onset_feedforward": False}
+    co_nf = case("fig7_air_disturbance", "coordinated", control=no_ff)
+    unc_nf = case("fig7_air_disturbance", "uncoordinated", control=no_ff)
+    iae = {r: _window_iae(c, 50.0, 65.0) for r, c in (("co", co_nf), ("unc", unc_nf))}
     assert iae["co"] < 0.65 * iae["unc"], iae
+    co_iae = _window_iae(co, 50.0, 65.0)
+    assert co_iae < 0.8 * _window_iae(unc, 50.0, 65.0)
+    assert co_iae < 1.1 * iae["co"]
     assert co.fig("coordination.ratio_error_iae") < 100.0
     e_held = co.col("ratio_error_actual")[np.asarray(co.t) >= 80.0] * 100.0
     assert 0.0 < float(np.mean(np.abs(e_held))) < 1.0  # the cancel's reserve: under 1 % of the ratio
@@ -322,7 +332,6 @@ def test_control_scenarios_load_and_have_checks():
     """hil/scenarios/control/ (the control-law cases and ablations, outside the paper scenario tests):
     every file is a valid scenario with acceptance checks (the scenario schema checks their run names).
     Override keys are validated when a run builds its configuration (the bench runs every file)."""
-    from hilcases import SCENARIOS
 
     from shsts_rt.hil.scenario import load_scenario, scenario_paths
 
@@ -474,12 +483,24 @@ def _air_upset(cfg, offset_v):
     }
 
 
+def _no_onset_ff(cfg):
+    import dataclasses
+
+    return dataclasses.replace(cfg, air=dataclasses.replace(cfg.air, onset_feedforward=False))
+
+
 def test_a_lean_side_air_upset_returns_along_the_reference_trajectory():
-    on, off = _air_upset(CFG, 0.1), _air_upset(_no_recovery(CFG), 0.1)
-    # the return is the reference trajectory's, not the sliding surface's 1/c = 10 s: 9 s against 13 s
+    # the recovery's own gain, without the onset feed-forward (which shortens the return without the
+    # recovery as well: 9 s): the return is the reference trajectory's, not the sliding surface's 1/c =
+    # 10 s: 9 s against 13 s (measured)
+    on, off = _air_upset(_no_onset_ff(CFG), 0.1), _air_upset(_no_recovery(_no_onset_ff(CFG)), 0.1)
     assert on["recovery_s"] <= 10.0 < off["recovery_s"]
     assert on["iae"] < 0.7 * off["iae"]
     assert abs(on["sse"]) <= 1e-4
+    # both, as shipped: 8 s, the IAE 0.303 against 0.354 (measured), no offset left
+    both = _air_upset(CFG, 0.1)
+    assert both["recovery_s"] < on["recovery_s"] and both["iae"] < on["iae"]
+    assert abs(both["sse"]) <= 1e-4
     # a rich-side upset (the air below its reference) is left to the full law: unchanged
     low_on, low_off = _air_upset(CFG, -0.1), _air_upset(_no_recovery(CFG), -0.1)
     assert low_on["recovery_s"] == low_off["recovery_s"]
@@ -500,7 +521,32 @@ def test_fig7_with_the_recovery_stays_on_the_causality_floor_and_never_rich():
     # % s since the guard takes the upset's end (the fuel held 0.8 % under through the held cancel)
     assert co.fig("coordination.ratio_error_iae") < 100.0
     assert co.fig("coordination.ratio_error_iae") < 1.25 * off.fig("coordination.ratio_error_iae")
-    assert co.fig("air.disturbance_recovery_s") < off.fig("air.disturbance_recovery_s")  # 9 s against 15 s
+    # the recovery's own gain is the air's return, measured without the onset feed-forward (with it, 7
+    # against 8 s without the recovery, the ratio IAE 96.6 against 101.4 % s; measured)
+    no_ff = {"air.onset_feedforward": False}
+    alone = case("fig7_air_disturbance", "coordinated", control=no_ff)
+    neither = case("fig7_air_disturbance", "coordinated", control={**NO_RECOVERY, **no_ff})
+    assert alone.fig("air.disturbance_recovery_s") < neither.fig("air.disturbance_recovery_s")  # 9 s, 15 s
+
+
+def test_fig7_the_upsets_onset_is_fed_forward_and_the_air_is_back_in_band_in_7_s():
+    """Issue 14's target: the air back in its 2 % band <= 7 s after Fig. 7's +0.1 V upset, the ratio on
+    the causality floor, never rich. The law alone found the upset over four ticks (air peak 7.2 %, back
+    in 8 s with the guard's reserve for the upset's end, 9 s before it); with half the onset's disturbance
+    fed forward into its bias (air.onset_feedforward, TwoChannelController.ONSET_SHARE) the peak is 5.9 %
+    and the air back in 7 s, the ratio IAE 96.6 against 95.1 % s (measured). The whole onset stepped
+    (ONSET_SHARE 1) over-cancelled with the law's own integral on top (-0.233 V against the upset's
+    0.1 V at 54 s) and the air undershot its band, back in 11 s."""
+    co = case("fig7_air_disturbance", "coordinated")
+    off = case("fig7_air_disturbance", "coordinated", control={"air.onset_feedforward": False})
+    assert co.fig("air.disturbance_recovery_s") <= 7.0 < off.fig("air.disturbance_recovery_s")
+    assert co.fig("air.disturbance_peak_dev") < off.fig("air.disturbance_peak_dev") - 0.01
+    assert co.fig("coordination.ratio_error_peak_pct") <= co.fig("coordination.ratio_error_floor_pct") + 1e-6
+    assert co.fig("coordination.rich_time_s") == 0.0
+    assert co.fig("coordination.ratio_error_iae") < 1.05 * off.fig("coordination.ratio_error_iae")
+    # the step is the upset's own: the air does not swing through its band below the setpoint after it
+    assert co.peak_dev_pct("air", 1.0, 56.0) > -2.0
+    assert float(np.min(co.col("actual_air_kg_s")[co.t >= 56.0])) > 0.98
 
 
 # a hot pump with a late fuel reading and a hot air valve (campaign draw d0069 of
@@ -607,30 +653,25 @@ def test_the_loops_noise_estimate_is_unbiased_from_its_first_ticks():
     assert 0.8 < air < 1.2 and 0.8 < fuel < 1.2, (air, fuel)
 
 
-def _air_pulse_run(scenario: str, run: str, controller: str, t_on: float, volts: float, length_s: float):
-    """A scenario's run (hil/scenarios/<scenario>.yaml) with its disturbances replaced by one air pulse
-    (``volts`` from ``t_on`` for ``length_s``), 60 s after it, seed 1, in-process: (lowest actual AFR
+def _air_pulse_run(
+    scenario: str,
+    run: str,
+    controller: str,
+    t_on: float,
+    volts: float,
+    length_s: float,
+    plant: dict[str, float] | None = None,
+    identified: bool = True,
+):
+    """One case of the air-pulse matrix (``shsts-rt hil pulses``, shsts_rt.hil.pulses): a scenario's run
+    with its disturbances replaced by one air pulse (``volts`` from ``t_on`` for ``length_s``), 60 s
+    after it, seed 1, in-process, the scenario's control overrides where ``identified``: (lowest actual AFR
     from the pulse on, the states the fallback took)."""
-    from shsts_rt.hil import runner
-    from shsts_rt.hil.scenario import load_scenario
-    from shsts_rt.sim.plant.config import Disturbance
+    from shsts_rt.hil.pulses import PulseCase, execute_pulse
 
-    sc = load_scenario(SCENARIOS / f"{scenario}.yaml")
-    sc = dataclasses.replace(
-        sc,
-        runs=[r for r in sc.runs if r.name == run],
-        checks=(),
-        seed=1,
-        duration_s=t_on + 60,
-        disturbances=(Disturbance(channel="air", t_s=t_on, offset_v=volts, until_s=t_on + length_s),),
-    )
-    rows = runner.run_scenario(sc, controller, inprocess=True).runs[0].rows
-    afr = [
-        float(r["actual_air_kg_s"]) / float(r["actual_fuel_kg_s"])
-        for r in rows
-        if float(r["t_s"]) >= t_on and float(r["actual_fuel_kg_s"]) > 1e-3
-    ]
-    return min(afr), {r["state"] for r in rows}
+    case = PulseCase("test", scenario, run, t_on, volts, length_s, identified, plant or {})
+    rec = execute_pulse({"case": case, "controller": controller, "seed": 1})
+    return rec["afr_min_after_onset"], {"normal", *rec["states"]}
 
 
 @pytest.mark.parametrize("controller", ["nsmpc", "smith_pi", "lmpc"])
@@ -650,5 +691,26 @@ def test_a_larger_lean_air_pulse_that_ends_never_runs_rich_on_the_identified_env
     """Fig. 12's scenario (identified envelope: gain +-5 %, dead time exact) with a +0.15 V pulse: 13.90
     before FlowBounds._end_share, 14.30 since (measured, seed 1)."""
     afr, states = _air_pulse_run("fig12_coordinated_experiment", "coordinated", "nsmpc", 50.0, 0.15, 5.0)
+    assert afr >= 14.0, afr
+    assert states == {"normal"}, states
+
+
+def test_a_lean_air_pulse_on_a_hot_valve_read_late_never_runs_rich():
+    """Fig. 12 on the shipped configuration with a 1.3 x valve read 2 s late, +0.1 V for 10 s: nothing
+    has excited the air before the upset, so its dead time is not identified and the air swings after
+    the pulse (0.92-1.13 kg/s). The bounds' gain fit through the pulse's end (a rate that was not constant)
+    took the true dead time's gain at half the true one; the guard's air bound then stood 2-3 % above the
+    actual air and the mixture ran at AFR 13.80 (with the onset feed-forward; 14.19 without it). A fit the
+    reading's noise cannot explain narrows nothing (FlowBounds.FIT_X2): 14.25 (measured, seed 1)."""
+    afr, states = _air_pulse_run(
+        "fig12_coordinated_experiment",
+        "coordinated",
+        "nsmpc",
+        50.0,
+        0.1,
+        10.0,
+        plant={"air.gain_scale": 1.3, "air.delay_s": 2.0},
+        identified=False,
+    )
     assert afr >= 14.0, afr
     assert states == {"normal"}, states

@@ -202,6 +202,11 @@ class ChannelConfig:
     # own reference trajectory (ref_tau_s) with its velocity feed-forward, as predictive control's
     # trajectory does (TwoChannelController.step); False: the sliding surface alone (1/c) sets the return
     disturbance_recovery: bool = True
+    # integrating channel (the air), NSMPC: on the lean side (an upset raising the flow), in steady state,
+    # the input disturbance an upset's onset shows (FlowBounds.onset_step, on the ticks its onset is taken)
+    # steps the law's bias at once by its inverse at the valve's gain, instead of leaving the law's integral
+    # to find it over the next ticks (TwoChannelController._onset_kick); False: the law alone
+    onset_feedforward: bool = True
     u_min_v: float = 0.0
     u_max_v: float = 10.0
     rate_v_per_s: float = field(default=5.0, metadata=rng(gt=0))  # command slew limit

@@ -415,6 +415,8 @@ class FlowBounds:
     PAIR_FRAC_MARGIN = 0.25  # the bounds take a pair's fitted fraction f as f +- this (clipped to [0, 1])
     MIN_SNR = 100.0  # weighted energy of the model's moves over the noise's to trust a fit
     MIN_INFORMATIVE = 5.0  # ... gathered over at least this many (weighted) informative ticks
+    FIT_X2 = 9.0  # a fit's residual per degree of freedom beyond this many increment variances ...
+    MODEL_SHARE = 0.05  # ... and beyond this share of what it explains: the fit tells nothing (_fit)
 
     def __init__(
         self,
@@ -539,6 +541,10 @@ class FlowBounds:
         self._onset_sign = [0.0] * n  # ... and the way it moved the rate
         self._guard_rates = [0.0] * n  # per hypothesis the lower of the rate and the guard's (_fit)
         self._bias_guard = 0.0  # the lowest rate over the kept hypotheses of either (the fuel guard's)
+        # the change of the rate an onset took at once this tick (else 0), the air law's (onset_step)
+        self._onset_steps = [0.0] * n
+        self._rest_rates = [0.0] * n  # a noise-free reading's: the rate the last onset took
+        self._fed = [0.0] * n  # the rate the onset steps have stood for so far (_onset_step)
 
     def reset(self, y: float, u: float) -> None:
         """At rest: the commands have been u for ever (integrating: u holds the flow still). The fits are
@@ -655,6 +661,7 @@ class FlowBounds:
             # unexplained increment (model units per tick) under each hypothesis: the input disturbance's
             # rate if that dead time is the true one (under a wrong one it is the timing error, which is
             # why each hypothesis keeps its own: the bounds take the extremes over them), smoothed
+            self._onset_steps = [0.0] * len(self._onset_steps)
             for i, d in enumerate(range(self.d_lo, self.d_hi + 1)):
                 dm = m[-1 - d] - m[-2 - d]
                 g_a, g_b = self.g_ranges[i]
@@ -677,6 +684,17 @@ class FlowBounds:
                 growth = rest_target = 0.0  # the onset's growth (_guard_rate); the target the next tick reads
                 if inc_sigma <= 0.0:
                     fast = self._bias_rates[i]
+                    # a noise-free reading (no noise estimate): a change of the unexplained rate at rest is
+                    # an onset as it shows, beyond BIAS_STEP sigmas of the configured noise (onset_step);
+                    # while the model moves the last onset's rate follows the smoothed one
+                    if still and at_rest:
+                        if abs(target - self._rest_rates[i]) > self.BIAS_STEP * math.sqrt(2.0) * noise:
+                            self._onset_steps[i] = self._onset_step(
+                                i, target, self._rest_rates[i], math.sqrt(2.0) * noise
+                            )
+                            self._rest_rates[i] = target
+                    else:
+                        self._rest_rates[i] = self._bias_rates[i]
                 elif still and at_rest:
                     # ... and only while the model's own move is within the reading's noise under every kept
                     # dead time (at_rest): with a narrow
@@ -716,6 +734,8 @@ class FlowBounds:
                         growth = new - fast
                     if took:
                         self._onset_age[i], self._onset_sign[i] = 0.0, math.copysign(1.0, target - fast)
+                    if took and confirmed or grows:  # the ticks whose move the guard's rate counts
+                        self._onset_steps[i] = self._onset_step(i, new, fast, inc_sigma)
                     fast, rest_target = new, target
                 else:
                     fast = a * fast + (1.0 - a) * target
@@ -817,6 +837,32 @@ class FlowBounds:
             frac = (pair_best[1], pair_best[2], pair_best[3])
             best = pair_best[0]
         limit = max(self.reject_ratio * best, best + self.noise_floor)
+        # a fit that the reading's noise cannot explain tells nothing of the gain: with the intercept, a
+        # residual beyond FIT_X2 increment variances per degree of freedom (and beyond MODEL_SHARE of what
+        # the fit explains: the model's own lag error) says the rate was not constant over the window
+        # (an upset that ended while the law moved, which the onset gate cannot see). Decision, measured:
+        # fitted through a +0.1 V air pulse's end on a 1.3 x valve read 2 s late, the true dead time's gain
+        # came out at 0.16-0.18 (true 0.34, x2 17-31, a clean fit's 0.1-3), its range fell to (0.18, 0.21),
+        # the fuel guard's air bound stood 2-3 % above the actual air and the mixture ran at AFR 13.8
+        # (docs/control.md "A fit the noise cannot explain"). Such a fit narrows no range and refutes no
+        # dead time; the ranges and kept dead times stand.
+        consistent = [True] * len(resid)
+        best_consistent = True
+        if intercept:
+            var = 2.0 * noise * noise  # a reading increment's
+            dof = max(self._sw - 2.0, 1.0)
+
+            def explains(r: float, g: float, s_xx: float, dof: float) -> bool:
+                return r <= self.FIT_X2 * dof * var + self.MODEL_SHARE * g * g * s_xx
+
+            consistent = [explains(r, g, s, dof) for r, g, s in zip(resid, gains, sxx, strict=True)]
+            if frac is not None and pair_best is not None:
+                i0 = frac[0]
+                ok = explains(pair_best[0], frac[1], sxx[i0] + sxx[i0 + 1], max(self._sw - 3.0, 1.0))
+                consistent[i0] = consistent[i0 + 1] = ok
+                best_consistent = ok
+            else:
+                best_consistent = consistent[resid.index(min(resid))]
         # enough excitation: the model's moves explain far more than the reading's noise could, over
         # several informative ticks (one big move fits anything); once trusted, the fits stay trusted
         # (the plant does not change while the commands are still, and the sums decay together)
@@ -849,11 +895,14 @@ class FlowBounds:
                 hi = min(self.prior_hi, static * (1.0 + self.estimate_margin))
                 self.g_ranges[i] = (min(lo, hi), max(lo, hi))
             in_pair = frac is not None and i in (frac[0], frac[0] + 1)
-            if excited and resid[i] > limit and not in_pair:
+            if excited and resid[i] > limit and not in_pair and best_consistent:
+                ranges.append(self.g_ranges[i])
+                continue
+            if d not in self.kept and not best_consistent:  # (refuted before: stays refuted)
                 ranges.append(self.g_ranges[i])
                 continue
             kept.append(d)
-            if excited and (fits[i] or not intercept):  # (a lag fit is refitted once told)
+            if excited and (fits[i] or not intercept) and consistent[i]:  # (a lag fit is refitted once told)
                 g = frac[1] if in_pair and frac is not None else gains[i]
                 lo = max(self.prior_lo, g * (1.0 - self.estimate_margin))
                 hi = min(self.prior_hi, g * (1.0 + self.estimate_margin))
@@ -873,7 +922,7 @@ class FlowBounds:
         # increments, and the best fit wandered (measured: an air dead time of 1.03 s estimated at 1.98 s
         # 70 s after the last move, the prediction jumped 1.5 % and the coordinator's fuel blipped 0.6 %)
         stale = was_excited and excited and self._since_info > self.d_hi - self.d_lo + 2
-        if not stale:  # (stale: the last informative move's estimate stands)
+        if not stale and best_consistent:  # (stale, or a fit that tells nothing: the estimate stands)
             self.best_delay = self.d_lo + resid.index(min(resid))  # (the first lowest, as np.argmin)
             if not excited:
                 self.delay_estimate = None
@@ -909,6 +958,37 @@ class FlowBounds:
         (hil/campaigns/programmes.yaml, step_down_up d0008, 204 s; 33 of its 100 draws failed so, all
         with an air delay above 1.45 s, 5 with this)."""
         return float(self._bias_fast[i] + self._bias_growth[i])
+
+    def _onset_step(self, i: int, new: float, old: float, inc_sigma: float) -> float:
+        """The part of an onset's move from rate ``old`` to ``new`` (hypothesis i) that is an upset's
+        (onset_step): the new rate less what the steps since the last one already stood for (``_fed``),
+        from 0 where it crossed 0; none unless the new rate is itself beyond GROWTH_ALONE (5) sigmas of a
+        reading increment, and none where it reverses a rate the gate had taken beyond BIAS_STEP sigmas
+        the other way (a spike's return). The law steps its command on it (the guard's bound alone on
+        the gate's onsets), so a false one costs more. Decisions, measured: with the whole move, a noise
+        spike the gate had taken as an onset (-7 g/s at rest on a 1.7 x noisy reading) returned as an
+        onset the other way (+11 g/s, the reading's own increment +3.9 g/s) and the air law stepped
+        0.055 V three ticks before a real upset (programmes step_down_up d0073: the air never settled);
+        from 4 sigmas, a 4.8 sigma increment at rest (an estimate 15 % below the reading's noise) stepped
+        it 0.027 V and the fuel followed the dip into a 1.25 % swing (robustness-noise-per-draw d0096)."""
+        if abs(new) <= self.GROWTH_ALONE * inc_sigma or (
+            old * new < 0.0 and abs(old) > self.BIAS_STEP * inc_sigma
+        ):
+            return 0.0
+        fed, self._fed[i] = self._fed[i], new
+        return new - fed if fed * new > 0.0 else new
+
+    @property
+    def onset_step(self) -> float:
+        """Integrating channel: the change of the input disturbance's rate (reading units per tick) an
+        upset's onset showed on this tick's reading under the best dead-time hypothesis, 0 on every other
+        tick. With a noise estimate the onset gate's confirmed onsets and their growth (the moves the
+        guard's rate takes at once, _guard_rate); on a noise-free reading every change of the unexplained
+        rate at rest beyond BIAS_STEP sigmas of the configured noise. The air law's onset feed-forward
+        (TwoChannelController._onset_kick)."""
+        if self.kind != "integrating":
+            return 0.0
+        return self._onset_steps[self.best_delay - self.d_lo]
 
     def gain_estimate(self) -> float | None:
         """The plant's gain as the record shows it (the best hypothesis' fit once trusted, else the lag

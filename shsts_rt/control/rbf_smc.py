@@ -81,6 +81,12 @@ class RbfSlidingMode:
         self.s = self.s_raw = self.e = 0.0
         self.h = activations(0.0, self.centres, self.cfg.b)
 
+    def shift(self, du: float) -> None:
+        """Move the output by du now and keep it (the bias neuron takes it): a feed-forward step the law's
+        integral then holds as its own."""
+        self.u_bias += float(du)
+        self.u += float(du)
+
     def track(self, u_applied: float) -> None:
         """Back-calculation: make the internal output equal the command actually applied."""
         self.u_bias += float(u_applied) - self.u

@@ -416,6 +416,40 @@ class TwoChannelController:
         self._rec = rec
         return rec, rate
 
+    # the share of an onset's rate the air law's bias takes at once (_onset_kick); its integral the rest
+    ONSET_SHARE = 0.5
+
+    def _onset_kick(self, ch: str, obj: ChannelLaw, dt: float) -> None:
+        """The integrating channel's onset feed-forward (``onset_feedforward``): on the ticks the air's
+        bounds take an upset's onset (FlowBounds.onset_step: the change of the unexplained rate, reading
+        units per tick), the law's bias steps by that input disturbance's inverse at the valve's gain the
+        record shows (-step / (k' T), V), and the law's integral holds it from then on.
+
+        Decision, measured (docs/control.md "The air upset's onset"): the law found Fig. 7's +0.1 V upset
+        over four ticks through its integral (-0.02, -0.06, -0.10, -0.12 V) while the air rose to 7.2 %
+        and came back into its 2 % band 9 s after the onset; stepped at the onset (-0.06 V on the first
+        reading, -0.04 V on the growth the next) the peak is 5.4 % and the air is back in 7 s. A level
+        from the predictor's trend or the residual's last increment instead (a disturbance observer
+        added to the command every tick) met 7 s as well but fed the trend's noise and the model's own
+        error into the valve on every tick: the programmes campaign lost 13 to 57 of its 300 draws (fuel
+        limit cycles after the rich pair, noise transfer). Lean side only (the step lowers the command),
+        as the recovery (_recovery): below its reference the air is short of what the fuel needs, and the
+        envelope's selects and guard bring it back; stepped there too, the rich pair's air came back
+        with the select's lift above its reference and the fuel followed it into a limit cycle (programmes
+        ramp_step_down, 6-9 more draws failed). As it is, the programmes campaign fails the same 10 of 300
+        draws as without it, robustness.yaml none of 200. Not in a setpoint transient (the reading's
+        moves are the loop's own)."""
+        if (
+            ch != "air"
+            or not self.cfg.air.onset_feedforward
+            or not isinstance(obj, NsmpcChannel)
+            or self._transient
+        ):
+            return
+        kick = -self.ONSET_SHARE * self._air_bounds.onset_step / (dt * self._gain_est[ch])
+        if kick < 0.0:
+            obj.law.shift(kick)
+
     def _ref_prev(self, ch: str, ref: float) -> float:
         prev = self._last_ref[ch]
         return ref if prev is None else prev
@@ -710,6 +744,7 @@ class TwoChannelController:
                 law_ref = (
                     ref - step_shift
                 )  # the pulse moves the flow by step_shift; the law follows a tick later
+                self._onset_kick(ch, obj, dt)
             # the law works on the command without the feed-forward (its bias absorbs the difference)
             u = obj.control(law_ref, dt, lo - ff, cap_hi - ff, ref_rate=law_rate) + ff
             if u > cap_hi:

@@ -367,10 +367,16 @@ def execute(task: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def run_tasks(
-    tasks: Sequence[Mapping[str, Any]], *, workers: int = 1, scheduler: str | None = None
+    tasks: Sequence[Mapping[str, Any]],
+    *,
+    workers: int = 1,
+    scheduler: str | None = None,
+    fn: Callable[[Mapping[str, Any]], dict[str, Any]] | None = None,
 ) -> Iterator[dict[str, Any]]:
     """Execute tasks and yield their records as they complete: inline (workers 1), in a process pool,
-    or on the Dask cluster at ``scheduler`` (an address, e.g. tcp://host:8786, or a LocalCluster's)."""
+    or on the Dask cluster at ``scheduler`` (an address, e.g. tcp://host:8786, or a LocalCluster's).
+    ``fn`` (a module-level function, default :func:`execute`) runs one task (``hil pulses`` has its own)."""
+    execute_one = execute if fn is None else fn
     if not tasks:
         return
     if scheduler is not None:
@@ -380,18 +386,18 @@ def run_tasks(
         except ImportError as exc:
             raise RuntimeError("--scheduler needs dask.distributed: pip install '.[campaign]'") from exc
         with Client(scheduler) as client:
-            futures = client.map(execute, list(tasks), pure=False)
+            futures = client.map(execute_one, list(tasks), pure=False)
             for f in dask_completed(futures):
                 yield f.result()
         return
     if workers <= 1:
         for t in tasks:
-            yield execute(t)
+            yield execute_one(t)
         return
     import concurrent.futures as cf
 
     with cf.ProcessPoolExecutor(max_workers=workers) as pool:
-        futs = [pool.submit(execute, t) for t in tasks]
+        futs = [pool.submit(execute_one, t) for t in tasks]
         for f in cf.as_completed(futs):
             yield f.result()
 
