@@ -56,5 +56,5 @@ def test_an_unknown_controller_is_refused_by_name(tmp_path, capsys):
     ns = argparse.Namespace(out=str(tmp_path / "p"), controllers="nsmpc,mpc9", seeds=1, workers=1)
     assert pulses.pulses_cli(ns) == 2
     err = capsys.readouterr().err
-    assert "unknown controller mpc9" in err and "nsmpc" in err
+    assert "unknown controller(s) mpc9" in err and "nsmpc" in err
     assert not (tmp_path / "p").exists()  # nothing written

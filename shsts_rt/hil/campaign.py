@@ -366,6 +366,18 @@ def execute(task: Mapping[str, Any]) -> dict[str, Any]:
     return outputs.clean(rec)  # type: ignore[no-any-return]
 
 
+def parse_controllers(text: str) -> tuple[tuple[str, ...], str | None]:
+    """``--controllers a,b`` -> (the names, None), or ((), what is wrong) for an unknown name or none."""
+    from ..control.config import CONTROLLER_NAMES
+
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    unknown = [n for n in names if n not in CONTROLLER_NAMES]
+    if unknown or not names:
+        given = ", ".join(unknown) or "(none given)"
+        return (), f"unknown controller(s) {given} (known: {', '.join(CONTROLLER_NAMES)})"
+    return names, None
+
+
 def run_tasks(
     tasks: Sequence[Mapping[str, Any]],
     *,
@@ -862,16 +874,9 @@ def _overridden(c: Campaign, draws: int | None, controllers: str | None) -> Camp
     if draws is not None:
         spec = dataclasses.replace(spec, draws=draws)
     if controllers is not None:
-        from ..control.config import CONTROLLER_NAMES
-
-        names = tuple(x.strip() for x in controllers.split(",") if x.strip())
-        unknown = [n for n in names if n not in CONTROLLER_NAMES]
-        if unknown or not names:
-            print(
-                f"--controllers: unknown controller(s) {', '.join(unknown) or '(none given)'} "
-                f"(known: {', '.join(CONTROLLER_NAMES)})",
-                file=sys.stderr,
-            )
+        names, problem = parse_controllers(controllers)
+        if problem is not None:
+            print(f"--controllers: {problem}", file=sys.stderr)
             return None
         targets = {k: v for k, v in spec.min_pass_rate.items() if k in names}
         spec = dataclasses.replace(spec, controllers=names, min_pass_rate=targets)

@@ -189,18 +189,13 @@ def markdown(summary: dict[str, Any], controllers: list[str], seeds: int, wall_s
 
 def pulses_cli(ns: argparse.Namespace) -> int:
     """``shsts-rt hil pulses --out DIR [--controllers A,B] [--seeds N] [--workers N]``."""
-    from .scenario import _controller_names
+    from .campaign import parse_controllers
 
-    controllers = [c.strip() for c in str(ns.controllers).split(",") if c.strip()]
-    known = _controller_names()
-    bad = [c for c in controllers if c not in known]
-    if bad or not controllers:
-        print(
-            f"shsts-rt hil pulses: unknown controller {', '.join(bad) or '(none given)'}: "
-            f"choose from {', '.join(known)}",
-            file=sys.stderr,
-        )
+    names, problem = parse_controllers(str(ns.controllers))
+    if problem is not None:
+        print(f"shsts-rt hil pulses --controllers: {problem}", file=sys.stderr)
         return 2
+    controllers = list(names)
     out = Path(ns.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
