@@ -849,18 +849,18 @@ class FlowBounds:
         consistent = [True] * len(resid)
         best_consistent = True
         if intercept:
-            var = 2.0 * noise * noise  # a reading increment's
-            dof = max(self._sw - 2.0, 1.0)
-
-            def explains(r: float, g: float, s_xx: float, dof: float) -> bool:
-                return r <= self.FIT_X2 * dof * var + self.MODEL_SHARE * g * g * s_xx
-
-            consistent = [explains(r, g, s, dof) for r, g, s in zip(resid, gains, sxx, strict=True)]
-            if frac is not None and pair_best is not None:
-                i0 = frac[0]
-                ok = explains(pair_best[0], frac[1], sxx[i0] + sxx[i0 + 1], max(self._sw - 3.0, 1.0))
-                consistent[i0] = consistent[i0 + 1] = ok
-                best_consistent = ok
+            tol = self.FIT_X2 * 2.0 * noise * noise  # per degree of freedom (a reading increment's variance)
+            share = self.MODEL_SHARE
+            dof = max(self._sw - 2.0, 1.0)  # (a gain and an intercept)
+            consistent = [
+                r <= tol * dof + share * g * g * s for r, g, s in zip(resid, gains, sxx, strict=True)
+            ]
+            if frac is not None and pair_best is not None:  # (two gains and an intercept)
+                i0, g = frac[0], frac[1]
+                best_consistent = pair_best[0] <= tol * max(self._sw - 3.0, 1.0) + share * g * g * (
+                    sxx[i0] + sxx[i0 + 1]
+                )
+                consistent[i0] = consistent[i0 + 1] = best_consistent
             else:
                 best_consistent = consistent[resid.index(min(resid))]
         # enough excitation: the model's moves explain far more than the reading's noise could, over

@@ -186,8 +186,6 @@ class TwoChannelController:
         self._shift_gain = {"fuel": 1.0, "air": 1.0}  # the record's gain / the model's, for the shift model
         # each reading's noise estimate from its model residual (_track_noise)
         self._noise = {ch: ReadingNoise(getattr(cfg, ch).model.noise_sigma) for ch in ("fuel", "air")}
-        self._air_noise = 0.0  # estimated noise sigma of the air reading, kg/s
-        self._fuel_noise = 0.0  # ... and of the fuel reading, L/min
         self._shift_model = {
             ch: discrete_model(getattr(cfg, ch).model, cfg.period_s) for ch in ("fuel", "air")
         }
@@ -262,7 +260,16 @@ class TwoChannelController:
             pred = getattr(self, ch).predictor
             if isinstance(pred, ModelPredictor):
                 self._noise[ch].update(pred.residual)
-        self._air_noise, self._fuel_noise = self._noise["air"].sigma, self._noise["fuel"].sigma
+
+    @property
+    def _air_noise(self) -> float:
+        """The air reading's estimated noise sigma, kg/s (ReadingNoise; 0 before any estimate)."""
+        return self._noise["air"].sigma
+
+    @property
+    def _fuel_noise(self) -> float:
+        """... and the fuel reading's, L/min."""
+        return self._noise["fuel"].sigma
 
     def _adapt_delays(self) -> None:
         """The law's predictor takes the dead time the record shows: when the bounds' hypothesis bank has
@@ -427,8 +434,11 @@ class TwoChannelController:
 
         Decision, measured (docs/control.md "The air upset's onset"): the law found Fig. 7's +0.1 V upset
         over four ticks through its integral (-0.02, -0.06, -0.10, -0.12 V) while the air rose to 7.2 %
-        and came back into its 2 % band 9 s after the onset; stepped at the onset (-0.06 V on the first
-        reading, -0.04 V on the growth the next) the peak is 5.4 % and the air is back in 7 s. A level
+        and came back into its 2 % band 9 s after the onset (8 s once the fuel guard took a lean upset's
+        end); stepped at the onset by the whole move the air is back in 7 s without that guard's reserve
+        but 11 s with it (the law's integral on top over-cancels: -0.233 V against the upset's 0.1 V), by
+        half of it (ONSET_SHARE) in 7 s, the peak 5.9 % against 7.2 % (docs/control.md "A fit the noise
+        cannot explain"). A level
         from the predictor's trend or the residual's last increment instead (a disturbance observer
         added to the command every tick) met 7 s as well but fed the trend's noise and the model's own
         error into the valve on every tick: the programmes campaign lost 13 to 57 of its 300 draws (fuel
@@ -436,9 +446,9 @@ class TwoChannelController:
         as the recovery (_recovery): below its reference the air is short of what the fuel needs, and the
         envelope's selects and guard bring it back; stepped there too, the rich pair's air came back
         with the select's lift above its reference and the fuel followed it into a limit cycle (programmes
-        ramp_step_down, 6-9 more draws failed). As it is, the programmes campaign fails the same 10 of 300
-        draws as without it, robustness.yaml none of 200. Not in a setpoint transient (the reading's
-        moves are the loop's own)."""
+        ramp_step_down, 6-9 more draws failed). At half, the programmes campaign fails the same 8 of 300
+        draws as without it, the four robustness campaigns none of 200 each. Not in a setpoint transient
+        (the reading's moves are the loop's own)."""
         if (
             ch != "air"
             or not self.cfg.air.onset_feedforward
